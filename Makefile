@@ -1,0 +1,47 @@
+# qdray: `make run` runs the main job, `make test` the tests; both install what they need first.
+PYTHON ?= python3
+VENV ?= .venv
+# The CPU wheel of torch that these machines keep on disk; a GPU machine overrides it, e.g.
+# `make install TORCH_SPEC=torch` (or any pip requirement for the build you want).
+TORCH_SPEC ?= torch==2.13.0
+BIN := $(VENV)/bin
+CONFIG ?= experiments/point_maze/qd-td3.toml
+SEED ?= 0
+
+.PHONY: help install run smoke test lint format bench clean
+
+help:  ## list the targets
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-22s %s\n", $$1, $$2}'
+
+install: $(BIN)/.installed  ## create .venv and install qdray with its dependencies
+
+$(BIN)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q "$(TORCH_SPEC)"
+	$(BIN)/pip install -q -e ".[dev]"
+	touch $@
+
+run: install  ## the main job: QD-TD3 on POINT-MAZE, one seed, default budget (CONFIG=, SEED=)
+	$(BIN)/qdray run $(CONFIG) --seed $(SEED)
+
+smoke: install  ## a QD-TD3 run of a few seconds
+	$(BIN)/qdray run experiments/point_maze/smoke.toml
+
+test: install  ## the test suite (no test collected counts as a failure)
+	@$(BIN)/pytest -q $(PYTEST_ARGS); rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; exit $$rc
+
+lint: install  ## ruff check and format check
+	$(BIN)/ruff check qdray tests
+	$(BIN)/ruff format --check qdray tests
+
+format: install  ## ruff format
+	$(BIN)/ruff format qdray tests
+
+bench: install  ## the learner benchmark against Stable-Baselines3 (installs the bench extra)
+	$(BIN)/pip install -q -e ".[bench]"
+	$(BIN)/qdray bench learner
+
+clean:  ## remove the virtual environment and caches (keeps mlflow.db and mlruns/)
+	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info

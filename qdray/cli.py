@@ -1,0 +1,176 @@
+"""``qdray run | keys | bench``: the command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from qdray.config import ConfigError, ExperimentConfig, describe_keys, load_config
+from qdray.tracking import TrackingError
+
+
+def _fmt_duration(seconds: float) -> str:
+    seconds = int(max(seconds, 0))
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s" if m else f"{s}s"
+
+
+class Progress:
+    """One line per iteration, at most one a second (always the first and the last)."""
+
+    def __init__(self, total_steps: int, stream=None, every_s: float = 1.0):
+        self.total = total_steps
+        self.stream = stream
+        self.every_s = every_s
+        self.t0 = time.perf_counter()
+        self.last = -float("inf")
+
+    def __call__(self, report, force: bool = False) -> None:
+        now = time.perf_counter()
+        if not force and now - self.last < self.every_s and report.env_steps < self.total:
+            return
+        self.last = now
+        elapsed = now - self.t0
+        speed = report.env_steps / elapsed if elapsed > 0 else 0.0
+        left = (self.total - report.env_steps) / speed if speed > 0 else float("nan")
+        m = report.metrics
+        print(
+            f"it {report.iteration:5d} | steps {report.env_steps:>9,}/{self.total:,} "
+            f"({100 * report.env_steps / self.total:5.1f}%) | best {m['return/best_so_far']:8.2f} "
+            f"| archive {int(m['archive/size']):5d} | {speed:7.0f} steps/s | "
+            f"left {_fmt_duration(left) if left == left else '?'}",
+            file=self.stream or sys.stderr,
+            flush=True,
+        )
+
+
+def run_experiment(
+    cfg: ExperimentConfig,
+    summary_path: Path | None = None,
+    quiet: bool = False,
+) -> dict[str, Any]:
+    """Runs one experiment in this process and returns its summary."""
+    import torch
+
+    from qdray.loop import QDRL, train
+    from qdray.tracking import Tracker
+
+    torch.set_num_threads(cfg.runtime.torch_threads)
+    tracker = Tracker(cfg) if cfg.tracking.enabled else None
+    run_id = tracker.start() if tracker else None
+    progress = None if quiet else Progress(cfg.qdrl.max_env_steps)
+    t0 = time.perf_counter()
+
+    def on_iteration(report) -> None:
+        if tracker:
+            tracker.log_iteration(report.env_steps, report.metrics, report.iteration)
+        if progress:
+            progress(report)
+
+    try:
+        algo = train(QDRL(cfg), cfg.qdrl.max_env_steps, on_iteration)
+    except BaseException:
+        if tracker:
+            tracker.finish(None, status="KILLED" if sys.exc_info()[0] is KeyboardInterrupt else "FAILED")
+        raise
+    summary = {
+        "env_steps": algo.env_steps,
+        "best_return": algo.best_return,
+        "goal_reached_at": algo.goal_reached_at,
+        "wall_s": round(time.perf_counter() - t0, 3),
+        "mlflow_run_id": run_id,
+        "iterations": algo.iteration,
+        "gradient_steps": algo.gradient_steps,
+        "archive_size": len(algo.archive),
+        "variant": cfg.qdrl.variant,
+        "seed": cfg.seed,
+    }
+    if tracker:
+        tracker.finish(summary)
+    if summary_path is not None:
+        summary_path.parent.mkdir(parents=True, exist_ok=True)
+        summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _print_summary(summary: dict[str, Any]) -> None:
+    reached = summary["goal_reached_at"]
+    print(
+        f"done: {summary['env_steps']:,} env steps | best episode return {summary['best_return']:.2f} "
+        f"| goal first reached at {f'{reached:,} env steps' if reached is not None else 'never'} "
+        f"| wall {_fmt_duration(summary['wall_s'])} ({summary['wall_s']:.1f} s) "
+        f"| MLflow run {summary['mlflow_run_id'] or '(tracking off)'}"
+    )
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    cfg = load_config(
+        args.config, args.set, seed=args.seed, qdrl__max_env_steps=args.max_env_steps
+    )
+    summary = run_experiment(cfg, Path(args.summary) if args.summary else None, quiet=args.quiet)
+    _print_summary(summary)
+    return 0
+
+
+def _cmd_keys(args: argparse.Namespace) -> int:
+    for key, default, text in describe_keys():
+        print(f"{key:32s} {default:20s} {text}")
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from qdray.bench import bench_learner
+
+    if args.what == "learner":
+        result = bench_learner(steps=args.steps, baseline=not args.no_baseline)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="qdray", description="QD-RL on Ray")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run one experiment from a TOML config")
+    run.add_argument("config", help="TOML config, e.g. experiments/point_maze/qd-td3.toml")
+    run.add_argument("--seed", type=int, help="root seed (overrides the file's)")
+    run.add_argument("--max-env-steps", type=int, help="env-step budget (qdrl.max_env_steps)")
+    run.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE",
+        help="override a config key, e.g. --set td3.lr=1e-3 (repeatable; `qdray keys` lists them)",
+    )
+    run.add_argument("--summary", metavar="FILE", help="also write the summary as JSON")
+    run.add_argument("--quiet", action="store_true", help="no progress lines")
+    run.set_defaults(func=_cmd_run)
+
+    keys = sub.add_parser("keys", help="list every config key with its default and help")
+    keys.set_defaults(func=_cmd_keys)
+
+    bench = sub.add_parser("bench", help="benchmarks")
+    bench.add_argument("what", choices=["learner"])
+    bench.add_argument("--steps", type=int, default=200, help="gradient steps measured")
+    bench.add_argument("--no-baseline", action="store_true", help="skip Stable-Baselines3")
+    bench.set_defaults(func=_cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ConfigError, TrackingError) as err:
+        print(f"qdray: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("qdray: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,367 @@
+"""Experiment configuration: one dataclass per component, composed, read from TOML, validated once.
+
+A config file mirrors :class:`ExperimentConfig`: top-level keys (``seed``) and one table per
+component (``[env]``, ``[qdrl]``, ``[rollout]``, ``[td3]``, ``[replay]``, ``[archive]``,
+``[tracking]``). Every field carries its help text in ``metadata["help"]``, which
+``qdray keys`` prints, so the documentation of a key cannot drift from the key.
+
+All validation happens here, before any work starts: a bad file or override raises
+:class:`ConfigError` with one line that names the key and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from qdray.archive import ArchiveConfig
+from qdray.td3 import TD3Config
+
+
+class ConfigError(ValueError):
+    """A configuration value that is not allowed; the message names the key."""
+
+
+def _help(text: str, **kwargs: Any) -> Any:
+    return field(metadata={"help": text}, **kwargs)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """What a variant of Table 1 trains and how it picks the next generation."""
+
+    quality_fraction: float  # share of the generation trained on the environment reward
+    pareto: bool  # True: select from the archive's Pareto fronts; False: the updated generation goes on
+
+
+VARIANTS: dict[str, Variant] = {
+    "qd-td3": Variant(quality_fraction=0.5, pareto=True),
+    "d-td3-pareto": Variant(quality_fraction=0.0, pareto=True),
+    "d-td3": Variant(quality_fraction=0.0, pareto=False),
+    "q-td3-pareto": Variant(quality_fraction=1.0, pareto=True),
+    "q-td3": Variant(quality_fraction=1.0, pareto=False),
+}
+
+SELECTION_QUALITY = ("discounted", "undiscounted")
+ARCHIVE_EPISODES = ("noisy", "noiseless")
+POINT_MAZE_REWARDS = ("distance", "squared")
+
+
+@dataclass
+class EnvConfig:
+    id: str = _help("environment id (qdray/PointMaze-v0)", default="qdray/PointMaze-v0")
+    reward: str = _help(
+        "POINT-MAZE step reward: 'distance' (minus the distance to the goal, fits the paper's "
+        "Table 1) or 'squared' (minus the squared distance, as the paper's text writes it)",
+        default="distance",
+    )
+
+
+@dataclass
+class QDRLConfig:
+    variant: str = _help("one of " + ", ".join(VARIANTS), default="qd-td3")
+    n_actors: int = _help("population size N (Table 3: 4 for POINT-MAZE, 20 for ANT-MAZE)", default=4)
+    gradient_steps_ratio: float = _help(
+        "gradient steps per env step of the previous evaluation (Table 3)", default=1.0
+    )
+    max_env_steps: int = _help("env-step budget of the run (evaluation episodes counted)", default=200_000)
+    selection_quality: str = _help(
+        "quality score of an archive member for the Pareto selection and the better-return rule: "
+        "'discounted' (Appendix B) or 'undiscounted' episode return",
+        default="discounted",
+    )
+
+
+@dataclass
+class RolloutConfig:
+    action_noise: float = _help(
+        "std of the Gaussian noise added to the policy's [-1, 1] output in evaluation episodes "
+        "(the paper leaves it open; chosen by measurement, see README)",
+        default=0.2,
+    )
+    archive_episode: str = _help(
+        "which episode gives the archive its return and outcome: 'noisy' (the episode that "
+        "collects the transitions) or 'noiseless' (a separate episode without noise, whose "
+        "transitions are stored as well and whose steps count)",
+        default="noisy",
+    )
+
+
+@dataclass
+class ReplayConfig:
+    capacity: int = _help("replay buffer size (Table 3: 1e6 POINT-MAZE, 5e5 ANT-MAZE)", default=1_000_000)
+
+
+@dataclass
+class TrackingConfig:
+    experiment: str = _help("MLflow experiment name", default="qdray-point-maze")
+    run_name: str = _help("MLflow run name; empty: variant and seed", default="")
+    enabled: bool = _help("log to MLflow", default=True)
+    flush_every_s: float = _help("seconds between metric flushes to the store", default=5.0)
+
+
+@dataclass
+class RuntimeConfig:
+    torch_threads: int = _help(
+        "torch intra-op threads of the learner (1 is fastest for the POINT-MAZE networks)", default=1
+    )
+
+
+@dataclass
+class ExperimentConfig:
+    seed: int = _help("root seed; every component gets its own child seed", default=0)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    qdrl: QDRLConfig = field(default_factory=QDRLConfig)
+    rollout: RolloutConfig = field(default_factory=RolloutConfig)
+    td3: TD3Config = field(default_factory=TD3Config)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    archive: ArchiveConfig = field(default_factory=ArchiveConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+
+    @property
+    def variant(self) -> Variant:
+        return VARIANTS[self.qdrl.variant]
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading and checking
+
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        return f"list of {_type_name(typing.get_args(tp)[0])}"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(key: str, value: Any, tp: Any) -> Any:
+    """Checks ``value`` against the annotation ``tp``; returns it in the field's own type."""
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        inner = typing.get_args(tp)[0]
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{key}: expected a list of {_type_name(inner)}, got {value!r}")
+        return tuple(_coerce(f"{key}[{i}]", v, inner) for i, v in enumerate(value))
+    if origin in (typing.Union, types.UnionType):
+        raise TypeError(f"unsupported annotation for {key}")  # no such field today
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():  # 1e6 in TOML is a float
+                return int(value)
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported annotation {tp!r} for {key}")
+
+
+def _build(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = prefix.rstrip(".") or "the top level"
+        raise ConfigError(
+            f"unknown key '{prefix}{unknown[0]}' (allowed in {where}: {', '.join(fields)})"
+        )
+    kwargs = {}
+    for name, value in data.items():
+        tp = hints[name]
+        key = prefix + name
+        if dataclasses.is_dataclass(tp):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{key}: expected a table of keys, got {value!r}")
+            kwargs[name] = _build(tp, value, key + ".")
+        else:
+            if isinstance(value, dict):
+                raise ConfigError(f"{key}: expected {_type_name(tp)}, got a table")
+            kwargs[name] = _coerce(key, value, tp)
+    return cls(**kwargs)
+
+
+def _check_choice(key: str, value: str, allowed: typing.Iterable[str]) -> None:
+    allowed = tuple(allowed)
+    if value not in allowed:
+        raise ConfigError(f"{key}: '{value}' is not allowed (allowed: {', '.join(allowed)})")
+
+
+def _check_positive(key: str, value: float, strict: bool = True) -> None:
+    if value <= 0 if strict else value < 0:
+        raise ConfigError(f"{key}: must be {'> 0' if strict else '>= 0'}, got {value!r}")
+
+
+def validate(cfg: ExperimentConfig) -> ExperimentConfig:
+    """Checks the values that the types alone do not; raises ConfigError naming the key."""
+    from qdray.envs import ENVS  # local: the env registry imports gymnasium
+
+    _check_choice("env.id", cfg.env.id, ENVS)
+    _check_choice("env.reward", cfg.env.reward, POINT_MAZE_REWARDS)
+    _check_choice("qdrl.variant", cfg.qdrl.variant, VARIANTS)
+    _check_choice("qdrl.selection_quality", cfg.qdrl.selection_quality, SELECTION_QUALITY)
+    _check_choice("rollout.archive_episode", cfg.rollout.archive_episode, ARCHIVE_EPISODES)
+    _check_positive("qdrl.n_actors", cfg.qdrl.n_actors)
+    q = cfg.variant.quality_fraction
+    if 0 < q < 1 and (cfg.qdrl.n_actors * q) != int(cfg.qdrl.n_actors * q):
+        raise ConfigError(
+            f"qdrl.n_actors: {cfg.variant and cfg.qdrl.variant} splits the population half/half, "
+            f"so N must be even, got {cfg.qdrl.n_actors}"
+        )
+    _check_positive("qdrl.gradient_steps_ratio", cfg.qdrl.gradient_steps_ratio)
+    _check_positive("qdrl.max_env_steps", cfg.qdrl.max_env_steps)
+    _check_positive("rollout.action_noise", cfg.rollout.action_noise, strict=False)
+    t = cfg.td3
+    for key in ("lr", "batch_size", "policy_delay", "target_update_interval"):
+        _check_positive(f"td3.{key}", getattr(t, key))
+    for key in ("target_noise", "target_noise_clip"):
+        _check_positive(f"td3.{key}", getattr(t, key), strict=False)
+    if not 0 < t.gamma <= 1:
+        raise ConfigError(f"td3.gamma: must be in (0, 1], got {t.gamma!r}")
+    if not 0 < t.tau <= 1:
+        raise ConfigError(f"td3.tau: must be in (0, 1], got {t.tau!r}")
+    for key in ("actor_hidden", "critic_hidden"):
+        sizes = getattr(t, key)
+        if not sizes or any(s <= 0 for s in sizes):
+            raise ConfigError(f"td3.{key}: must be a non-empty list of positive sizes, got {sizes!r}")
+    _check_positive("replay.capacity", cfg.replay.capacity)
+    _check_positive("archive.max_size", cfg.archive.max_size)
+    _check_positive("archive.threshold", cfg.archive.threshold, strict=False)
+    _check_positive("archive.k", cfg.archive.k)
+    _check_positive("runtime.torch_threads", cfg.runtime.torch_threads)
+    _check_positive("tracking.flush_every_s", cfg.tracking.flush_every_s)
+    return cfg
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """Parses ``key.sub=value``; the value is read as TOML (``3``, ``0.2``, ``true``, ``[64, 32]``),
+    and taken as a bare string when it is not valid TOML (``variant=q-td3``)."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected key=value, e.g. --set td3.lr=1e-3")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"--set {text!r}: expected key=value, e.g. --set td3.lr=1e-3")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.split("."), value
+
+
+def _set_nested(data: dict[str, Any], path: list[str], value: Any) -> None:
+    node = data
+    for part in path[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"{'.'.join(path)}: '{part}' is not a table")
+        node = child
+    node[path[-1]] = value
+
+
+def load_config(
+    path: str | Path | None = None,
+    overrides: typing.Sequence[str] = (),
+    **top_level: Any,
+) -> ExperimentConfig:
+    """Reads a TOML config, applies ``key=value`` overrides, then validates.
+
+    Args:
+        path: a TOML file; None starts from the defaults.
+        overrides: ``key.sub=value`` strings, applied in order after the file.
+        **top_level: more overrides as dotted keys with ``__`` for dots (``qdrl__max_env_steps``),
+            applied last; None values are skipped (unset command-line flags).
+    """
+    data: dict[str, Any] = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"config file not found: {path}")
+        try:
+            data = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as err:
+            raise ConfigError(f"{path}: not valid TOML: {err}") from None
+    for text in overrides:
+        key, value = parse_override(text)
+        _set_nested(data, key, value)
+    for name, value in top_level.items():
+        if value is not None:
+            _set_nested(data, name.split("__"), value)
+    return validate(_build(ExperimentConfig, data))
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """The config as nested plain values (tuples as lists), ready for TOML or JSON."""
+
+    def plain(v: Any) -> Any:
+        if isinstance(v, tuple):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    return plain(dataclasses.asdict(cfg))
+
+
+def flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"td3": {"lr": 1e-3}}`` -> ``{"td3.lr": 1e-3}``."""
+    out: dict[str, Any] = {}
+    for k, v in data.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def to_toml(cfg: ExperimentConfig) -> str:
+    """Writes the config back as TOML (top-level keys first, then one table per component)."""
+
+    def fmt(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(fmt(x) for x in v) + "]"
+        return repr(v)
+
+    data = to_dict(cfg)
+    lines = [f"{k} = {fmt(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    for k, v in data.items():
+        if isinstance(v, dict):
+            lines.append(f"\n[{k}]")
+            lines.extend(f"{kk} = {fmt(vv)}" for kk, vv in v.items())
+    return "\n".join(lines) + "\n"
+
+
+def describe_keys() -> list[tuple[str, str, str]]:
+    """(key, default, help) for every config key, for ``qdray keys``."""
+    rows: list[tuple[str, str, str]] = []
+
+    def walk(cls: type, prefix: str) -> None:
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            tp = hints[f.name]
+            if dataclasses.is_dataclass(tp):
+                walk(tp, prefix + f.name + ".")
+            else:
+                default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+                rows.append((prefix + f.name, repr(default), f.metadata.get("help", "")))
+
+    walk(ExperimentConfig, "")
+    return rows

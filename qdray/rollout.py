@@ -1,0 +1,109 @@
+"""Evaluation episodes: every actor of a generation plays one episode, all of them stepped together.
+
+One batched policy inference per env step for the whole generation (:class:`qdray.td3.BatchedActors`)
+and one vectorised env step; transitions are written into preallocated ``(max_steps, n, ...)``
+arrays and only the steps of episodes still running are kept.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from qdray.td3 import BatchedActors
+
+
+@dataclass
+class Episodes:
+    """One episode per actor of a generation, and all their transitions.
+
+    Transition arrays are concatenated over episodes, episode by episode: ``obs`` is
+    ``(sum(lengths), obs_dim)``. Per-episode arrays have one row per actor, in generation order.
+    """
+
+    obs: np.ndarray
+    actions: np.ndarray
+    outcomes: np.ndarray  # outcome after the transition, b(s_{t+1})
+    rewards: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+    lengths: np.ndarray  # (n,) int
+    returns: np.ndarray  # (n,) undiscounted episode return
+    discounted_returns: np.ndarray  # (n,) sum_t gamma^t r_t, Appendix B
+    final_outcomes: np.ndarray  # (n, outcome_dim): o_T
+    reached_goal: np.ndarray  # (n,) bool: the episode ended by termination
+
+    @property
+    def env_steps(self) -> int:
+        return int(self.lengths.sum())
+
+    @staticmethod
+    def concatenate(parts: list[Episodes]) -> Episodes:
+        """Joins the episodes of several rollouts (e.g. a noisy and a noiseless one)."""
+        return Episodes(**{
+            name: np.concatenate([getattr(p, name) for p in parts])
+            for name in Episodes.__dataclass_fields__
+        })
+
+
+def rollout(
+    env,
+    actors: BatchedActors,
+    rng: np.random.Generator,
+    action_noise: float,
+    gamma: float,
+) -> Episodes:
+    """Plays one episode per actor, ``env.num_envs == n`` environments stepped together.
+
+    Args:
+        env: a vectorised environment (``qdray.envs.make_vec``) with one environment per actor.
+        actors: the generation's policies, one per environment.
+        rng: draws the start states and the exploration noise.
+        action_noise: std of the Gaussian noise on the policy's [-1, 1] output (then clipped).
+        gamma: discount of the returned ``discounted_returns``.
+    """
+    n, horizon = env.num_envs, env.max_episode_steps
+    obs_buf = np.empty((horizon + 1, n, env.obs_dim), np.float32)
+    act_buf = np.empty((horizon, n, env.action_dim), np.float32)
+    out_buf = np.empty((horizon, n, env.outcome_dim), np.float64)
+    rew_buf = np.empty((horizon, n), np.float64)
+    term_buf = np.zeros((horizon, n), bool)
+    running = np.ones(n, bool)
+    lengths = np.zeros(n, np.int64)
+
+    obs_buf[0] = env.reset(rng)
+    t = 0
+    while t < horizon and running.any():
+        action = actors.act(obs_buf[t])
+        if action_noise > 0:
+            action = np.clip(action + rng.normal(0.0, action_noise, action.shape), -1.0, 1.0)
+        act_buf[t] = action
+        obs_buf[t + 1], rew_buf[t], term_buf[t], out_buf[t] = env.step(act_buf[t])
+        lengths += running
+        # An episode that ended keeps being stepped (cheaper than compacting), but it is frozen:
+        # its later steps are masked out below and its last outcome is kept.
+        running &= ~term_buf[t]
+        t += 1
+
+    steps = np.arange(t)[:, None]
+    valid = steps < lengths[None, :]  # (t, n)
+    # Episode-major order, so each episode's transitions are contiguous.
+    keep = valid.T
+    last = lengths - 1
+    cols = np.arange(n)
+    rewards = np.where(valid, rew_buf[:t], 0.0)
+    discount = gamma ** np.arange(t, dtype=np.float64)
+    return Episodes(
+        obs=obs_buf[:t].transpose(1, 0, 2)[keep],
+        actions=act_buf[:t].transpose(1, 0, 2)[keep],
+        outcomes=out_buf[:t].transpose(1, 0, 2)[keep],
+        rewards=rew_buf[:t].T[keep],
+        next_obs=obs_buf[1 : t + 1].transpose(1, 0, 2)[keep],
+        terminated=term_buf[:t].T[keep],
+        lengths=lengths,
+        returns=rewards.sum(axis=0),
+        discounted_returns=(rewards * discount[:, None]).sum(axis=0),
+        final_outcomes=out_buf[last, cols].copy(),
+        reached_goal=term_buf[last, cols].copy(),
+    )

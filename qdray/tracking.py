@@ -1,0 +1,143 @@
+"""MLflow logging of a run: params, tags, per-iteration metrics with env steps as the step,
+the config and the summary as artifacts.
+
+The store is ``MLFLOW_TRACKING_URI`` when it is set, else ``sqlite:///<cwd>/mlflow.db`` with
+artifacts under ``<cwd>/mlruns`` (absolute, so Ray workers that start in another folder write to
+the same store). The store is reached once before the run starts, so a wrong URI fails in seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from qdray import __version__
+from qdray.config import ExperimentConfig, flatten, to_dict, to_toml
+
+
+class TrackingError(RuntimeError):
+    """The tracking store cannot be used."""
+
+
+def tracking_uri() -> str:
+    """The tracking URI in force, local paths made absolute."""
+    uri = os.environ.get("MLFLOW_TRACKING_URI", "")
+    if not uri:
+        return f"sqlite:///{Path.cwd() / 'mlflow.db'}"
+    if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
+        return f"sqlite:///{Path(uri[len('sqlite:///'):]).resolve()}"
+    return uri
+
+
+def git_commit() -> str | None:
+    """The commit of the qdray source tree, when it is a git checkout."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
+            text=True, timeout=5,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+class Tracker:
+    """One MLflow run. ``log_iteration`` buffers; the buffer is flushed every few seconds and at
+    the end, so the store is not touched on every iteration."""
+
+    def __init__(self, cfg: ExperimentConfig, tags: dict[str, str] | None = None):
+        self.cfg = cfg
+        self.extra_tags = tags or {}
+        self.uri = tracking_uri()
+        self.run_id: str | None = None
+        self._pending: list[Any] = []
+        self._last_flush = time.monotonic()
+
+    def start(self) -> str:
+        """Checks the store, creates the experiment if needed, starts the run; returns its id."""
+        from mlflow.entities import Param, RunTag
+        from mlflow.tracking import MlflowClient
+
+        os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+        os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
+        self.client = MlflowClient(tracking_uri=self.uri)
+        name = self.cfg.tracking.experiment
+        try:
+            exp = self.client.get_experiment_by_name(name)
+        except Exception as err:  # any failure to reach the store means the same to the user
+            raise TrackingError(f"MLflow tracking store {self.uri} cannot be reached: {err}") from None
+        if exp is None:
+            location = None
+            if self.uri.startswith("sqlite:///"):
+                location = (Path(self.uri[len("sqlite:///"):]).parent / "mlruns").as_uri()
+            exp_id = self.client.create_experiment(name, artifact_location=location)
+        else:
+            exp_id = exp.experiment_id
+        c = self.cfg
+        run_name = c.tracking.run_name or f"{c.qdrl.variant}-seed{c.seed}"
+        tags = {
+            "variant": c.qdrl.variant,
+            "env": c.env.id,
+            "seed": str(c.seed),
+            "qdray_version": __version__,
+            **self.extra_tags,
+        }
+        commit = git_commit()
+        if commit:
+            tags["git_commit"] = commit
+        run = self.client.create_run(exp_id, run_name=run_name, tags=tags)
+        self.run_id = run.info.run_id
+        params = [Param(k, str(v)) for k, v in flatten(to_dict(c)).items()]
+        for i in range(0, len(params), 100):
+            self.client.log_batch(self.run_id, params=params[i : i + 100], tags=[RunTag("mlflow.runName", run_name)] if i == 0 else [])
+        self.log_text(to_toml(c), "config.toml")
+        return self.run_id
+
+    def log_iteration(self, env_steps: int, metrics: dict[str, float], iteration: int) -> None:
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        self._pending.append(Metric("iteration", float(iteration), now, env_steps))
+        self._pending.append(Metric("env_steps", float(env_steps), now, env_steps))
+        for key, value in metrics.items():
+            self._pending.append(Metric(key, float(value), now, env_steps))
+        if time.monotonic() - self._last_flush >= self.cfg.tracking.flush_every_s:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.run_id is None:
+            return
+        for i in range(0, len(self._pending), 1000):
+            self.client.log_batch(self.run_id, metrics=self._pending[i : i + 1000])
+        self._pending = []
+        self._last_flush = time.monotonic()
+
+    def log_text(self, text: str, name: str) -> None:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / name
+            path.write_text(text)
+            self.client.log_artifact(self.run_id, str(path))
+
+    def finish(self, summary: dict[str, Any] | None, status: str = "FINISHED") -> None:
+        """Flushes, logs the summary (metrics ``summary/*`` and ``summary.json``), ends the run."""
+        if self.run_id is None:
+            return
+        self.flush()
+        if summary is not None:
+            from mlflow.entities import Metric
+
+            now = int(time.time() * 1000)
+            metrics = [
+                Metric(f"summary/{k}", float(v), now, 0)
+                for k, v in summary.items()
+                if isinstance(v, int | float) and not isinstance(v, bool)
+            ]
+            if metrics:
+                self.client.log_batch(self.run_id, metrics=metrics)
+            self.log_text(json.dumps(summary, indent=2), "summary.json")
+        self.client.set_terminated(self.run_id, status=status)

@@ -1,0 +1,68 @@
+"""The command line: a run logs to MLflow and writes its summary; bad input writes nothing."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from qdray.cli import main
+
+SMOKE = Path(__file__).resolve().parents[1] / "experiments" / "point_maze" / "smoke.toml"
+
+
+@pytest.fixture
+def workdir(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    return tmp_path
+
+
+def test_run_logs_to_mlflow_and_writes_the_summary(workdir, capsys):
+    rc = main(["run", str(SMOKE), "--seed", "1", "--max-env-steps", "1600", "--summary", "out/s.json"])
+    assert rc == 0
+    summary = json.loads((workdir / "out" / "s.json").read_text())
+    assert {"env_steps", "best_return", "goal_reached_at", "wall_s", "mlflow_run_id"} <= set(summary)
+    assert summary["env_steps"] >= 1600
+    out = capsys.readouterr()
+    assert "done:" in out.out and summary["mlflow_run_id"] in out.out
+    assert "it " in out.err  # progress lines
+
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
+    run = client.get_run(summary["mlflow_run_id"])
+    assert run.info.status == "FINISHED"
+    assert run.data.params["qdrl.variant"] == "qd-td3"
+    assert run.data.params["seed"] == "1"
+    assert run.data.tags["variant"] == "qd-td3"
+    history = client.get_metric_history(run.info.run_id, "archive/size")
+    assert len(history) >= 2
+    assert [m.step for m in history] == sorted(m.step for m in history)
+    assert history[-1].step == summary["env_steps"]  # env steps are the step axis
+    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+    assert {"config.toml", "summary.json"} <= artifacts
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--set", "td3.lrr=1"], "unknown key 'td3.lrr'"),
+        (["--set", "qdrl.n_actors=3"], "N must be even"),
+        (["--set", "qdrl.gradient_steps_ratio=0"], "must be > 0"),
+        (["--set", "td3.batch_size=1.5"], "expected an integer"),
+    ],
+)
+def test_bad_input_is_one_line_and_writes_nothing(workdir, capsys, extra, message):
+    rc = main(["run", str(SMOKE), "--summary", "s.json", *extra])
+    assert rc == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert list(workdir.iterdir()) == []  # no mlflow.db, no mlruns/, no summary
+
+
+def test_unreachable_tracking_store_fails_before_the_run(workdir, monkeypatch, capsys):
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:9")  # discard port: nothing listens
+    rc = main(["run", str(SMOKE), "--summary", "s.json"])
+    assert rc == 2
+    assert "cannot be reached" in capsys.readouterr().err
+    assert not (workdir / "s.json").exists()

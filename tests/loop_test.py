@@ -1,0 +1,92 @@
+"""The loop: every variant runs, the same seed gives the same run, the roles and selection hold."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from qdray.config import load_config
+from qdray.loop import QDRL, train
+from qdray.td3 import DIVERSITY, QUALITY, BatchedActors
+
+SMOKE = Path(__file__).resolve().parents[1] / "experiments" / "point_maze" / "smoke.toml"
+VARIANTS = ["qd-td3", "d-td3-pareto", "d-td3", "q-td3-pareto", "q-td3"]
+
+
+def run(*overrides, steps=2_400):
+    cfg = load_config(SMOKE, [f"qdrl.max_env_steps={steps}", *overrides])
+    reports = []
+    algo = train(QDRL(cfg), cfg.qdrl.max_env_steps, reports.append)
+    return algo, reports
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_every_variant_runs(variant):
+    algo, reports = run(f"qdrl.variant={variant}")
+    assert algo.env_steps >= 2_400
+    assert algo.gradient_steps > 0
+    assert len(algo.archive) >= 1
+    assert len(algo.buffer) == algo.env_steps  # every transition stored, none twice
+    expected_roles = {"qd-td3": [0, 0, 1, 1], "q-td3": [0] * 4, "q-td3-pareto": [0] * 4}.get(
+        variant, [1] * 4
+    )
+    assert sorted(algo.generation.roles.tolist()) == expected_roles
+    last = reports[-1].metrics
+    assert np.isfinite([v for k, v in last.items()]).all()
+    # Only the critics of the roles that the variant trains exist.
+    assert ("critic_loss/quality" in last) == (variant != "d-td3" and variant != "d-td3-pareto")
+    assert ("critic_loss/diversity" in last) == (variant in ("qd-td3", "d-td3", "d-td3-pareto"))
+
+
+def _metrics_without_time(reports):
+    return [{k: v for k, v in r.metrics.items() if not k.startswith("time/")} for r in reports]
+
+
+def test_same_seed_same_run():
+    a, ra = run("seed=3")
+    b, rb = run("seed=3")
+    assert _metrics_without_time(ra) == _metrics_without_time(rb)
+    np.testing.assert_array_equal(a.archive.outcomes, b.archive.outcomes)
+    np.testing.assert_array_equal(a.generation.params, b.generation.params)
+
+
+def test_other_seed_other_run():
+    _, ra = run("seed=3")
+    _, rb = run("seed=4")
+    assert _metrics_without_time(ra) != _metrics_without_time(rb)
+
+
+def test_gradient_steps_follow_the_ratio():
+    # smoke.toml: ratio 0.25. Each iteration trains int(previous evaluation's steps * 0.25).
+    algo, reports = run()
+    steps = [r.env_steps for r in reports]
+    played = np.diff([0, *steps])
+    expected = sum(int(p * 0.25) for p in played[:-1])
+    assert algo.gradient_steps == expected
+
+
+def test_pareto_variants_select_from_the_archive():
+    algo, _ = run("qdrl.variant=qd-td3")
+    generation = algo.select()
+    assert set(generation.parents.tolist()) <= set(algo.archive.ids.tolist())
+    np.testing.assert_array_equal(generation.params[0], algo.archive.params(
+        np.flatnonzero(algo.archive.ids == generation.parents[0]))[0])
+
+
+def test_no_selection_variants_carry_the_generation_on():
+    algo, _ = run("qdrl.variant=d-td3")
+    assert algo.select() is algo.generation
+
+
+def test_noiseless_archive_episode_counts_both_episodes():
+    algo, _ = run("rollout.archive_episode=noiseless", steps=1_600)
+    assert len(algo.buffer) == algo.env_steps  # both episodes of every actor are stored
+    transitions, scored = algo.evaluate(algo.generation)
+    assert len(transitions.lengths) == 8 and len(scored.lengths) == 4
+    # The archive's episodes are the noiseless ones: their actions are the policies' own.
+    actors = BatchedActors(algo.generation.params, 2, 2, algo.cfg.td3.actor_hidden)
+    first_steps = np.concatenate([[0], np.cumsum(scored.lengths)[:-1]])
+    np.testing.assert_allclose(actors.act(scored.obs[first_steps]), scored.actions[first_steps], atol=1e-6)
+    noisy_first = np.concatenate([[0], np.cumsum(transitions.lengths)[:3]])
+    assert not np.allclose(actors.act(transitions.obs[noisy_first]), transitions.actions[noisy_first])
+    assert QUALITY in algo.generation.roles and DIVERSITY in algo.generation.roles
