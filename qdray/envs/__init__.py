@@ -1,0 +1,79 @@
+"""Environments and what the algorithm needs to know about each one.
+
+Importing this package registers the gymnasium ids (once, so a reload does not warn) and fills
+`ENVS`, the registry the algorithm reads: dimensions, episode length, outcome bounds and the
+batched-rollout constructor of every environment.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium
+
+from qdray.envs import point_maze
+
+POINT_MAZE_ID = "qdray/PointMaze-v0"
+
+if POINT_MAZE_ID not in gymnasium.registry:
+    # The env truncates itself at 200 steps; max_episode_steps=None keeps gymnasium.make from
+    # adding a second time limit on top.
+    gymnasium.register(
+        id=POINT_MAZE_ID,
+        entry_point="qdray.envs.point_maze:PointMazeEnv",
+        max_episode_steps=None,
+    )
+
+
+@dataclass(frozen=True)
+class EnvInfo:
+    """What the algorithm needs to know about one environment.
+
+    Attributes:
+        id: the gymnasium id.
+        make_vec: `make_vec(num_envs, **kwargs)` builds a batch of episodes for rollouts.
+        obs_dim: observation size.
+        action_dim: action size (actions live in [-1, 1]).
+        outcome_dim: behaviour descriptor size.
+        max_episode_steps: steps after which an episode is truncated.
+        outcome_bounds: `(low, high)` per outcome dimension, for coverage metrics and plots.
+    """
+
+    id: str
+    make_vec: Callable[..., Any]
+    obs_dim: int
+    action_dim: int
+    outcome_dim: int
+    max_episode_steps: int
+    outcome_bounds: tuple[tuple[float, float], ...]
+
+
+ENVS: dict[str, EnvInfo] = {
+    POINT_MAZE_ID: EnvInfo(
+        id=POINT_MAZE_ID,
+        make_vec=point_maze.PointMazeVec,
+        obs_dim=point_maze.PointMazeVec.obs_dim,
+        action_dim=point_maze.PointMazeVec.action_dim,
+        outcome_dim=point_maze.PointMazeVec.outcome_dim,
+        max_episode_steps=point_maze.MAX_EPISODE_STEPS,
+        outcome_bounds=((point_maze.ARENA_LOW, point_maze.ARENA_HIGH),) * 2,
+    ),
+}
+
+
+def make_vec(env_id: str, num_envs: int, **kwargs: Any) -> Any:
+    """Builds a batch of `num_envs` episodes of a registered environment.
+
+    Args:
+        env_id: a key of `ENVS`.
+        num_envs: batch size.
+        **kwargs: passed to the environment's constructor (e.g. `reward_type`).
+
+    Returns:
+        The batched environment.
+    """
+    if env_id not in ENVS:
+        raise ValueError(f"unknown env_id {env_id!r}; known ids: {sorted(ENVS)}")
+    return ENVS[env_id].make_vec(num_envs, **kwargs)
