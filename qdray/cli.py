@@ -49,10 +49,41 @@ class Progress:
         )
 
 
+def write_outputs(algo, directory: Path) -> list[Path]:
+    """The final archive as a table (outcome, returns, novelty, iteration added) and its
+    coverage map, written into ``directory``."""
+    import pandas as pd
+
+    from qdray.plots import plot_coverage
+
+    directory.mkdir(parents=True, exist_ok=True)
+    archive = algo.archive
+    table = pd.DataFrame(
+        {f"outcome_{i}": archive.outcomes[:, i] for i in range(archive.outcomes.shape[1])}
+    )
+    table["quality"] = archive.quality
+    table["episode_return"] = archive.episode_returns
+    table["novelty"] = archive.member_novelty()
+    table["iteration"] = archive.iterations
+    table["id"] = archive.ids
+    csv = directory / "archive.csv"
+    table.to_csv(csv, index=False)
+    png = plot_coverage(
+        algo.env_info,
+        archive.outcomes,
+        archive.iterations,
+        directory / "coverage.png",
+        title=f"{algo.cfg.qdrl.variant} seed {algo.cfg.seed}: {len(archive)} members, "
+        f"{algo.env_steps:,} steps",
+    )
+    return [csv, png]
+
+
 def run_experiment(
     cfg: ExperimentConfig,
     summary_path: Path | None = None,
     quiet: bool = False,
+    output_dir: Path | None = None,
 ) -> dict[str, Any]:
     """Runs one experiment in this process and returns its summary."""
     import torch
@@ -76,7 +107,9 @@ def run_experiment(
         algo = train(QDRL(cfg), cfg.qdrl.max_env_steps, on_iteration)
     except BaseException:
         if tracker:
-            tracker.finish(None, status="KILLED" if sys.exc_info()[0] is KeyboardInterrupt else "FAILED")
+            tracker.finish(
+                None, status="KILLED" if sys.exc_info()[0] is KeyboardInterrupt else "FAILED"
+            )
         raise
     summary = {
         "env_steps": algo.env_steps,
@@ -90,6 +123,14 @@ def run_experiment(
         "variant": cfg.qdrl.variant,
         "seed": cfg.seed,
     }
+    if output_dir is not None or tracker:
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            files = write_outputs(algo, output_dir or Path(tmp))
+            if tracker:
+                for f in files:
+                    tracker.client.log_artifact(tracker.run_id, str(f))
     if tracker:
         tracker.finish(summary)
     if summary_path is not None:
@@ -101,7 +142,8 @@ def run_experiment(
 def _print_summary(summary: dict[str, Any]) -> None:
     reached = summary["goal_reached_at"]
     print(
-        f"done: {summary['env_steps']:,} env steps | best episode return {summary['best_return']:.2f} "
+        f"done: {summary['env_steps']:,} env steps "
+        f"| best episode return {summary['best_return']:.2f} "
         f"| goal first reached at {f'{reached:,} env steps' if reached is not None else 'never'} "
         f"| wall {_fmt_duration(summary['wall_s'])} ({summary['wall_s']:.1f} s) "
         f"| MLflow run {summary['mlflow_run_id'] or '(tracking off)'}"
@@ -109,10 +151,13 @@ def _print_summary(summary: dict[str, Any]) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    cfg = load_config(
-        args.config, args.set, seed=args.seed, qdrl__max_env_steps=args.max_env_steps
+    cfg = load_config(args.config, args.set, seed=args.seed, qdrl__max_env_steps=args.max_env_steps)
+    summary = run_experiment(
+        cfg,
+        Path(args.summary) if args.summary else None,
+        quiet=args.quiet,
+        output_dir=Path(args.out) if args.out else None,
     )
-    summary = run_experiment(cfg, Path(args.summary) if args.summary else None, quiet=args.quiet)
     _print_summary(summary)
     return 0
 
@@ -141,11 +186,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, help="root seed (overrides the file's)")
     run.add_argument("--max-env-steps", type=int, help="env-step budget (qdrl.max_env_steps)")
     run.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE",
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
         help="override a config key, e.g. --set td3.lr=1e-3 (repeatable; `qdray keys` lists them)",
     )
     run.add_argument("--summary", metavar="FILE", help="also write the summary as JSON")
     run.add_argument("--quiet", action="store_true", help="no progress lines")
+    run.add_argument("--out", metavar="DIR", help="also write archive.csv and coverage.png here")
     run.set_defaults(func=_cmd_run)
 
     keys = sub.add_parser("keys", help="list every config key with its default and help")

@@ -12,12 +12,13 @@ All validation happens here, before any work starts: a bad file or override rais
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import tomllib
 
 from qdray.archive import ArchiveConfig
 from qdray.td3 import TD3Config
@@ -36,7 +37,9 @@ class Variant:
     """What a variant of Table 1 trains and how it picks the next generation."""
 
     quality_fraction: float  # share of the generation trained on the environment reward
-    pareto: bool  # True: select from the archive's Pareto fronts; False: the updated generation goes on
+    pareto: (
+        bool  # True: select from the archive's Pareto fronts; False: the updated generation goes on
+    )
 
 
 VARIANTS: dict[str, Variant] = {
@@ -65,11 +68,15 @@ class EnvConfig:
 @dataclass
 class QDRLConfig:
     variant: str = _help("one of " + ", ".join(VARIANTS), default="qd-td3")
-    n_actors: int = _help("population size N (Table 3: 4 for POINT-MAZE, 20 for ANT-MAZE)", default=4)
+    n_actors: int = _help(
+        "population size N (Table 3: 4 for POINT-MAZE, 20 for ANT-MAZE)", default=4
+    )
     gradient_steps_ratio: float = _help(
         "gradient steps per env step of the previous evaluation (Table 3)", default=1.0
     )
-    max_env_steps: int = _help("env-step budget of the run (evaluation episodes counted)", default=200_000)
+    max_env_steps: int = _help(
+        "env-step budget of the run (evaluation episodes counted)", default=200_000
+    )
     selection_quality: str = _help(
         "quality score of an archive member for the Pareto selection and the better-return rule: "
         "'discounted' (Appendix B) or 'undiscounted' episode return",
@@ -94,7 +101,9 @@ class RolloutConfig:
 
 @dataclass
 class ReplayConfig:
-    capacity: int = _help("replay buffer size (Table 3: 1e6 POINT-MAZE, 5e5 ANT-MAZE)", default=1_000_000)
+    capacity: int = _help(
+        "replay buffer size (Table 3: 1e6 POINT-MAZE, 5e5 ANT-MAZE)", default=1_000_000
+    )
 
 
 @dataclass
@@ -108,7 +117,8 @@ class TrackingConfig:
 @dataclass
 class RuntimeConfig:
     torch_threads: int = _help(
-        "torch intra-op threads of the learner (1 is fastest for the POINT-MAZE networks)", default=1
+        "torch intra-op threads of the learner (1 is fastest for the POINT-MAZE networks)",
+        default=1,
     )
 
 
@@ -237,7 +247,9 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     for key in ("actor_hidden", "critic_hidden"):
         sizes = getattr(t, key)
         if not sizes or any(s <= 0 for s in sizes):
-            raise ConfigError(f"td3.{key}: must be a non-empty list of positive sizes, got {sizes!r}")
+            raise ConfigError(
+                f"td3.{key}: must be a non-empty list of positive sizes, got {sizes!r}"
+            )
     _check_positive("replay.capacity", cfg.replay.capacity)
     _check_positive("archive.max_size", cfg.archive.max_size)
     _check_positive("archive.threshold", cfg.archive.threshold, strict=False)

@@ -71,9 +71,14 @@ class QDRL:
         self.learner = PopulationLearner(
             cfg.td3, info.obs_dim, info.action_dim, cfg.qdrl.n_actors, kinds, learner_seed
         )
-        self.buffer = ReplayBuffer(cfg.replay.capacity, info.obs_dim, info.action_dim, info.outcome_dim)
+        self.buffer = ReplayBuffer(
+            cfg.replay.capacity, info.obs_dim, info.action_dim, info.outcome_dim
+        )
         init = init_actor_params(
-            cfg.qdrl.n_actors, info.obs_dim, info.action_dim, cfg.td3.actor_hidden,
+            cfg.qdrl.n_actors,
+            info.obs_dim,
+            info.action_dim,
+            cfg.td3.actor_hidden,
             torch.Generator().manual_seed(init_seed),
         )
         self.archive = Archive(cfg.archive, info.outcome_dim, init.shape[1])
@@ -88,7 +93,9 @@ class QDRL:
         self.goal_reached_at: int | None = None
 
     def _env_kwargs(self) -> dict:
-        return {"reward_type": self.cfg.env.reward} if self.cfg.env.id == "qdray/PointMaze-v0" else {}
+        return (
+            {"reward_type": self.cfg.env.reward} if self.cfg.env.id == "qdray/PointMaze-v0" else {}
+        )
 
     # --- the five steps ---------------------------------------------------------------------
 
@@ -123,7 +130,10 @@ class QDRL:
         episodes whose return and outcome go to the archive); they are the same unless
         ``rollout.archive_episode = "noiseless"``."""
         actors = BatchedActors(
-            generation.params, self.env_info.obs_dim, self.env_info.action_dim, self.cfg.td3.actor_hidden
+            generation.params,
+            self.env_info.obs_dim,
+            self.env_info.action_dim,
+            self.cfg.td3.actor_hidden,
         )
         gamma = self.cfg.td3.gamma
         noisy = rollout(self.env, actors, self.rollout_rng, self.cfg.rollout.action_noise, gamma)
@@ -132,11 +142,17 @@ class QDRL:
         clean = rollout(self.env, actors, self.rollout_rng, 0.0, gamma)
         return Episodes.concatenate([noisy, clean]), clean
 
-    def store(self, generation: Generation, transitions: Episodes, scored: Episodes) -> list[AddStatus]:
-        """Step 4: transitions into the replay buffer, (params, return, outcome) into the archive."""
+    def store(
+        self, generation: Generation, transitions: Episodes, scored: Episodes
+    ) -> list[AddStatus]:
+        """Step 4: transitions into the replay buffer; (params, return, outcome) to the archive."""
         self.buffer.add(
-            transitions.obs, transitions.actions, transitions.outcomes, transitions.rewards,
-            transitions.next_obs, transitions.terminated,
+            transitions.obs,
+            transitions.actions,
+            transitions.outcomes,
+            transitions.rewards,
+            transitions.next_obs,
+            transitions.terminated,
         )
         quality = (
             scored.discounted_returns
@@ -176,7 +192,10 @@ class QDRL:
         return len(np.unique(ix * bins + iy)) / bins**2
 
     def report(
-        self, episodes: Episodes, statuses: list[AddStatus], losses: dict[str, float],
+        self,
+        episodes: Episodes,
+        statuses: list[AddStatus],
+        losses: dict[str, float],
         times: dict[str, float],
     ) -> IterationReport:
         """Step 5: the iteration's metrics."""

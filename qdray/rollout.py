@@ -1,6 +1,6 @@
 """Evaluation episodes: every actor of a generation plays one episode, all of them stepped together.
 
-One batched policy inference per env step for the whole generation (:class:`qdray.td3.BatchedActors`)
+One batched policy inference per env step for the whole generation (`BatchedActors`)
 and one vectorised env step; transitions are written into preallocated ``(max_steps, n, ...)``
 arrays and only the steps of episodes still running are kept.
 """
@@ -41,10 +41,12 @@ class Episodes:
     @staticmethod
     def concatenate(parts: list[Episodes]) -> Episodes:
         """Joins the episodes of several rollouts (e.g. a noisy and a noiseless one)."""
-        return Episodes(**{
-            name: np.concatenate([getattr(p, name) for p in parts])
-            for name in Episodes.__dataclass_fields__
-        })
+        return Episodes(
+            **{
+                name: np.concatenate([getattr(p, name) for p in parts])
+                for name in Episodes.__dataclass_fields__
+            }
+        )
 
 
 def rollout(

@@ -30,7 +30,7 @@ def tracking_uri() -> str:
     if not uri:
         return f"sqlite:///{Path.cwd() / 'mlflow.db'}"
     if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
-        return f"sqlite:///{Path(uri[len('sqlite:///'):]).resolve()}"
+        return f"sqlite:///{Path(uri[len('sqlite:///') :]).resolve()}"
     return uri
 
 
@@ -38,8 +38,11 @@ def git_commit() -> str | None:
     """The commit of the qdray source tree, when it is a git checkout."""
     try:
         out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
-            text=True, timeout=5,
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
         )
     except (OSError, subprocess.SubprocessError):
         return None
@@ -70,11 +73,13 @@ class Tracker:
         try:
             exp = self.client.get_experiment_by_name(name)
         except Exception as err:  # any failure to reach the store means the same to the user
-            raise TrackingError(f"MLflow tracking store {self.uri} cannot be reached: {err}") from None
+            raise TrackingError(
+                f"MLflow tracking store {self.uri} cannot be reached: {err}"
+            ) from None
         if exp is None:
             location = None
             if self.uri.startswith("sqlite:///"):
-                location = (Path(self.uri[len("sqlite:///"):]).parent / "mlruns").as_uri()
+                location = (Path(self.uri[len("sqlite:///") :]).parent / "mlruns").as_uri()
             exp_id = self.client.create_experiment(name, artifact_location=location)
         else:
             exp_id = exp.experiment_id
@@ -94,7 +99,11 @@ class Tracker:
         self.run_id = run.info.run_id
         params = [Param(k, str(v)) for k, v in flatten(to_dict(c)).items()]
         for i in range(0, len(params), 100):
-            self.client.log_batch(self.run_id, params=params[i : i + 100], tags=[RunTag("mlflow.runName", run_name)] if i == 0 else [])
+            self.client.log_batch(
+                self.run_id,
+                params=params[i : i + 100],
+                tags=[RunTag("mlflow.runName", run_name)] if i == 0 else [],
+            )
         self.log_text(to_toml(c), "config.toml")
         return self.run_id
 

@@ -53,7 +53,10 @@ def test_overrides_apply_in_order_and_parse_toml_values():
         (["td3.batch_size=big"], "td3.batch_size: expected an integer"),
         (["td3.lr=true"], "td3.lr: expected a number"),
         (["qdrl.variant=qd-sac"], "qdrl.variant: 'qd-sac' is not allowed (allowed: qd-td3"),
-        (["qdrl.n_actors=5"], "qdrl.n_actors: qd-td3 splits the population half/half, so N must be even"),
+        (
+            ["qdrl.n_actors=5"],
+            "qdrl.n_actors: qd-td3 splits the population half/half, so N must be even",
+        ),
         (["qdrl.gradient_steps_ratio=0"], "qdrl.gradient_steps_ratio: must be > 0"),
         (["env.reward=cubic"], "env.reward: 'cubic' is not allowed (allowed: distance, squared)"),
         (["env.id=qdray/Nowhere-v0"], "env.id: 'qdray/Nowhere-v0' is not allowed"),
@@ -85,7 +88,9 @@ def test_missing_file_and_bad_toml(tmp_path):
 
 
 def test_toml_round_trip(tmp_path):
-    cfg = load_config(EXPERIMENTS / "qd-td3.toml", ["td3.actor_hidden=[16, 8]", "tracking.run_name=a\"b"])
+    cfg = load_config(
+        EXPERIMENTS / "qd-td3.toml", ["td3.actor_hidden=[16, 8]", 'tracking.run_name=a"b']
+    )
     path = tmp_path / "again.toml"
     path.write_text(to_toml(cfg))
     assert load_config(path) == cfg

@@ -69,8 +69,10 @@ def test_pareto_variants_select_from_the_archive():
     algo, _ = run("qdrl.variant=qd-td3")
     generation = algo.select()
     assert set(generation.parents.tolist()) <= set(algo.archive.ids.tolist())
-    np.testing.assert_array_equal(generation.params[0], algo.archive.params(
-        np.flatnonzero(algo.archive.ids == generation.parents[0]))[0])
+    np.testing.assert_array_equal(
+        generation.params[0],
+        algo.archive.params(np.flatnonzero(algo.archive.ids == generation.parents[0]))[0],
+    )
 
 
 def test_no_selection_variants_carry_the_generation_on():
@@ -86,7 +88,11 @@ def test_noiseless_archive_episode_counts_both_episodes():
     # The archive's episodes are the noiseless ones: their actions are the policies' own.
     actors = BatchedActors(algo.generation.params, 2, 2, algo.cfg.td3.actor_hidden)
     first_steps = np.concatenate([[0], np.cumsum(scored.lengths)[:-1]])
-    np.testing.assert_allclose(actors.act(scored.obs[first_steps]), scored.actions[first_steps], atol=1e-6)
+    np.testing.assert_allclose(
+        actors.act(scored.obs[first_steps]), scored.actions[first_steps], atol=1e-6
+    )
     noisy_first = np.concatenate([[0], np.cumsum(transitions.lengths)[:3]])
-    assert not np.allclose(actors.act(transitions.obs[noisy_first]), transitions.actions[noisy_first])
+    assert not np.allclose(
+        actors.act(transitions.obs[noisy_first]), transitions.actions[noisy_first]
+    )
     assert QUALITY in algo.generation.roles and DIVERSITY in algo.generation.roles

@@ -39,6 +39,8 @@ class EnvInfo:
         outcome_dim: behaviour descriptor size.
         max_episode_steps: steps after which an episode is truncated.
         outcome_bounds: `(low, high)` per outcome dimension, for coverage metrics and plots.
+        walls: `(x_min, x_max, y_min, y_max)` of each wall, for pictures of the maze.
+        goal: `(x, y, half_size)` of the goal square, for pictures of the maze.
     """
 
     id: str
@@ -48,6 +50,8 @@ class EnvInfo:
     outcome_dim: int
     max_episode_steps: int
     outcome_bounds: tuple[tuple[float, float], ...]
+    walls: tuple[tuple[float, float, float, float], ...] = ()
+    goal: tuple[float, float, float] | None = None
 
 
 ENVS: dict[str, EnvInfo] = {
@@ -59,6 +63,21 @@ ENVS: dict[str, EnvInfo] = {
         outcome_dim=point_maze.PointMazeVec.outcome_dim,
         max_episode_steps=point_maze.MAX_EPISODE_STEPS,
         outcome_bounds=((point_maze.ARENA_LOW, point_maze.ARENA_HIGH),) * 2,
+        walls=(
+            (
+                point_maze.LOWER_WALL_X_MIN,
+                point_maze.ARENA_HIGH,
+                point_maze.LOWER_WALL_BOTTOM,
+                point_maze.LOWER_WALL_TOP,
+            ),
+            (
+                point_maze.ARENA_LOW,
+                point_maze.UPPER_WALL_X_MAX,
+                point_maze.UPPER_WALL_BOTTOM,
+                point_maze.UPPER_WALL_TOP,
+            ),
+        ),
+        goal=(float(point_maze.GOAL[0]), float(point_maze.GOAL[1]), point_maze.GOAL_HALF_SIZE),
     ),
 }
 

@@ -1,0 +1,223 @@
+"""Speed of the population learner and of batched inference, on one CPU thread.
+
+``bench_learner`` times one population gradient step of :class:`qdray.td3.PopulationLearner` for
+the paper's two network shapes and, as the baseline, Stable-Baselines3's TD3 doing the same N
+actors' steps one after the other (what N independent TD3 agents would cost). ``bench_actors``
+times :meth:`qdray.td3.BatchedActors.act`, the per-env-step inference of a rollout.
+
+Timing: the clock runs over ``update`` / ``train`` calls of two gradient steps each (so each call
+holds one delayed actor step, with policy_delay 2); ``ms_per_step`` is the median over calls of
+the call's time / 2. Batches are random and built before the clock starts (SB3 samples its own
+from its replay buffer inside ``train``, which is part of its time).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from qdray.td3 import (
+    DIVERSITY,
+    QUALITY,
+    BatchedActors,
+    PopulationLearner,
+    TD3Config,
+    init_actor_params,
+)
+
+_STEPS_PER_CALL = 2  # one critic step without and one with the delayed actor step
+
+
+@dataclass(frozen=True)
+class Shape:
+    """A benchmark problem: population and network sizes (DESIGN.md, Table 3)."""
+
+    n_actors: int
+    obs_dim: int
+    action_dim: int
+    hidden: tuple[int, ...]
+    batch_size: int = 256
+
+
+SHAPES = {
+    "point_maze": Shape(n_actors=4, obs_dim=2, action_dim=2, hidden=(64, 32)),
+    "ant_maze": Shape(n_actors=20, obs_dim=29, action_dim=8, hidden=(256, 256)),
+}
+
+
+def _median_seconds(call: Callable[[], object], calls: int, warmup: int) -> float:
+    for _ in range(warmup):
+        call()
+    times = []
+    for _ in range(calls):
+        start = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def _ours_ms_per_step(shape: Shape, steps: int, warmup: int) -> float:
+    cfg = TD3Config(
+        actor_hidden=shape.hidden, critic_hidden=shape.hidden, batch_size=shape.batch_size
+    )
+    learner = PopulationLearner(
+        cfg, shape.obs_dim, shape.action_dim, shape.n_actors, (QUALITY, DIVERSITY), seed=0
+    )
+    params = init_actor_params(
+        shape.n_actors,
+        shape.obs_dim,
+        shape.action_dim,
+        shape.hidden,
+        torch.Generator().manual_seed(0),
+    )
+    roles = np.repeat([QUALITY, DIVERSITY], shape.n_actors // 2)
+    learner.set_generation(params, roles)
+    rng = np.random.default_rng(0)
+    g, b = _STEPS_PER_CALL, shape.batch_size
+    batch = (
+        rng.normal(size=(g, b, shape.obs_dim)).astype(np.float32),
+        rng.uniform(-1, 1, (g, b, shape.action_dim)).astype(np.float32),
+        rng.normal(size=(g, b)).astype(np.float32),
+        rng.random((g, b)).astype(np.float32),
+        rng.normal(size=(g, b, shape.obs_dim)).astype(np.float32),
+        rng.random((g, b)) < 0.01,
+    )
+    calls, warmup_calls = max(1, steps // g), max(1, warmup // g)
+    return 1e3 * _median_seconds(lambda: learner.update(*batch), calls, warmup_calls) / g
+
+
+def _sb3_ms_per_step(shape: Shape, steps: int, warmup: int) -> float:
+    """One SB3 TD3 agent (one actor, twin critic) with the same networks and batch size."""
+    import gymnasium as gym
+    from stable_baselines3 import TD3
+    from stable_baselines3.common.logger import configure
+
+    class _BoxEnv(gym.Env):
+        observation_space = gym.spaces.Box(-1.0, 1.0, (shape.obs_dim,), np.float32)
+        action_space = gym.spaces.Box(-1.0, 1.0, (shape.action_dim,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            return np.zeros(shape.obs_dim, np.float32), {}
+
+        def step(self, action):
+            return np.zeros(shape.obs_dim, np.float32), 0.0, False, False, {}
+
+    size = 10_000
+    model = TD3(
+        "MlpPolicy",
+        _BoxEnv(),
+        buffer_size=size,
+        batch_size=shape.batch_size,
+        policy_kwargs={"net_arch": list(shape.hidden)},
+        device="cpu",
+        seed=0,
+    )
+    model.set_logger(configure(None, []))
+    buffer, rng = model.replay_buffer, np.random.default_rng(0)
+    buffer.observations[:] = rng.normal(size=buffer.observations.shape)
+    buffer.next_observations[:] = rng.normal(size=buffer.next_observations.shape)
+    buffer.actions[:] = rng.uniform(-1, 1, buffer.actions.shape)
+    buffer.rewards[:] = rng.normal(size=buffer.rewards.shape)
+    buffer.dones[:] = rng.random(buffer.dones.shape) < 0.01
+    buffer.full = True
+
+    g = _STEPS_PER_CALL
+    calls, warmup_calls = max(1, steps // g), max(1, warmup // g)
+
+    def train() -> None:
+        model.train(gradient_steps=g, batch_size=shape.batch_size)
+
+    return 1e3 * _median_seconds(train, calls, warmup_calls) / g
+
+
+def _sb3_available() -> bool:
+    try:
+        import stable_baselines3  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _one_thread(run: Callable[[], dict]) -> dict:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return run()
+    finally:
+        torch.set_num_threads(threads)
+
+
+def bench_learner(steps: int = 200, warmup: int = 20, baseline: bool = True) -> dict:
+    """Median ms per population gradient step (QD-TD3, roles half/half), one CPU thread.
+
+    Args:
+        steps: timed gradient steps per shape (in calls of two steps).
+        warmup: untimed gradient steps before the clock starts.
+        baseline: also time SB3's TD3 (if stable_baselines3 is installed).
+
+    Returns:
+        ``{"point_maze": {...}, "ant_maze": {...}}`` with ``ms_per_step``, the shape, and, with
+        the baseline, ``sb3_ms_per_step`` (one SB3 agent), ``sb3_population_ms_per_step``
+        (N × that: the N actors' TD3 steps one after the other) and ``speedup``
+        (= sb3_population / ours).
+    """
+
+    def run() -> dict:
+        results = {}
+        for name, shape in SHAPES.items():
+            ours = _ours_ms_per_step(shape, steps, warmup)
+            row = {
+                "ms_per_step": ours,
+                "n_actors": shape.n_actors,
+                "obs_dim": shape.obs_dim,
+                "action_dim": shape.action_dim,
+                "hidden": list(shape.hidden),
+                "batch_size": shape.batch_size,
+            }
+            if baseline and _sb3_available():
+                sb3 = _sb3_ms_per_step(shape, steps, warmup)
+                row["sb3_ms_per_step"] = sb3
+                row["sb3_population_ms_per_step"] = shape.n_actors * sb3
+                row["speedup"] = shape.n_actors * sb3 / ours
+            results[name] = row
+        return results
+
+    return _one_thread(run)
+
+
+def bench_actors(calls: int = 2000, warmup: int = 200) -> dict:
+    """Median µs per :meth:`BatchedActors.act` call (n actors, one observation each), one thread.
+
+    Returns:
+        ``{"point_maze": {"us_per_call": ...}, "ant_maze": {"us_per_call": ...}}``.
+    """
+
+    def run() -> dict:
+        results = {}
+        for name, shape in SHAPES.items():
+            params = init_actor_params(
+                shape.n_actors,
+                shape.obs_dim,
+                shape.action_dim,
+                shape.hidden,
+                torch.Generator().manual_seed(0),
+            )
+            actors = BatchedActors(params, shape.obs_dim, shape.action_dim, shape.hidden)
+            obs = np.random.default_rng(0).normal(size=(shape.n_actors, shape.obs_dim))
+            obs = obs.astype(np.float32)
+            seconds = _median_seconds(lambda a=actors, o=obs: a.act(o), calls, warmup)
+            results[name] = {"us_per_call": 1e6 * seconds, "n_actors": shape.n_actors}
+        return results
+
+    return _one_thread(run)
+
+
+if __name__ == "__main__":
+    import json
+
+    print(json.dumps({"learner": bench_learner(), "actors": bench_actors()}, indent=2))

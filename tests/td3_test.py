@@ -1,0 +1,346 @@
+"""Tests of qdray/td3.py: hand-computed losses, and the vectorised learner against a plain
+per-actor TD3 written with separate torch networks."""
+
+import io
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from qdray.td3 import (
+    DIVERSITY,
+    QUALITY,
+    BatchedActors,
+    PopulationLearner,
+    TD3Config,
+    actor_loss,
+    actor_param_dim,
+    critic_loss,
+    critic_targets,
+    flatten_layers,
+    init_actor_params,
+    unflatten_layers,
+)
+
+OBS, ACT, HIDDEN, BATCH = 3, 2, (5, 4), 6
+
+
+def _gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def _phase(g: int, seed: int = 0, batch: int = BATCH) -> tuple[np.ndarray, ...]:
+    """Random (obs, actions, rewards, novelty, next_obs, terminated), ``g`` steps."""
+    rng = np.random.default_rng(seed)
+    terminated = rng.random((g, batch)) < 0.3
+    terminated[:, 0] = True  # every step masks at least one bootstrap
+    return (
+        rng.normal(size=(g, batch, OBS)).astype(np.float32),
+        rng.uniform(-1, 1, (g, batch, ACT)).astype(np.float32),
+        rng.normal(size=(g, batch)).astype(np.float32),
+        rng.random((g, batch)).astype(np.float32),
+        rng.normal(size=(g, batch, OBS)).astype(np.float32),
+        terminated,
+    )
+
+
+def _learner(seed: int = 0, kinds=(QUALITY, DIVERSITY), n: int = 4, **cfg) -> PopulationLearner:
+    config = TD3Config(actor_hidden=HIDDEN, critic_hidden=HIDDEN, batch_size=BATCH, **cfg)
+    return PopulationLearner(config, OBS, ACT, n, kinds, seed)
+
+
+# --- pure losses --------------------------------------------------------------------------------
+
+
+def test_critic_targets_by_hand():
+    reward = torch.tensor([1.0, 2.0])
+    terminated = torch.tensor([False, True])
+    q1 = torch.tensor([3.0, 5.0])
+    q2 = torch.tensor([4.0, 1.0])
+    # Sample 0: 1 + 0.5 * min(3, 4) = 2.5. Sample 1 is terminal: 2 + 0 = 2.
+    y = critic_targets(reward, terminated, q1, q2, gamma=0.5)
+    assert torch.allclose(y, torch.tensor([2.5, 2.0]))
+
+
+def test_critic_loss_by_hand():
+    q_pred = torch.tensor([[1.0, 2.0], [0.0, 1.0]])  # (twins, B)
+    targets = torch.tensor([[1.0, 1.0], [2.0, 3.0]])  # (actors, B)
+    # Twin 1: errors (0, 1) and (-1, -1) -> mean of squares (0 + 1 + 1 + 1) / 4 = 0.75.
+    # Twin 2: errors (-1, 0) and (-2, -2) -> (1 + 0 + 4 + 4) / 4 = 2.25. Sum: 3.0.
+    assert critic_loss(q_pred, targets).item() == pytest.approx(3.0)
+    # Batched over kinds: a second kind with zero error adds a 0 entry.
+    stacked = critic_loss(
+        torch.stack([q_pred, torch.ones(2, 2)]), torch.stack([targets, torch.ones(2, 2)])
+    )
+    assert torch.allclose(stacked, torch.tensor([3.0, 0.0]))
+
+
+def test_actor_loss_by_hand():
+    q = torch.tensor([[1.0, 3.0], [2.0, -4.0]])  # (actors, B)
+    # -mean: -(1 + 3) / 2 = -2 and -(2 - 4) / 2 = 1.
+    assert torch.allclose(actor_loss(q), torch.tensor([-2.0, 1.0]))
+
+
+# --- flat parameters and inference --------------------------------------------------------------
+
+
+def test_actor_param_dim_by_hand():
+    # 2*64 + 64 + 64*32 + 32 + 32*2 + 2 = 2338.
+    assert actor_param_dim(2, 2, (64, 32)) == 2338
+
+
+def _reference_actor(flat: np.ndarray) -> nn.Sequential:
+    """One actor as a plain nn.Sequential built from its flat row [W1 (in, out), b1, ...]."""
+    dims = [OBS, *HIDDEN, ACT]
+    modules, offset = [], 0
+    for i, (fan_in, fan_out) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
+        linear = nn.Linear(fan_in, fan_out)
+        w = flat[offset : offset + fan_in * fan_out].reshape(fan_in, fan_out)
+        offset += fan_in * fan_out
+        b = flat[offset : offset + fan_out]
+        offset += fan_out
+        with torch.no_grad():
+            linear.weight.copy_(torch.from_numpy(w.T.copy()))
+            linear.bias.copy_(torch.from_numpy(b.copy()))
+        modules += [linear, nn.ReLU() if i < len(HIDDEN) else nn.Tanh()]
+    return nn.Sequential(*modules)
+
+
+def test_flat_round_trip_and_init_bounds():
+    params = init_actor_params(3, OBS, ACT, HIDDEN, _gen(0))
+    assert params.shape == (3, actor_param_dim(OBS, ACT, HIDDEN)) and params.dtype == np.float32
+    sizes = [(OBS, 5), (5, 4), (4, ACT)]
+    layers = unflatten_layers(torch.from_numpy(params), sizes)
+    assert [tuple(t.shape) for t in layers] == [
+        (3, 3, 5),
+        (3, 1, 5),
+        (3, 5, 4),
+        (3, 1, 4),
+        (3, 4, 2),
+        (3, 1, 2),
+    ]
+    assert np.array_equal(flatten_layers(layers).numpy(), params)
+    # First layer (fan_in 3): weights and biases inside +-1/sqrt(3).
+    first = params[:, : 3 * 5 + 5]
+    assert np.abs(first).max() <= 1 / np.sqrt(3) and np.abs(first).max() > 0.3
+    assert np.array_equal(init_actor_params(3, OBS, ACT, HIDDEN, _gen(0)), params)
+
+
+def test_batched_actors_match_per_actor_forward():
+    params = init_actor_params(3, OBS, ACT, HIDDEN, _gen(1))
+    obs = np.random.default_rng(0).normal(size=(3, OBS)).astype(np.float32)
+    actions = BatchedActors(params, OBS, ACT, HIDDEN).act(obs)
+    expected = np.stack(
+        [_reference_actor(params[i])(torch.from_numpy(obs[i])).detach().numpy() for i in range(3)]
+    )
+    assert actions.shape == (3, ACT) and actions.dtype == np.float32
+    np.testing.assert_allclose(actions, expected, atol=1e-6)
+
+
+# --- the learner against a per-actor reference --------------------------------------------------
+
+
+def _reference_critics(state: dict) -> list[nn.Sequential]:
+    """The learner's stacked critics as separate nn.Sequential, [k0.Q1, k0.Q2, k1.Q1, ...]."""
+    layers = state["critic"]
+    nets = []
+    for c in range(layers[0].shape[0]):
+        weights = [torch.cat([layers[0][c], layers[1][c]], 0), *layers[3::2]]
+        weights = [w[c] if i else w for i, w in enumerate(weights)]
+        biases = [b[c, 0] for b in layers[2::2]]
+        modules = []
+        for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
+            linear = nn.Linear(*w.shape)
+            with torch.no_grad():
+                linear.weight.copy_(w.T)
+                linear.bias.copy_(b)
+            modules += [linear, nn.ReLU()] if i < len(biases) - 1 else [linear]
+        nets.append(nn.Sequential(*modules))
+    return nets
+
+
+def _soft(target: nn.Module, net: nn.Module, tau: float) -> None:
+    with torch.no_grad():
+        for t, p in zip(target.parameters(), net.parameters(), strict=True):
+            t.mul_(1 - tau).add_(tau * p)
+
+
+def _reference_step(actors, actor_targets, critics, critic_targets_, roles, kinds, batch, cfg):
+    """Plain TD3 with shared critics: loops over kinds, twins and actors (target noise 0)."""
+    s, a, r, nov, s2, done = (torch.as_tensor(x) for x in batch)
+    rewards = {QUALITY: r, DIVERSITY: nov}
+    sa = torch.cat([s, a], 1)
+    for slot, kind in enumerate(kinds):
+        members = [i for i in range(len(actors)) if roles[i] == kind]
+        with torch.no_grad():
+            ys = []
+            for i in members:
+                sa2 = torch.cat([s2, actor_targets[i](s2)], 1)
+                q_next = torch.minimum(
+                    critic_targets_[2 * slot](sa2), critic_targets_[2 * slot + 1](sa2)
+                ).squeeze(1)
+                ys.append(rewards[kind] + cfg.gamma * (~done).float() * q_next)
+        for twin in (2 * slot, 2 * slot + 1):
+            q = critics[twin](sa).squeeze(1)
+            loss = torch.stack([((q - y) ** 2).mean() for y in ys]).mean()
+            critics[twin].opt.zero_grad()
+            loss.backward()
+            critics[twin].opt.step()
+            _soft(critic_targets_[twin], critics[twin], cfg.tau)
+    for i, actor in enumerate(actors):
+        q1 = critics[2 * kinds.index(roles[i])]
+        loss = -q1(torch.cat([s, actor(s)], 1)).mean()
+        actor.opt.zero_grad()
+        loss.backward()
+        actor.opt.step()
+        _soft(actor_targets[i], actor, cfg.tau)
+
+
+def test_vectorised_learner_matches_per_actor_reference():
+    cfg = dict(target_noise=0.0, policy_delay=1, lr=1e-2)
+    learner = _learner(seed=3, **cfg)
+    params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(4))
+    roles = np.array([DIVERSITY, QUALITY, QUALITY, DIVERSITY])  # not grouped: checks the order
+    learner.set_generation(params, roles)
+
+    actors = [_reference_actor(p) for p in params]
+    actor_targets = [_reference_actor(p) for p in params]
+    critics = _reference_critics(learner.state_dict())
+    critic_targets_ = _reference_critics(learner.state_dict())
+    for net in actors + critics:
+        net.opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+
+    phase = _phase(2, seed=5)
+    learner.update(*phase)
+    for g in range(2):
+        step = tuple(x[g] for x in phase)
+        _reference_step(
+            actors,
+            actor_targets,
+            critics,
+            critic_targets_,
+            roles,
+            (QUALITY, DIVERSITY),
+            step,
+            learner.config,
+        )
+
+    def flat(net):
+        return np.concatenate(
+            [
+                np.concatenate([m.weight.detach().numpy().T.ravel(), m.bias.detach().numpy()])
+                for m in net
+                if isinstance(m, nn.Linear)
+            ]
+        )
+
+    np.testing.assert_allclose(
+        learner.actor_params(), np.stack([flat(a) for a in actors]), atol=1e-5
+    )
+    targets = flatten_layers(learner._actor_target).numpy()[np.argsort(learner._order)]
+    np.testing.assert_allclose(targets, np.stack([flat(a) for a in actor_targets]), atol=1e-5)
+    state = learner.state_dict()
+    for key, reference in (("critic", critics), ("critic_target", critic_targets_)):
+        got = _reference_critics({"critic": state[key]})
+        for net_got, net_ref in zip(got, reference, strict=True):
+            for p_got, p_ref in zip(net_got.parameters(), net_ref.parameters(), strict=True):
+                torch.testing.assert_close(p_got, p_ref, atol=1e-5, rtol=0)
+    # Step 1 moved everything by ~lr: the comparison above is not trivially satisfied.
+    assert np.abs(learner.actor_params() - params).max() > 5e-3
+
+
+def test_policy_delay():
+    learner = _learner(policy_delay=2)
+    params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(0))
+    learner.set_generation(params, np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY]))
+    critic_before = learner.state_dict()["critic"]
+    out = learner.update(*_phase(1))
+    # Step 1: the critics moved, the actors did not (no actor step: NaN actor loss).
+    assert not torch.equal(learner.state_dict()["critic"][0], critic_before[0])
+    assert np.array_equal(learner.actor_params(), params)
+    assert np.isnan(out["actor_loss/quality"])
+    out = learner.update(*_phase(1, seed=1))
+    # Step 2: the delayed actor step ran.
+    assert not np.array_equal(learner.actor_params(), params)
+    assert set(out) == {
+        f"{key}/{kind}"
+        for key in ("critic_loss", "actor_loss", "q_mean")
+        for kind in ("quality", "diversity")
+    }
+    assert all(np.isfinite(v) for v in out.values())
+
+
+def test_set_generation_rejects_unequal_roles():
+    learner = _learner()
+    params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(0))
+    with pytest.raises(ValueError, match="roles"):
+        learner.set_generation(params, np.array([QUALITY, QUALITY, QUALITY, DIVERSITY]))
+    # A single-kind learner (D-TD3) takes only that kind.
+    with pytest.raises(ValueError, match="roles"):
+        _learner(kinds=(DIVERSITY,)).set_generation(params, np.array([DIVERSITY] * 3 + [QUALITY]))
+    _learner(kinds=(DIVERSITY,)).set_generation(params, np.full(4, DIVERSITY))
+
+
+def test_single_kind_learner_reports_its_kind_only():
+    learner = _learner(kinds=(QUALITY,))
+    learner.set_generation(init_actor_params(4, OBS, ACT, HIDDEN, _gen(0)), np.full(4, QUALITY))
+    out = learner.update(*_phase(2))
+    assert set(out) == {"critic_loss/quality", "actor_loss/quality", "q_mean/quality"}
+
+
+def test_determinism_same_seed_same_results():
+    params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(0))
+    roles = np.array([QUALITY, DIVERSITY, QUALITY, DIVERSITY])
+    results = []
+    for _ in range(2):
+        learner = _learner(seed=7)  # default config: target noise on, drawn from the generator
+        learner.set_generation(params, roles)
+        out = learner.update(*_phase(4))
+        results.append((out, learner.actor_params(), learner.state_dict()["critic"]))
+    (out_a, actors_a, critic_a), (out_b, actors_b, critic_b) = results
+    assert out_a == out_b
+    assert np.array_equal(actors_a, actors_b)
+    assert all(torch.equal(x, y) for x, y in zip(critic_a, critic_b, strict=True))
+    # Another seed gives other critics (the seed is used).
+    other = _learner(seed=8).state_dict()["critic"][0]
+    assert not torch.equal(other, _learner(seed=7).state_dict()["critic"][0])
+
+
+def test_state_dict_round_trip_continues_identically():
+    params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(0))
+    roles = np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY])
+    original = _learner(seed=1)
+    original.set_generation(params, roles)
+    original.update(*_phase(3))
+
+    buffer = io.BytesIO()
+    torch.save(original.state_dict(), buffer)
+    buffer.seek(0)
+    restored = _learner(seed=99)
+    restored.load_state_dict(torch.load(buffer))
+    with pytest.raises(RuntimeError, match="set_generation"):
+        restored.update(*_phase(1))  # the generation is not part of a checkpoint
+
+    outs = []
+    for learner in (original, restored):
+        learner.set_generation(params, roles)
+        outs.append((learner.update(*_phase(3, seed=2)), learner.actor_params()))
+    assert outs[0][0] == outs[1][0]
+    assert np.array_equal(outs[0][1], outs[1][1])
+    for x, y in zip(original.state_dict()["critic"], restored.state_dict()["critic"], strict=True):
+        assert torch.equal(x, y)
+
+
+def test_without_target_actor_equals_a_target_actor_that_tracks_fully():
+    # With tau = 1 the actor targets equal the actors after every actor step, so a learner that
+    # uses the actors themselves for the target actions computes the same (critics too: tau = 1).
+    params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(0))
+    roles = np.array([QUALITY, DIVERSITY, QUALITY, DIVERSITY])
+    results = []
+    for use_target_actor in (True, False):
+        learner = _learner(seed=2, tau=1.0, policy_delay=1, use_target_actor=use_target_actor)
+        learner.set_generation(params, roles)
+        results.append((learner.update(*_phase(3)), learner.actor_params()))
+    assert results[0][0] == pytest.approx(results[1][0], abs=1e-6)
+    np.testing.assert_allclose(results[0][1], results[1][1], atol=1e-6)
