@@ -91,6 +91,11 @@ class RolloutConfig:
         "(the paper leaves it open; chosen by measurement, see README)",
         default=0.2,
     )
+    noise_correlation: float = _help(
+        "correlation in time of that noise, an AR(1) (Ornstein-Uhlenbeck) coefficient in [0, 1): "
+        "0 draws it afresh every step; its std stays action_noise",
+        default=0.0,
+    )
     archive_episode: str = _help(
         "which episode gives the archive its return and outcome: 'noisy' (the episode that "
         "collects the transitions) or 'noiseless' (a separate episode without noise, whose "
@@ -235,6 +240,10 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     _check_positive("qdrl.gradient_steps_ratio", cfg.qdrl.gradient_steps_ratio)
     _check_positive("qdrl.max_env_steps", cfg.qdrl.max_env_steps)
     _check_positive("rollout.action_noise", cfg.rollout.action_noise, strict=False)
+    if not 0 <= cfg.rollout.noise_correlation < 1:
+        raise ConfigError(
+            f"rollout.noise_correlation: must be in [0, 1), got {cfg.rollout.noise_correlation!r}"
+        )
     t = cfg.td3
     for key in ("lr", "batch_size", "policy_delay", "target_update_interval"):
         _check_positive(f"td3.{key}", getattr(t, key))

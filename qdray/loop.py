@@ -136,7 +136,10 @@ class QDRL:
             self.cfg.td3.actor_hidden,
         )
         gamma = self.cfg.td3.gamma
-        noisy = rollout(self.env, actors, self.rollout_rng, self.cfg.rollout.action_noise, gamma)
+        r = self.cfg.rollout
+        noisy = rollout(
+            self.env, actors, self.rollout_rng, r.action_noise, gamma, r.noise_correlation
+        )
         if self.cfg.rollout.archive_episode == "noisy":
             return noisy, noisy
         clean = rollout(self.env, actors, self.rollout_rng, 0.0, gamma)

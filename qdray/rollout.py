@@ -55,6 +55,7 @@ def rollout(
     rng: np.random.Generator,
     action_noise: float,
     gamma: float,
+    noise_correlation: float = 0.0,
 ) -> Episodes:
     """Plays one episode per actor, ``env.num_envs == n`` environments stepped together.
 
@@ -64,6 +65,9 @@ def rollout(
         rng: draws the start states and the exploration noise.
         action_noise: std of the Gaussian noise on the policy's [-1, 1] output (then clipped).
         gamma: discount of the returned ``discounted_returns``.
+        noise_correlation: the noise is an AR(1) (discrete Ornstein-Uhlenbeck) process
+            ``e_t = rho e_{t-1} + sqrt(1 - rho^2) action_noise z_t`` with this ``rho``; 0 gives
+            independent noise at every step. Its std is ``action_noise`` whatever ``rho``.
     """
     n, horizon = env.num_envs, env.max_episode_steps
     obs_buf = np.empty((horizon + 1, n, env.obs_dim), np.float32)
@@ -75,11 +79,18 @@ def rollout(
     lengths = np.zeros(n, np.int64)
 
     obs_buf[0] = env.reset(rng)
+    noise = np.zeros((n, env.action_dim))
+    if action_noise > 0:
+        noise = rng.normal(0.0, action_noise, noise.shape)
+        innovation = np.sqrt(1.0 - noise_correlation**2) * action_noise
     t = 0
     while t < horizon and running.any():
         action = actors.act(obs_buf[t])
         if action_noise > 0:
-            action = np.clip(action + rng.normal(0.0, action_noise, action.shape), -1.0, 1.0)
+            if t > 0:
+                noise *= noise_correlation
+                noise += rng.normal(0.0, innovation, noise.shape)
+            action = np.clip(action + noise, -1.0, 1.0)
         act_buf[t] = action
         obs_buf[t + 1], rew_buf[t], term_buf[t], out_buf[t] = env.step(act_buf[t])
         lengths += running
