@@ -8,7 +8,7 @@ BIN := $(VENV)/bin
 CONFIG ?= experiments/point_maze/qd-td3.toml
 SEED ?= 0
 
-.PHONY: help install run smoke test lint format bench clean
+.PHONY: help install run smoke test lint format bench point-maze-seeds clean
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-22s %s\n", $$1, $$2}'
@@ -42,6 +42,19 @@ format: install  ## ruff format
 bench: install  ## the learner benchmark against Stable-Baselines3 (installs the bench extra)
 	$(BIN)/pip install -q -e ".[bench]"
 	$(BIN)/qdray bench learner
+
+SEEDS ?= 0 1 2 3 4
+VARIANTS ?= qd-td3 d-td3-pareto d-td3 q-td3-pareto q-td3
+JOBS ?= 2
+OUT ?= outputs/point_maze
+# Runs already summarised in $(OUT) are skipped, so an interrupted sweep picks up where it stopped.
+point-maze-seeds: install  ## every variant x SEEDS at the default budget, JOBS at a time; table in $(OUT)/results.md
+	@mkdir -p $(OUT)
+	@for s in $(SEEDS); do for v in $(VARIANTS); do echo "$$v $$s"; done; done | \
+	  xargs -P $(JOBS) -n 2 sh -c 'test -f $(OUT)/$$0-seed$$1.json || \
+	    $(BIN)/qdray run experiments/point_maze/$$0.toml --seed $$1 --quiet \
+	      --summary $(OUT)/$$0-seed$$1.json --out $(OUT)/$$0-seed$$1'
+	$(BIN)/python analysis/point_maze_seeds.py $(OUT) | tee $(OUT)/results.md
 
 clean:  ## remove the virtual environment and caches (keeps mlflow.db and mlruns/)
 	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info

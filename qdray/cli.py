@@ -84,6 +84,7 @@ def run_experiment(
     summary_path: Path | None = None,
     quiet: bool = False,
     output_dir: Path | None = None,
+    stop_at_goal: bool = False,
 ) -> dict[str, Any]:
     """Runs one experiment in this process and returns its summary."""
     import torch
@@ -97,14 +98,16 @@ def run_experiment(
     progress = None if quiet else Progress(cfg.qdrl.max_env_steps)
     t0 = time.perf_counter()
 
-    def on_iteration(report) -> None:
+    def on_iteration(report) -> bool:
         if tracker:
             tracker.log_iteration(report.env_steps, report.metrics, report.iteration)
         if progress:
             progress(report)
+        return stop_at_goal and algo.goal_reached_at is not None
 
+    algo = QDRL(cfg)
     try:
-        algo = train(QDRL(cfg), cfg.qdrl.max_env_steps, on_iteration)
+        train(algo, cfg.qdrl.max_env_steps, on_iteration)
     except BaseException:
         if tracker:
             tracker.finish(
@@ -157,6 +160,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         Path(args.summary) if args.summary else None,
         quiet=args.quiet,
         output_dir=Path(args.out) if args.out else None,
+        stop_at_goal=args.stop_at_goal,
     )
     _print_summary(summary)
     return 0
@@ -194,6 +198,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--summary", metavar="FILE", help="also write the summary as JSON")
     run.add_argument("--quiet", action="store_true", help="no progress lines")
+    run.add_argument(
+        "--stop-at-goal", action="store_true",
+        help="end the run at the first episode that reaches the goal (to measure steps to goal)",
+    )
     run.add_argument("--out", metavar="DIR", help="also write archive.csv and coverage.png here")
     run.set_defaults(func=_cmd_run)
 

@@ -89,18 +89,18 @@ class RolloutConfig:
     action_noise: float = _help(
         "std of the Gaussian noise added to the policy's [-1, 1] output in evaluation episodes "
         "(the paper leaves it open; chosen by measurement, see README)",
-        default=0.2,
+        default=0.5,
     )
     noise_correlation: float = _help(
         "correlation in time of that noise, an AR(1) (Ornstein-Uhlenbeck) coefficient in [0, 1): "
         "0 draws it afresh every step; its std stays action_noise",
-        default=0.0,
+        default=0.9,
     )
     archive_episode: str = _help(
         "which episode gives the archive its return and outcome: 'noisy' (the episode that "
         "collects the transitions) or 'noiseless' (a separate episode without noise, whose "
         "transitions are stored as well and whose steps count)",
-        default="noisy",
+        default="noiseless",
     )
 
 

@@ -226,17 +226,18 @@ class QDRL:
 def train(
     algo: QDRL,
     max_env_steps: int,
-    on_iteration: Callable[[IterationReport], None] = lambda report: None,
+    on_iteration: Callable[[IterationReport], bool | None] = lambda report: None,
 ) -> QDRL:
     """Algorithm 2: evaluate the initial population, then select, update, evaluate, store, report
-    until ``max_env_steps`` env steps have been played."""
+    until ``max_env_steps`` env steps have been played, or until ``on_iteration`` returns True."""
     clock = _Clock()
     if algo.iteration == 0:
         with clock("rollout"):
             transitions, scored = algo.evaluate(algo.generation)
         with clock("archive"):
             statuses = algo.store(algo.generation, transitions, scored)
-        on_iteration(algo.report(scored, statuses, {}, clock.pop()))
+        if on_iteration(algo.report(scored, statuses, {}, clock.pop())):
+            return algo
     while algo.env_steps < max_env_steps:
         algo.iteration += 1
         with clock("archive"):
@@ -247,7 +248,8 @@ def train(
             transitions, scored = algo.evaluate(generation)  # 3. evaluate
         with clock("archive"):
             statuses = algo.store(generation, transitions, scored)  # 4. store
-        on_iteration(algo.report(scored, statuses, losses, clock.pop()))  # 5. report
+        if on_iteration(algo.report(scored, statuses, losses, clock.pop())):  # 5. report
+            break
     return algo
 
 

@@ -1,0 +1,50 @@
+"""Per-seed results of the POINT-MAZE variants, from the ``--summary`` files of `make point-maze-seeds`.
+
+Usage: python analysis/point_maze_seeds.py outputs/point_maze > results.md
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+VARIANTS = ["qd-td3", "d-td3-pareto", "d-td3", "q-td3-pareto", "q-td3"]
+PAPER = {"qd-td3": "-29 ± 1", "d-td3-pareto": "-35 ± 3", "d-td3": "-111 ± 59",
+         "q-td3-pareto": "-128 ± 0", "q-td3": "-128 ± 0"}
+
+
+def load(directory: Path) -> dict[str, list[dict]]:
+    runs: dict[str, list[dict]] = {}
+    for path in sorted(directory.glob("*.json")):
+        summary = json.loads(path.read_text())
+        runs.setdefault(summary["variant"], []).append(summary)
+    return runs
+
+
+def table(runs: dict[str, list[dict]]) -> str:
+    lines = [
+        "| variant | seeds | goal reached | env steps to the goal, per seed | best return, mean ± std "
+        "| paper (Table 1) | wall s per run, per seed |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for variant in VARIANTS:
+        rs = sorted(runs.get(variant, []), key=lambda r: r["seed"])
+        if not rs:
+            continue
+        reached = [r["goal_reached_at"] for r in rs]
+        best = np.array([r["best_return"] for r in rs])
+        lines.append(
+            f"| {variant} | {len(rs)} | {sum(x is not None for x in reached)}/{len(rs)} | "
+            + ", ".join(f"{x:,}" if x is not None else "never" for x in reached)
+            + f" | {best.mean():.1f} ± {best.std():.1f} | {PAPER[variant]} | "
+            + ", ".join(f"{r['wall_s']:.0f}" for r in rs)
+            + " |"
+        )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(table(load(Path(sys.argv[1]))))
