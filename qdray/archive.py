@@ -9,7 +9,7 @@ replaces its nearest member only when its quality is higher. When full, the olde
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -60,9 +60,14 @@ class AddStatus(enum.IntEnum):
 class ArchiveConfig:
     """Archive settings; defaults are the paper's POINT-MAZE values (Table 3)."""
 
-    max_size: int = 10000  # members kept; when full, adding a new one drops the oldest
-    threshold: float = 1e-4  # an outcome farther than this from every member is new
-    k: int = 10  # neighbours in the novelty of a member
+    max_size: int = field(
+        default=10000,
+        metadata={"help": "members kept; when full, adding a new one drops the oldest"},
+    )
+    threshold: float = field(
+        default=1e-4, metadata={"help": "an outcome farther than this from every member is new"}
+    )
+    k: int = field(default=10, metadata={"help": "neighbours in the novelty of a member"})
 
 
 class Archive:

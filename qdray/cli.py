@@ -199,7 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--summary", metavar="FILE", help="also write the summary as JSON")
     run.add_argument("--quiet", action="store_true", help="no progress lines")
     run.add_argument(
-        "--stop-at-goal", action="store_true",
+        "--stop-at-goal",
+        action="store_true",
         help="end the run at the first episode that reaches the goal (to measure steps to goal)",
     )
     run.add_argument("--out", metavar="DIR", help="also write archive.csv and coverage.png here")

@@ -29,7 +29,7 @@ Choices the paper leaves open (all as in TD3 / Stable-Baselines3 unless said oth
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -45,17 +45,38 @@ KIND_NAMES = {QUALITY: "quality", DIVERSITY: "diversity"}
 class TD3Config:
     """TD3 hyper-parameters; defaults are the paper's Table 3 (POINT-MAZE sizes)."""
 
-    actor_hidden: tuple[int, ...] = (64, 32)  # hidden layers (Table 3: 64/32 POINT, 256/256 ANT)
-    critic_hidden: tuple[int, ...] = (64, 32)  # critic hidden layers (Table 3: as the actor's)
-    lr: float = 3e-4  # Adam learning rate of actors and critics (Table 3: 3e-4)
-    gamma: float = 0.99  # discount factor (Table 3: 0.99)
-    batch_size: int = 256  # transitions per gradient step (Table 3: minibatch 256)
-    tau: float = 0.005  # target <- (1 - tau) target + tau net (Table 3: 0.005)
-    policy_delay: int = 2  # critic steps per actor step (Table 3: delay policy update 2)
-    target_noise: float = 0.2  # std of the Gaussian smoothing noise on target actions (TD3: 0.2)
-    target_noise_clip: float = 0.5  # the smoothing noise is clipped to +-this (TD3: 0.5)
-    target_update_interval: int = 1  # critic steps between critic target updates (Table 3: 1)
-    use_target_actor: bool = True  # target actions by target actors (TD3), else the actors
+    actor_hidden: tuple[int, ...] = field(
+        default=(64, 32), metadata={"help": "hidden layers (Table 3: 64/32 POINT, 256/256 ANT)"}
+    )
+    critic_hidden: tuple[int, ...] = field(
+        default=(64, 32), metadata={"help": "critic hidden layers (Table 3: as the actor's)"}
+    )
+    lr: float = field(
+        default=3e-4, metadata={"help": "Adam learning rate of actors and critics (Table 3: 3e-4)"}
+    )
+    gamma: float = field(default=0.99, metadata={"help": "discount factor (Table 3: 0.99)"})
+    batch_size: int = field(
+        default=256, metadata={"help": "transitions per gradient step (Table 3: minibatch 256)"}
+    )
+    tau: float = field(
+        default=0.005, metadata={"help": "target <- (1 - tau) target + tau net (Table 3: 0.005)"}
+    )
+    policy_delay: int = field(
+        default=2, metadata={"help": "critic steps per actor step (Table 3: delay policy update 2)"}
+    )
+    target_noise: float = field(
+        default=0.2,
+        metadata={"help": "std of the Gaussian smoothing noise on target actions (TD3: 0.2)"},
+    )
+    target_noise_clip: float = field(
+        default=0.5, metadata={"help": "the smoothing noise is clipped to +-this (TD3: 0.5)"}
+    )
+    target_update_interval: int = field(
+        default=1, metadata={"help": "critic steps between critic target updates (Table 3: 1)"}
+    )
+    use_target_actor: bool = field(
+        default=True, metadata={"help": "target actions by target actors (TD3), else the actors"}
+    )
 
 
 # --- flat actor parameters -------------------------------------------------------------------

@@ -101,6 +101,7 @@ def test_flatten_and_keys_cover_every_field():
     keys = [k for k, _, _ in describe_keys()]
     assert sorted(flat) == sorted(keys)
     assert "td3.lr" in keys and "archive.threshold" in keys
+    assert all(text for _, _, text in describe_keys())  # `qdray keys` explains every key
 
 
 def test_parse_override():
