@@ -61,6 +61,11 @@ def _median_seconds(call: Callable[[], object], calls: int, warmup: int) -> floa
     return statistics.median(times)
 
 
+def _init_params(shape: Shape) -> np.ndarray:
+    gen = torch.Generator().manual_seed(0)
+    return init_actor_params(shape.n_actors, shape.obs_dim, shape.action_dim, shape.hidden, gen)
+
+
 def _ours_ms_per_step(shape: Shape, steps: int, warmup: int) -> float:
     cfg = TD3Config(
         actor_hidden=shape.hidden, critic_hidden=shape.hidden, batch_size=shape.batch_size
@@ -68,13 +73,7 @@ def _ours_ms_per_step(shape: Shape, steps: int, warmup: int) -> float:
     learner = PopulationLearner(
         cfg, shape.obs_dim, shape.action_dim, shape.n_actors, (QUALITY, DIVERSITY), seed=0
     )
-    params = init_actor_params(
-        shape.n_actors,
-        shape.obs_dim,
-        shape.action_dim,
-        shape.hidden,
-        torch.Generator().manual_seed(0),
-    )
+    params = _init_params(shape)
     roles = np.repeat([QUALITY, DIVERSITY], shape.n_actors // 2)
     learner.set_generation(params, roles)
     rng = np.random.default_rng(0)
@@ -200,13 +199,7 @@ def bench_actors(calls: int = 2000, warmup: int = 200) -> dict:
     def run() -> dict:
         results = {}
         for name, shape in SHAPES.items():
-            params = init_actor_params(
-                shape.n_actors,
-                shape.obs_dim,
-                shape.action_dim,
-                shape.hidden,
-                torch.Generator().manual_seed(0),
-            )
+            params = _init_params(shape)
             actors = BatchedActors(params, shape.obs_dim, shape.action_dim, shape.hidden)
             obs = np.random.default_rng(0).normal(size=(shape.n_actors, shape.obs_dim))
             obs = obs.astype(np.float32)

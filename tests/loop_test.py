@@ -96,3 +96,15 @@ def test_noiseless_archive_episode_counts_both_episodes():
         actors.act(transitions.obs[noisy_first]), transitions.actions[noisy_first]
     )
     assert QUALITY in algo.generation.roles and DIVERSITY in algo.generation.roles
+
+
+def test_train_stops_when_the_callback_says_so():
+    cfg = load_config(SMOKE)
+    seen = []
+
+    def stop_after_two(report):
+        seen.append(report.iteration)
+        return report.iteration == 2
+
+    algo = train(QDRL(cfg), cfg.qdrl.max_env_steps, stop_after_two)
+    assert seen == [0, 1, 2] and algo.iteration == 2
