@@ -19,14 +19,14 @@ def workdir(tmp_path, monkeypatch):
 
 def test_run_logs_to_mlflow_and_writes_the_summary(workdir, capsys):
     rc = main(
-        ["run", str(SMOKE), "--seed", "1", "--max-env-steps", "1600", "--summary", "out/s.json"]
+        ["run", str(SMOKE), "--seed", "1", "--max-env-steps", "4000", "--summary", "out/s.json"]
     )
     assert rc == 0
     summary = json.loads((workdir / "out" / "s.json").read_text())
     assert {"env_steps", "best_return", "goal_reached_at", "wall_s", "mlflow_run_id"} <= set(
         summary
     )
-    assert summary["env_steps"] >= 1600
+    assert summary["env_steps"] >= 4000
     out = capsys.readouterr()
     assert "done:" in out.out and summary["mlflow_run_id"] in out.out
     assert "it " in out.err  # progress lines
