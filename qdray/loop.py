@@ -21,7 +21,14 @@ from qdray.envs import ENVS, make_vec
 from qdray.pareto import nondominated_fronts, select_generation
 from qdray.replay import ReplayBuffer
 from qdray.rollout import Episodes, rollout
-from qdray.td3 import DIVERSITY, QUALITY, BatchedActors, PopulationLearner, init_actor_params
+from qdray.td3 import (
+    DIVERSITY,
+    QUALITY,
+    BatchedActors,
+    PopulationLearner,
+    actor_param_dim,
+    init_actor_params,
+)
 
 
 @dataclass
@@ -49,42 +56,227 @@ def _roles_for(cfg: ExperimentConfig) -> np.ndarray:
     return np.array([QUALITY] * n_quality + [DIVERSITY] * (n - n_quality), dtype=np.int64)
 
 
-class QDRL:
-    """QD-RL in one process: the archive, the replay buffer, the learner and the evaluator.
+@dataclass
+class EpisodeStats:
+    """The few numbers of a rollout that the driver needs (the transitions stay where they are)."""
 
-    Args:
-        cfg: a validated experiment config.
-    """
+    returns: np.ndarray  # (n,) undiscounted, of the episodes that fed the replay buffer
+    reached_goal: np.ndarray  # (n,) bool, of those episodes
+    env_steps: int  # all steps played, noiseless archive episodes included
+    scored_returns: np.ndarray  # (n_actors,) the returns that went to the archive
+    scored_reached_goal: np.ndarray  # (n_actors,) bool
 
-    def __init__(self, cfg: ExperimentConfig):
-        self.cfg = cfg
+    @staticmethod
+    def concatenate(parts: list[EpisodeStats]) -> EpisodeStats:
+        return EpisodeStats(
+            returns=np.concatenate([p.returns for p in parts]),
+            reached_goal=np.concatenate([p.reached_goal for p in parts]),
+            env_steps=sum(p.env_steps for p in parts),
+            scored_returns=np.concatenate([p.scored_returns for p in parts]),
+            scored_reached_goal=np.concatenate([p.scored_reached_goal for p in parts]),
+        )
+
+
+class RunSeeds:
+    """One root seed split into a child per component (SeedSequence.spawn)."""
+
+    def __init__(self, seed: int):
+        init, learner, rollout_, selection, replay = np.random.SeedSequence(seed).spawn(5)
+        self.init = int(init.generate_state(1)[0])
+        self.learner = int(learner.generate_state(1)[0])
+        self.selection = selection
+        self.replay = replay
+        self._rollout = rollout_
+
+    def rollout(self, n_workers: int) -> list[np.random.SeedSequence]:
+        """One seed per evaluator; the first is the run's own, so one worker draws exactly what
+        the in-process run draws."""
+        return [self._rollout, *self._rollout.spawn(n_workers - 1)]
+
+
+class Learner:
+    """The replay buffer and the population learner: step 2 of the loop, and the buffer's half of
+    step 4. The Ray runtime hosts it in the ``ParameterServer`` actor."""
+
+    def __init__(self, cfg: ExperimentConfig, seeds: RunSeeds):
         info = ENVS[cfg.env.id]
-        self.env_info = info
-        seeds = np.random.SeedSequence(cfg.seed).spawn(5)
-        init_seed, learner_seed = (int(s.generate_state(1)[0]) for s in seeds[:2])
-        self.rollout_rng = np.random.default_rng(seeds[2])
-        self.selection_rng = np.random.default_rng(seeds[3])
-        self.replay_rng = np.random.default_rng(seeds[4])
-
-        self.roles = _roles_for(cfg)
-        kinds = tuple(sorted(set(self.roles.tolist())))
+        self.cfg = cfg
+        kinds = tuple(sorted(set(_roles_for(cfg).tolist())))
         self.learner = PopulationLearner(
-            cfg.td3, info.obs_dim, info.action_dim, cfg.qdrl.n_actors, kinds, learner_seed
+            cfg.td3, info.obs_dim, info.action_dim, cfg.qdrl.n_actors, kinds, seeds.learner
         )
         self.buffer = ReplayBuffer(
             cfg.replay.capacity, info.obs_dim, info.action_dim, info.outcome_dim
         )
-        init = init_actor_params(
-            cfg.qdrl.n_actors,
-            info.obs_dim,
-            info.action_dim,
-            cfg.td3.actor_hidden,
-            torch.Generator().manual_seed(init_seed),
-        )
-        self.archive = Archive(cfg.archive, info.outcome_dim, init.shape[1])
-        self.env = make_vec(cfg.env.id, cfg.qdrl.n_actors, **self._env_kwargs())
-        self.generation = Generation(init, self.roles.copy(), np.full(len(init), -1))
+        self.rng = np.random.default_rng(seeds.replay)
 
+    def update(
+        self, params: np.ndarray, roles: np.ndarray, n_steps: int, archive_outcomes: np.ndarray
+    ) -> tuple[np.ndarray, dict[str, float]]:
+        """``n_steps`` population gradient steps; the novelty rewards of all of them in one k-NN
+        query against the archive's outcomes, frozen for the phase."""
+        idx = self.buffer.sample_indices(self.rng, n_steps, self.cfg.td3.batch_size)
+        batch = self.buffer.get(idx)
+        rewards_d = self._novelty_of_outcomes(batch.outcomes, archive_outcomes)
+        self.learner.set_generation(params, roles)
+        losses = self.learner.update(
+            batch.obs, batch.actions, batch.rewards, rewards_d, batch.next_obs, batch.terminated
+        )
+        return self.learner.actor_params(), losses
+
+    def add(self, *parts: Episodes) -> int:
+        """Stores the transitions of the given rollouts; returns the buffer's size."""
+        for ep in parts:
+            self.buffer.add(
+                ep.obs, ep.actions, ep.outcomes, ep.rewards, ep.next_obs, ep.terminated
+            )
+        return len(self.buffer)
+
+    def _novelty_of_outcomes(self, outcomes: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """Novelty of ``(G, B, d)`` outcomes, each distinct row queried once."""
+        flat = outcomes.reshape(-1, outcomes.shape[-1])
+        unique, inverse = np.unique(flat, axis=0, return_inverse=True)
+        scores = novelty(unique, reference, self.cfg.archive.k)
+        return scores[inverse.reshape(-1)].reshape(outcomes.shape[:-1]).astype(np.float32)
+
+
+class Evaluator:
+    """Environments and rollouts for a slice of the generation: step 3 of the loop. The Ray
+    runtime hosts one in each ``PolicyWorker``."""
+
+    def __init__(self, cfg: ExperimentConfig, num_envs: int, seed: np.random.SeedSequence):
+        self.cfg = cfg
+        self.info = ENVS[cfg.env.id]
+        kwargs = {"reward_type": cfg.env.reward} if cfg.env.id == "qdray/PointMaze-v0" else {}
+        self.env = make_vec(cfg.env.id, num_envs, **kwargs)
+        self.rng = np.random.default_rng(seed)
+
+    def evaluate(
+        self, params: np.ndarray, start: int = 0, stop: int | None = None
+    ) -> tuple[Episodes, Episodes, EpisodeStats]:
+        """Actors ``params[start:stop]`` play one episode each. Returns (episodes for the replay
+        buffer, episodes whose return and outcome go to the archive, their stats); the two are
+        the same unless ``rollout.archive_episode = "noiseless"``."""
+        info, r = self.info, self.cfg.rollout
+        actors = BatchedActors(
+            params[start:stop], info.obs_dim, info.action_dim, self.cfg.td3.actor_hidden
+        )
+        gamma = self.cfg.td3.gamma
+        noisy = rollout(self.env, actors, self.rng, r.action_noise, gamma, r.noise_correlation)
+        if r.archive_episode == "noisy":
+            transitions, scored = noisy, noisy
+        else:
+            scored = rollout(self.env, actors, self.rng, 0.0, gamma)
+            transitions = Episodes.concatenate([noisy, scored])
+        stats = EpisodeStats(
+            transitions.returns, transitions.reached_goal, transitions.env_steps,
+            scored.returns, scored.reached_goal,
+        )
+        return transitions, scored, stats
+
+
+class ArchiveKeeper:
+    """The archive and the selection: step 1 of the loop, and the archive's half of step 4. The
+    Ray runtime hosts it in the ``ArchiveActor``."""
+
+    def __init__(self, cfg: ExperimentConfig, seeds: RunSeeds):
+        info = ENVS[cfg.env.id]
+        self.cfg = cfg
+        self.info = info
+        param_dim = actor_param_dim(info.obs_dim, info.action_dim, cfg.td3.actor_hidden)
+        self.archive = Archive(cfg.archive, info.outcome_dim, param_dim)
+        self.rng = np.random.default_rng(seeds.selection)
+
+    def _scores(self) -> np.ndarray:
+        return np.stack([self.archive.quality, self.archive.member_novelty()], axis=1)
+
+    def select(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """N members from the Pareto fronts of (quality, novelty): their params and ids."""
+        chosen = select_generation(self._scores(), n, self.rng)
+        # select_generation shuffles, so dealing roles by position gives each role random members.
+        return self.archive.params(chosen), self.archive.ids[chosen].copy()
+
+    def outcomes(self) -> np.ndarray:
+        return self.archive.outcomes.copy()
+
+    def snapshot(self) -> Archive:
+        return self.archive
+
+    def add(self, params: np.ndarray, iteration: int, *scored: Episodes) -> list[AddStatus]:
+        """(params, quality, return, final outcome) of each actor; ``scored`` are the rollouts of
+        consecutive slices of the generation, in order."""
+        ep = Episodes.concatenate(list(scored)) if len(scored) > 1 else scored[0]
+        quality = (
+            ep.discounted_returns
+            if self.cfg.qdrl.selection_quality == "discounted"
+            else ep.returns
+        )
+        return self.archive.add_batch(params, quality, ep.returns, ep.final_outcomes, iteration)
+
+    def stats(self) -> dict[str, float]:
+        """Archive metrics of the iteration."""
+        out = {
+            "archive/size": float(len(self.archive)),
+            "archive/coverage": coverage(self.archive.outcomes, self.info.outcome_bounds),
+            "archive/best_return": float(self.archive.episode_returns.max()),
+        }
+        if self.cfg.variant.pareto:
+            out["pareto/front_size"] = float(
+                len(nondominated_fronts(self._scores(), max_count=1)[0])
+            )
+        return out
+
+
+def coverage(outcomes: np.ndarray, bounds, bins: int = 10) -> float:
+    """Share of the cells of a ``bins × bins`` grid over the outcome space (first two dimensions)
+    that hold an outcome."""
+    if len(outcomes) == 0:
+        return 0.0
+    (x0, x1), (y0, y1) = bounds[:2]
+    ix = np.clip(((outcomes[:, 0] - x0) / (x1 - x0) * bins).astype(int), 0, bins - 1)
+    iy = np.clip(((outcomes[:, 1] - y0) / (y1 - y0) * bins).astype(int), 0, bins - 1)
+    return len(np.unique(ix * bins + iy)) / bins**2
+
+
+class LocalParts:
+    """Runs the parts' methods in this process: ``call`` returns the result itself."""
+
+    def __init__(self, cfg: ExperimentConfig, seeds: RunSeeds):
+        self.learner = Learner(cfg, seeds)
+        self.archive = ArchiveKeeper(cfg, seeds)
+        self.evaluators = [Evaluator(cfg, cfg.qdrl.n_actors, seeds.rollout(1)[0])]
+
+    def call(self, part, method: str, *args, num_returns: int = 1):
+        return getattr(part, method)(*args)
+
+    def get(self, value):
+        return value
+
+
+class QDRL:
+    """The driver of QD-RL: the five steps over the three parts (learner, evaluators, archive).
+
+    The parts live in this process by default; the Ray runtime passes ``parts`` whose ``call``
+    runs a method in a Ray actor and returns an object ref, so data flows between actors as
+    refs, and the driver fetches only the few numbers it reports.
+
+    Args:
+        cfg: a validated experiment config.
+        parts: where the parts run; default: this process.
+    """
+
+    def __init__(self, cfg: ExperimentConfig, parts=None):
+        self.cfg = cfg
+        self.env_info = ENVS[cfg.env.id]
+        seeds = RunSeeds(cfg.seed)
+        self.parts = parts or LocalParts(cfg, seeds)
+        self.roles = _roles_for(cfg)
+        info = self.env_info
+        init = init_actor_params(
+            cfg.qdrl.n_actors, info.obs_dim, info.action_dim, cfg.td3.actor_hidden,
+            torch.Generator().manual_seed(seeds.init),
+        )
+        self.generation = Generation(init, self.roles.copy(), np.full(len(init), -1))
         self.iteration = 0
         self.env_steps = 0
         self.gradient_steps = 0
@@ -92,10 +284,10 @@ class QDRL:
         self.best_return = -np.inf
         self.goal_reached_at: int | None = None
 
-    def _env_kwargs(self) -> dict:
-        return (
-            {"reward_type": self.cfg.env.reward} if self.cfg.env.id == "qdray/PointMaze-v0" else {}
-        )
+    @property
+    def archive(self) -> Archive:
+        """The archive itself (in-process runs; a Ray run fetches it from its actor)."""
+        return self.parts.get(self.parts.call(self.parts.archive, "snapshot"))
 
     # --- the five steps ---------------------------------------------------------------------
 
@@ -104,123 +296,71 @@ class QDRL:
         variants without selection, the generation that was just evaluated."""
         if not self.cfg.variant.pareto:
             return self.generation
-        scores = np.stack([self.archive.quality, self.archive.member_novelty()], axis=1)
-        chosen = select_generation(scores, self.cfg.qdrl.n_actors, self.selection_rng)
-        # select_generation shuffles, so dealing roles by position gives each role random members.
-        return Generation(self.archive.params(chosen), self.roles.copy(), self.archive.ids[chosen])
+        p = self.parts
+        params, parents = p.call(p.archive, "select", self.cfg.qdrl.n_actors, num_returns=2)
+        return Generation(params, self.roles.copy(), parents)
 
     def update(self, generation: Generation) -> tuple[Generation, dict[str, float]]:
-        """Step 2: ``int(last evaluation's env steps × ratio)`` population gradient steps; the
-        novelty rewards of all of them in one k-NN query against the frozen archive."""
+        """Step 2: ``int(last evaluation's env steps × ratio)`` population gradient steps."""
         n_steps = int(self.last_eval_steps * self.cfg.qdrl.gradient_steps_ratio)
         if n_steps == 0:
             return generation, {}
-        idx = self.buffer.sample_indices(self.replay_rng, n_steps, self.cfg.td3.batch_size)
-        batch = self.buffer.get(idx)
-        novelty = self._novelty_of_outcomes(batch.outcomes)
-        self.learner.set_generation(generation.params, generation.roles)
-        losses = self.learner.update(
-            batch.obs, batch.actions, batch.rewards, novelty, batch.next_obs, batch.terminated
+        p = self.parts
+        outcomes = p.call(p.archive, "outcomes")
+        params, losses = p.call(
+            p.learner, "update", generation.params, generation.roles, n_steps, outcomes,
+            num_returns=2,
         )
         self.gradient_steps += n_steps
-        return Generation(self.learner.actor_params(), generation.roles, generation.parents), losses
+        return Generation(params, generation.roles, generation.parents), losses
 
-    def evaluate(self, generation: Generation) -> tuple[Episodes, Episodes]:
-        """Step 3: every actor plays one episode. Returns (episodes for the replay buffer,
-        episodes whose return and outcome go to the archive); they are the same unless
-        ``rollout.archive_episode = "noiseless"``."""
-        actors = BatchedActors(
-            generation.params,
-            self.env_info.obs_dim,
-            self.env_info.action_dim,
-            self.cfg.td3.actor_hidden,
-        )
-        gamma = self.cfg.td3.gamma
-        r = self.cfg.rollout
-        noisy = rollout(
-            self.env, actors, self.rollout_rng, r.action_noise, gamma, r.noise_correlation
-        )
-        if self.cfg.rollout.archive_episode == "noisy":
-            return noisy, noisy
-        clean = rollout(self.env, actors, self.rollout_rng, 0.0, gamma)
-        return Episodes.concatenate([noisy, clean]), clean
+    def evaluate(self, generation: Generation) -> tuple[list, list, list]:
+        """Step 3: every actor plays one episode, each evaluator a consecutive slice."""
+        p, n = self.parts, self.cfg.qdrl.n_actors
+        bounds = np.linspace(0, n, len(p.evaluators) + 1).astype(int)
+        results = [
+            p.call(w, "evaluate", generation.params, int(a), int(b), num_returns=3)
+            for w, a, b in zip(p.evaluators, bounds[:-1], bounds[1:])
+        ]
+        transitions, scored, stats = (list(x) for x in zip(*results))
+        return transitions, scored, stats
 
-    def store(
-        self, generation: Generation, transitions: Episodes, scored: Episodes
-    ) -> list[AddStatus]:
-        """Step 4: transitions into the replay buffer; (params, return, outcome) to the archive."""
-        self.buffer.add(
-            transitions.obs,
-            transitions.actions,
-            transitions.outcomes,
-            transitions.rewards,
-            transitions.next_obs,
-            transitions.terminated,
-        )
-        quality = (
-            scored.discounted_returns
-            if self.cfg.qdrl.selection_quality == "discounted"
-            else scored.returns
-        )
-        statuses = self.archive.add_batch(
-            generation.params, quality, scored.returns, scored.final_outcomes, self.iteration
-        )
+    def store(self, generation: Generation, transitions: list, scored: list, stats: list):
+        """Step 4: transitions into the replay buffer; (params, return, outcome) to the archive.
+        Returns the archive's verdicts and the episodes' stats."""
+        p = self.parts
+        p.call(p.learner, "add", *transitions)
+        statuses = p.call(p.archive, "add", generation.params, self.iteration, *scored)
+        stats = EpisodeStats.concatenate([p.get(s) for s in stats])
         self.generation = generation
-        self.last_eval_steps = transitions.env_steps
-        self.env_steps += transitions.env_steps
-        all_returns = transitions.returns
-        self.best_return = max(self.best_return, float(all_returns.max()))
-        if self.goal_reached_at is None and transitions.reached_goal.any():
+        self.last_eval_steps = stats.env_steps
+        self.env_steps += stats.env_steps
+        self.best_return = max(self.best_return, float(stats.returns.max()))
+        if self.goal_reached_at is None and stats.reached_goal.any():
             self.goal_reached_at = self.env_steps
-        return statuses
+        return statuses, stats
 
-    # --- helpers ----------------------------------------------------------------------------
-
-    def _novelty_of_outcomes(self, outcomes: np.ndarray) -> np.ndarray:
-        """Novelty of ``(G, B, d)`` outcomes against the archive, each distinct row queried once."""
-        flat = outcomes.reshape(-1, outcomes.shape[-1])
-        unique, inverse = np.unique(flat, axis=0, return_inverse=True)
-        scores = novelty(unique, self.archive.outcomes, self.cfg.archive.k)
-        return scores[inverse.reshape(-1)].reshape(outcomes.shape[:-1]).astype(np.float32)
-
-    def coverage(self, bins: int = 10) -> float:
-        """Share of the cells of a ``bins × bins`` grid over the outcome space that hold an
-        archive outcome (first two outcome dimensions)."""
-        if len(self.archive) == 0:
-            return 0.0
-        (x0, x1), (y0, y1) = self.env_info.outcome_bounds[:2]
-        o = self.archive.outcomes
-        ix = np.clip(((o[:, 0] - x0) / (x1 - x0) * bins).astype(int), 0, bins - 1)
-        iy = np.clip(((o[:, 1] - y0) / (y1 - y0) * bins).astype(int), 0, bins - 1)
-        return len(np.unique(ix * bins + iy)) / bins**2
-
-    def report(
-        self,
-        episodes: Episodes,
-        statuses: list[AddStatus],
-        losses: dict[str, float],
-        times: dict[str, float],
-    ) -> IterationReport:
+    def report(self, statuses, stats: EpisodeStats, losses, times: dict[str, float]):
         """Step 5: the iteration's metrics."""
-        statuses = np.asarray(statuses)
+        p = self.parts
+        statuses = np.asarray(p.get(statuses))
         metrics = {
-            "return/best": float(episodes.returns.max()),
-            "return/mean": float(episodes.returns.mean()),
+            "return/best": float(stats.scored_returns.max()),
+            "return/mean": float(stats.scored_returns.mean()),
             "return/best_so_far": self.best_return,
-            "goal/episodes_in_goal": float(episodes.reached_goal.sum()),
-            "archive/size": float(len(self.archive)),
-            "archive/coverage": self.coverage(),
+            "goal/episodes_in_goal": float(stats.scored_reached_goal.sum()),
+            **p.get(p.call(p.archive, "stats")),
             "archive/added_new": float((statuses == AddStatus.NEW).sum()),
             "archive/improved": float((statuses == AddStatus.IMPROVE_EXISTING).sum()),
-            "archive/best_return": float(self.archive.episode_returns.max()),
             "gradient_steps": float(self.gradient_steps),
-            **losses,
+            **p.get(losses),
             **{f"time/{k}_s": v for k, v in times.items()},
         }
-        if self.cfg.variant.pareto and len(self.archive):
-            scores = np.stack([self.archive.quality, self.archive.member_novelty()], axis=1)
-            metrics["pareto/front_size"] = float(len(nondominated_fronts(scores, max_count=1)[0]))
         return IterationReport(self.iteration, self.env_steps, self.gradient_steps, metrics)
+
+    def generation_params(self) -> np.ndarray:
+        """The current generation's parameters, fetched if they live in an actor."""
+        return self.parts.get(self.generation.params)
 
 
 def train(
@@ -233,10 +373,10 @@ def train(
     clock = _Clock()
     if algo.iteration == 0:
         with clock("rollout"):
-            transitions, scored = algo.evaluate(algo.generation)
+            transitions, scored, stats = algo.evaluate(algo.generation)
         with clock("archive"):
-            statuses = algo.store(algo.generation, transitions, scored)
-        if on_iteration(algo.report(scored, statuses, {}, clock.pop())):
+            statuses, stats = algo.store(algo.generation, transitions, scored, stats)
+        if on_iteration(algo.report(statuses, stats, {}, clock.pop())):
             return algo
     while algo.env_steps < max_env_steps:
         algo.iteration += 1
@@ -245,10 +385,10 @@ def train(
         with clock("update"):
             generation, losses = algo.update(generation)  # 2. update
         with clock("rollout"):
-            transitions, scored = algo.evaluate(generation)  # 3. evaluate
+            transitions, scored, stats = algo.evaluate(generation)  # 3. evaluate
         with clock("archive"):
-            statuses = algo.store(generation, transitions, scored)  # 4. store
-        if on_iteration(algo.report(scored, statuses, losses, clock.pop())):  # 5. report
+            statuses, stats = algo.store(generation, transitions, scored, stats)  # 4. store
+        if on_iteration(algo.report(statuses, stats, losses, clock.pop())):  # 5. report
             break
     return algo
 

@@ -26,7 +26,7 @@ def test_every_variant_runs(variant):
     assert algo.env_steps >= 2_400
     assert algo.gradient_steps > 0
     assert len(algo.archive) >= 1
-    assert len(algo.buffer) == algo.env_steps  # every transition stored, none twice
+    assert len(algo.parts.learner.buffer) == algo.env_steps  # every transition stored, none twice
     expected_roles = {"qd-td3": [0, 0, 1, 1], "q-td3": [0] * 4, "q-td3-pareto": [0] * 4}.get(
         variant, [1] * 4
     )
@@ -82,8 +82,8 @@ def test_no_selection_variants_carry_the_generation_on():
 
 def test_noiseless_archive_episode_counts_both_episodes():
     algo, _ = run("rollout.archive_episode=noiseless", steps=1_600)
-    assert len(algo.buffer) == algo.env_steps  # both episodes of every actor are stored
-    transitions, scored = algo.evaluate(algo.generation)
+    assert len(algo.parts.learner.buffer) == algo.env_steps  # both episodes of every actor are stored
+    [transitions], [scored], _ = algo.evaluate(algo.generation)
     assert len(transitions.lengths) == 8 and len(scored.lengths) == 4
     # The archive's episodes are the noiseless ones: their actions are the policies' own.
     actors = BatchedActors(algo.generation.params, 2, 2, algo.cfg.td3.actor_hidden)
