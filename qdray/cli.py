@@ -85,6 +85,7 @@ def run_experiment(
     quiet: bool = False,
     output_dir: Path | None = None,
     stop_at_goal: bool = False,
+    address: str | None = None,
 ) -> dict[str, Any]:
     """Runs one experiment in this process and returns its summary."""
     import torch
@@ -105,7 +106,14 @@ def run_experiment(
             progress(report)
         return stop_at_goal and algo.goal_reached_at is not None
 
-    algo = QDRL(cfg)
+    parts = None
+    if cfg.runtime.backend == "ray":
+        from qdray.distributed import RayParts, init_ray
+        from qdray.loop import RunSeeds
+
+        init_ray(address)
+        parts = RayParts(cfg, RunSeeds(cfg.seed))
+    algo = QDRL(cfg, parts)
     try:
         train(algo, cfg.qdrl.max_env_steps, on_iteration)
     except BaseException:
@@ -161,6 +169,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         quiet=args.quiet,
         output_dir=Path(args.out) if args.out else None,
         stop_at_goal=args.stop_at_goal,
+        address=args.address,
     )
     _print_summary(summary)
     return 0
@@ -197,6 +206,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a config key, e.g. --set td3.lr=1e-3 (repeatable; `qdray keys` lists them)",
     )
     run.add_argument("--summary", metavar="FILE", help="also write the summary as JSON")
+    run.add_argument(
+        "--address", help="Ray cluster to join (default: RAY_ADDRESS, else an embedded local Ray)"
+    )
+    run.add_argument("--workers", type=int, help="policy workers (runtime.workers)")
+    run.add_argument(
+        "--local", action="store_true", help="run everything in this process, without Ray"
+    )
     run.add_argument("--quiet", action="store_true", help="no progress lines")
     run.add_argument(
         "--stop-at-goal",
@@ -228,6 +244,15 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("qdray: interrupted", file=sys.stderr)
         return 130
+    except Exception as err:
+        if type(err).__module__.startswith("ray."):
+            first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+            print(
+                f"qdray: error: a Ray actor of the run failed ({type(err).__name__}): {first}",
+                file=sys.stderr,
+            )
+            return 1
+        raise
 
 
 if __name__ == "__main__":

@@ -119,8 +119,19 @@ class TrackingConfig:
     flush_every_s: float = _help("seconds between metric flushes to the store", default=5.0)
 
 
+BACKENDS = ("ray", "local")
+
+
 @dataclass
 class RuntimeConfig:
+    backend: str = _help(
+        "'ray': the parameter server, policy workers and archive as Ray actors (embedded local "
+        "Ray unless --address or RAY_ADDRESS names a cluster); 'local': all in this process",
+        default="ray",
+    )
+    workers: int = _help(
+        "policy workers (Ray backend), each rolling out a slice of the generation", default=1
+    )
     torch_threads: int = _help(
         "torch intra-op threads of the learner (1 is fastest for the POINT-MAZE networks)",
         default=1,
@@ -264,6 +275,12 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     _check_positive("archive.threshold", cfg.archive.threshold, strict=False)
     _check_positive("archive.k", cfg.archive.k)
     _check_positive("runtime.torch_threads", cfg.runtime.torch_threads)
+    _check_choice("runtime.backend", cfg.runtime.backend, BACKENDS)
+    if not 1 <= cfg.runtime.workers <= cfg.qdrl.n_actors:
+        raise ConfigError(
+            f"runtime.workers: must be in 1..qdrl.n_actors ({cfg.qdrl.n_actors}), "
+            f"got {cfg.runtime.workers}"
+        )
     _check_positive("tracking.flush_every_s", cfg.tracking.flush_every_s)
     return cfg
 

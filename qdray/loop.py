@@ -127,9 +127,7 @@ class Learner:
     def add(self, *parts: Episodes) -> int:
         """Stores the transitions of the given rollouts; returns the buffer's size."""
         for ep in parts:
-            self.buffer.add(
-                ep.obs, ep.actions, ep.outcomes, ep.rewards, ep.next_obs, ep.terminated
-            )
+            self.buffer.add(ep.obs, ep.actions, ep.outcomes, ep.rewards, ep.next_obs, ep.terminated)
         return len(self.buffer)
 
     def _novelty_of_outcomes(self, outcomes: np.ndarray, reference: np.ndarray) -> np.ndarray:
@@ -169,8 +167,11 @@ class Evaluator:
             scored = rollout(self.env, actors, self.rng, 0.0, gamma)
             transitions = Episodes.concatenate([noisy, scored])
         stats = EpisodeStats(
-            transitions.returns, transitions.reached_goal, transitions.env_steps,
-            scored.returns, scored.reached_goal,
+            transitions.returns,
+            transitions.reached_goal,
+            transitions.env_steps,
+            scored.returns,
+            scored.reached_goal,
         )
         return transitions, scored, stats
 
@@ -207,9 +208,7 @@ class ArchiveKeeper:
         consecutive slices of the generation, in order."""
         ep = Episodes.concatenate(list(scored)) if len(scored) > 1 else scored[0]
         quality = (
-            ep.discounted_returns
-            if self.cfg.qdrl.selection_quality == "discounted"
-            else ep.returns
+            ep.discounted_returns if self.cfg.qdrl.selection_quality == "discounted" else ep.returns
         )
         return self.archive.add_batch(params, quality, ep.returns, ep.final_outcomes, iteration)
 
@@ -236,6 +235,13 @@ def coverage(outcomes: np.ndarray, bounds, bins: int = 10) -> float:
     ix = np.clip(((outcomes[:, 0] - x0) / (x1 - x0) * bins).astype(int), 0, bins - 1)
     iy = np.clip(((outcomes[:, 1] - y0) / (y1 - y0) * bins).astype(int), 0, bins - 1)
     return len(np.unique(ix * bins + iy)) / bins**2
+
+
+def slice_bounds(n_actors: int, n_evaluators: int) -> np.ndarray:
+    """Evaluator ``w`` plays actors ``bounds[w]:bounds[w + 1]``."""
+    if not 1 <= n_evaluators <= n_actors:
+        raise ValueError(f"{n_evaluators} evaluators for {n_actors} actors: need 1..{n_actors}")
+    return np.linspace(0, n_actors, n_evaluators + 1).astype(int)
 
 
 class LocalParts:
@@ -273,7 +279,10 @@ class QDRL:
         self.roles = _roles_for(cfg)
         info = self.env_info
         init = init_actor_params(
-            cfg.qdrl.n_actors, info.obs_dim, info.action_dim, cfg.td3.actor_hidden,
+            cfg.qdrl.n_actors,
+            info.obs_dim,
+            info.action_dim,
+            cfg.td3.actor_hidden,
             torch.Generator().manual_seed(seeds.init),
         )
         self.generation = Generation(init, self.roles.copy(), np.full(len(init), -1))
@@ -308,7 +317,12 @@ class QDRL:
         p = self.parts
         outcomes = p.call(p.archive, "outcomes")
         params, losses = p.call(
-            p.learner, "update", generation.params, generation.roles, n_steps, outcomes,
+            p.learner,
+            "update",
+            generation.params,
+            generation.roles,
+            n_steps,
+            outcomes,
             num_returns=2,
         )
         self.gradient_steps += n_steps
@@ -316,8 +330,8 @@ class QDRL:
 
     def evaluate(self, generation: Generation) -> tuple[list, list, list]:
         """Step 3: every actor plays one episode, each evaluator a consecutive slice."""
-        p, n = self.parts, self.cfg.qdrl.n_actors
-        bounds = np.linspace(0, n, len(p.evaluators) + 1).astype(int)
+        p = self.parts
+        bounds = slice_bounds(self.cfg.qdrl.n_actors, len(p.evaluators))
         results = [
             p.call(w, "evaluate", generation.params, int(a), int(b), num_returns=3)
             for w, a, b in zip(p.evaluators, bounds[:-1], bounds[1:])
@@ -331,7 +345,7 @@ class QDRL:
         p = self.parts
         p.call(p.learner, "add", *transitions)
         statuses = p.call(p.archive, "add", generation.params, self.iteration, *scored)
-        stats = EpisodeStats.concatenate([p.get(s) for s in stats])
+        stats = EpisodeStats.concatenate(p.get(stats))
         self.generation = generation
         self.last_eval_steps = stats.env_steps
         self.env_steps += stats.env_steps

@@ -82,7 +82,9 @@ def test_no_selection_variants_carry_the_generation_on():
 
 def test_noiseless_archive_episode_counts_both_episodes():
     algo, _ = run("rollout.archive_episode=noiseless", steps=1_600)
-    assert len(algo.parts.learner.buffer) == algo.env_steps  # both episodes of every actor are stored
+    assert (
+        len(algo.parts.learner.buffer) == algo.env_steps
+    )  # both episodes of every actor are stored
     [transitions], [scored], _ = algo.evaluate(algo.generation)
     assert len(transitions.lengths) == 8 and len(scored.lengths) == 4
     # The archive's episodes are the noiseless ones: their actions are the policies' own.

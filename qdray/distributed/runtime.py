@@ -1,0 +1,102 @@
+"""The Ray actors and their placement."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+import ray
+import torch
+
+from qdray.config import ExperimentConfig
+from qdray.loop import ArchiveKeeper, Evaluator, Learner, RunSeeds, slice_bounds
+
+
+class _ParameterServer(Learner):
+    def __init__(self, cfg: ExperimentConfig, seeds: RunSeeds):
+        torch.set_num_threads(cfg.runtime.torch_threads)
+        super().__init__(cfg, seeds)
+
+
+class _PolicyWorker(Evaluator):
+    def __init__(self, cfg: ExperimentConfig, num_envs: int, seed: np.random.SeedSequence):
+        # Rollouts run one tiny forward per env step: one thread is fastest, and leaves the
+        # other cores to the other actors.
+        torch.set_num_threads(1)
+        super().__init__(cfg, num_envs, seed)
+
+    def pid(self) -> int:
+        return os.getpid()
+
+
+ParameterServer = ray.remote(_ParameterServer)
+PolicyWorker = ray.remote(_PolicyWorker)
+ArchiveActor = ray.remote(ArchiveKeeper)
+
+
+def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
+    """Joins the cluster at ``address`` (or ``RAY_ADDRESS``), else starts an embedded local Ray.
+    Inside a Ray job (``ray job submit``) the job's cluster is joined."""
+    if ray.is_initialized():
+        return
+    kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
+    if address or os.environ.get("RAY_ADDRESS"):
+        ray.init(address=address or os.environ["RAY_ADDRESS"])
+    else:
+        ray.init(num_cpus=num_cpus, **kwargs)
+
+
+def plan_resources(total_cpus: float, n_workers: int) -> dict[str, float]:
+    """CPUs to ask for per actor, so that all of them fit in ``total_cpus`` at once.
+
+    The parameter server does most of the work on POINT-MAZE and gets one CPU where the cluster
+    has two or more; the archive is light; the workers share the rest. Asking for whole CPUs
+    everywhere deadlocks a 2-CPU Ray (the last actor never starts).
+    """
+    ps = 1.0 if total_cpus >= 2 else total_cpus / 2
+    archive = min(0.25, (total_cpus - ps) / 4)
+    worker = min(1.0, (total_cpus - ps - archive) / n_workers)
+    if worker <= 0:
+        raise ValueError(f"a cluster of {total_cpus} CPUs cannot host {n_workers} workers")
+    return {"parameter_server": ps, "archive": archive, "worker": worker}
+
+
+class RayParts:
+    """The parts of the loop as Ray actors; ``call`` returns object refs.
+
+    Args:
+        cfg: the experiment config (``runtime.workers`` workers).
+        seeds: the run's seeds; worker 0 gets the run's own rollout seed, so a one-worker Ray run
+            computes exactly what the in-process run computes.
+    """
+
+    def __init__(self, cfg: ExperimentConfig, seeds: RunSeeds):
+        n_workers = cfg.runtime.workers
+        bounds = slice_bounds(cfg.qdrl.n_actors, n_workers)
+        cpus = plan_resources(ray.cluster_resources().get("CPU", 1.0), n_workers)
+        # The learner runs on the CPU for now, so the parameter server asks for no GPU.
+        self.learner = ParameterServer.options(num_cpus=cpus["parameter_server"]).remote(cfg, seeds)
+        self.archive = ArchiveActor.options(num_cpus=cpus["archive"]).remote(cfg, seeds)
+        # A worker that dies is restarted and its unfinished rollouts run again on it.
+        self.evaluators = [
+            PolicyWorker.options(
+                num_cpus=cpus["worker"], max_restarts=-1, max_task_retries=-1
+            ).remote(cfg, int(b - a), seed)
+            for a, b, seed in zip(bounds[:-1], bounds[1:], seeds.rollout(n_workers))
+        ]
+        self.resources = cpus
+
+    def call(self, handle, method: str, *args, num_returns: int = 1):
+        return getattr(handle, method).options(num_returns=num_returns).remote(*args)
+
+    def get(self, value):
+        if isinstance(value, ray.ObjectRef):
+            return ray.get(value)
+        if isinstance(value, list) and value and isinstance(value[0], ray.ObjectRef):
+            return ray.get(value)
+        return value
+
+    def shutdown(self) -> None:
+        for handle in [self.learner, self.archive, *self.evaluators]:
+            ray.kill(handle)

@@ -1,0 +1,64 @@
+"""QD-RL on Ray: one cluster for the module, the same run as in one process, resources that fit."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import ray
+
+from qdray.config import load_config
+from qdray.distributed import RayParts
+from qdray.distributed.runtime import plan_resources
+from qdray.loop import QDRL, RunSeeds, train
+
+SMOKE = Path(__file__).resolve().parents[1] / "experiments" / "point_maze" / "smoke.toml"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def cluster():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def _metrics(reports):
+    return [{k: v for k, v in r.metrics.items() if not k.startswith("time/")} for r in reports]
+
+
+def _run(cfg, parts=None):
+    reports = []
+    algo = train(QDRL(cfg, parts), cfg.qdrl.max_env_steps, reports.append)
+    return algo, reports
+
+
+def test_one_worker_on_ray_computes_what_one_process_computes():
+    cfg = load_config(SMOKE, ["qdrl.max_env_steps=4000", "seed=5"])
+    local, local_reports = _run(cfg)
+    parts = RayParts(cfg, RunSeeds(cfg.seed))
+    on_ray, ray_reports = _run(cfg, parts)
+    assert len(ray_reports) == len(local_reports) >= 3
+    assert _metrics(ray_reports) == _metrics(local_reports)
+    np.testing.assert_array_equal(on_ray.generation_params(), local.generation_params())
+    np.testing.assert_array_equal(on_ray.archive.outcomes, local.archive.outcomes)
+    parts.shutdown()
+
+
+def test_two_workers_split_the_generation():
+    cfg = load_config(SMOKE, ["qdrl.max_env_steps=2400", "runtime.workers=2"])
+    parts = RayParts(cfg, RunSeeds(cfg.seed))
+    algo, reports = _run(cfg, parts)
+    assert algo.env_steps >= 2400
+    assert reports[-1].metrics["archive/size"] >= 1
+    # Both workers played: each returns its own slice's episodes.
+    transitions, scored, stats = algo.evaluate(algo.generation)
+    lengths = [len(s.lengths) for s in ray.get(scored)]
+    assert lengths == [2, 2]
+    parts.shutdown()
+
+
+@pytest.mark.parametrize("cpus, workers", [(2, 1), (2, 3), (1, 1), (16, 8)])
+def test_resources_fit_the_cluster(cpus, workers):
+    plan = plan_resources(cpus, workers)
+    total = plan["parameter_server"] + plan["archive"] + workers * plan["worker"]
+    assert total <= cpus + 1e-9
+    assert min(plan.values()) > 0
