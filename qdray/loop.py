@@ -334,9 +334,9 @@ class QDRL:
         bounds = slice_bounds(self.cfg.qdrl.n_actors, len(p.evaluators))
         results = [
             p.call(w, "evaluate", generation.params, int(a), int(b), num_returns=3)
-            for w, a, b in zip(p.evaluators, bounds[:-1], bounds[1:])
+            for w, a, b in zip(p.evaluators, bounds[:-1], bounds[1:], strict=True)
         ]
-        transitions, scored, stats = (list(x) for x in zip(*results))
+        transitions, scored, stats = (list(x) for x in zip(*results, strict=True))
         return transitions, scored, stats
 
     def store(self, generation: Generation, transitions: list, scored: list, stats: list):

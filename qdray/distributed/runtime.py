@@ -83,7 +83,7 @@ class RayParts:
             PolicyWorker.options(
                 num_cpus=cpus["worker"], max_restarts=-1, max_task_retries=-1
             ).remote(cfg, int(b - a), seed)
-            for a, b, seed in zip(bounds[:-1], bounds[1:], seeds.rollout(n_workers))
+            for a, b, seed in zip(bounds[:-1], bounds[1:], seeds.rollout(n_workers), strict=True)
         ]
         self.resources = cpus
 
