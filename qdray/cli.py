@@ -182,10 +182,12 @@ def _cmd_keys(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from qdray.bench import bench_learner
+    from qdray.bench import bench_learner, bench_ray
 
     if args.what == "learner":
         result = bench_learner(steps=args.steps, baseline=not args.no_baseline)
+    else:
+        result = bench_ray(max_env_steps=args.max_env_steps)
     print(json.dumps(result, indent=2))
     return 0
 
@@ -226,9 +228,12 @@ def build_parser() -> argparse.ArgumentParser:
     keys.set_defaults(func=_cmd_keys)
 
     bench = sub.add_parser("bench", help="benchmarks")
-    bench.add_argument("what", choices=["learner"])
+    bench.add_argument("what", choices=["learner", "ray"])
     bench.add_argument("--steps", type=int, default=200, help="gradient steps measured")
     bench.add_argument("--no-baseline", action="store_true", help="skip Stable-Baselines3")
+    bench.add_argument(
+        "--max-env-steps", type=int, default=40_000, help="run length of `bench ray`"
+    )
     bench.set_defaults(func=_cmd_bench)
     return parser
 

@@ -65,6 +65,7 @@ class EpisodeStats:
     env_steps: int  # all steps played, noiseless archive episodes included
     scored_returns: np.ndarray  # (n_actors,) the returns that went to the archive
     scored_reached_goal: np.ndarray  # (n_actors,) bool
+    rollout_s: float = 0.0  # wall time of the rollout (the slowest evaluator's)
 
     @staticmethod
     def concatenate(parts: list[EpisodeStats]) -> EpisodeStats:
@@ -74,6 +75,7 @@ class EpisodeStats:
             env_steps=sum(p.env_steps for p in parts),
             scored_returns=np.concatenate([p.scored_returns for p in parts]),
             scored_reached_goal=np.concatenate([p.scored_reached_goal for p in parts]),
+            rollout_s=max(p.rollout_s for p in parts),
         )
 
 
@@ -115,6 +117,7 @@ class Learner:
     ) -> tuple[np.ndarray, dict[str, float]]:
         """``n_steps`` population gradient steps; the novelty rewards of all of them in one k-NN
         query against the archive's outcomes, frozen for the phase."""
+        started = time.perf_counter()
         idx = self.buffer.sample_indices(self.rng, n_steps, self.cfg.td3.batch_size)
         batch = self.buffer.get(idx)
         rewards_d = self._novelty_of_outcomes(batch.outcomes, archive_outcomes)
@@ -122,6 +125,7 @@ class Learner:
         losses = self.learner.update(
             batch.obs, batch.actions, batch.rewards, rewards_d, batch.next_obs, batch.terminated
         )
+        losses["time/update_s"] = time.perf_counter() - started
         return self.learner.actor_params(), losses
 
     def add(self, *parts: Episodes) -> int:
@@ -155,6 +159,7 @@ class Evaluator:
         """Actors ``params[start:stop]`` play one episode each. Returns (episodes for the replay
         buffer, episodes whose return and outcome go to the archive, their stats); the two are
         the same unless ``rollout.archive_episode = "noiseless"``."""
+        started = time.perf_counter()
         info, r = self.info, self.cfg.rollout
         actors = BatchedActors(
             params[start:stop], info.obs_dim, info.action_dim, self.cfg.td3.actor_hidden
@@ -172,6 +177,7 @@ class Evaluator:
             transitions.env_steps,
             scored.returns,
             scored.reached_goal,
+            time.perf_counter() - started,
         )
         return transitions, scored, stats
 
@@ -187,15 +193,19 @@ class ArchiveKeeper:
         param_dim = actor_param_dim(info.obs_dim, info.action_dim, cfg.td3.actor_hidden)
         self.archive = Archive(cfg.archive, info.outcome_dim, param_dim)
         self.rng = np.random.default_rng(seeds.selection)
+        self._busy_s = 0.0  # time spent in select and add since the last stats()
 
     def _scores(self) -> np.ndarray:
         return np.stack([self.archive.quality, self.archive.member_novelty()], axis=1)
 
     def select(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """N members from the Pareto fronts of (quality, novelty): their params and ids."""
+        started = time.perf_counter()
         chosen = select_generation(self._scores(), n, self.rng)
         # select_generation shuffles, so dealing roles by position gives each role random members.
-        return self.archive.params(chosen), self.archive.ids[chosen].copy()
+        out = self.archive.params(chosen), self.archive.ids[chosen].copy()
+        self._busy_s += time.perf_counter() - started
+        return out
 
     def outcomes(self) -> np.ndarray:
         return self.archive.outcomes.copy()
@@ -213,7 +223,9 @@ class ArchiveKeeper:
         return self.archive.add_batch(params, quality, ep.returns, ep.final_outcomes, iteration)
 
     def stats(self) -> dict[str, float]:
-        """Archive metrics of the iteration."""
+        """Archive metrics of the iteration, and the time spent in select and add since the
+        last call (``time/archive_s``)."""
+        started = time.perf_counter()
         out = {
             "archive/size": float(len(self.archive)),
             "archive/coverage": coverage(self.archive.outcomes, self.info.outcome_bounds),
@@ -223,6 +235,8 @@ class ArchiveKeeper:
             out["pareto/front_size"] = float(
                 len(nondominated_fronts(self._scores(), max_count=1)[0])
             )
+        out["time/archive_s"] = self._busy_s + time.perf_counter() - started
+        self._busy_s = 0.0
         return out
 
 
@@ -354,21 +368,31 @@ class QDRL:
             self.goal_reached_at = self.env_steps
         return statuses, stats
 
-    def report(self, statuses, stats: EpisodeStats, losses, times: dict[str, float]):
-        """Step 5: the iteration's metrics."""
+    def report(self, statuses, stats: EpisodeStats, losses, iteration_s: float):
+        """Step 5: the iteration's metrics. Phase times are measured where the phases run;
+        ``time/overhead_s`` is the rest of the iteration's wall time (transfers, the driver)."""
         p = self.parts
         statuses = np.asarray(p.get(statuses))
+        losses = dict(p.get(losses))
+        archive = p.get(p.call(p.archive, "stats"))
+        times = {
+            "time/update_s": losses.pop("time/update_s", 0.0),
+            "time/rollout_s": stats.rollout_s,
+            "time/archive_s": archive.pop("time/archive_s"),
+        }
+        times["time/overhead_s"] = max(0.0, iteration_s - sum(times.values()))
+        times["time/iteration_s"] = iteration_s
         metrics = {
             "return/best": float(stats.scored_returns.max()),
             "return/mean": float(stats.scored_returns.mean()),
             "return/best_so_far": self.best_return,
             "goal/episodes_in_goal": float(stats.scored_reached_goal.sum()),
-            **p.get(p.call(p.archive, "stats")),
+            **archive,
             "archive/added_new": float((statuses == AddStatus.NEW).sum()),
             "archive/improved": float((statuses == AddStatus.IMPROVE_EXISTING).sum()),
             "gradient_steps": float(self.gradient_steps),
-            **p.get(losses),
-            **{f"time/{k}_s": v for k, v in times.items()},
+            **losses,
+            **times,
         }
         return IterationReport(self.iteration, self.env_steps, self.gradient_steps, metrics)
 
@@ -384,50 +408,20 @@ def train(
 ) -> QDRL:
     """Algorithm 2: evaluate the initial population, then select, update, evaluate, store, report
     until ``max_env_steps`` env steps have been played, or until ``on_iteration`` returns True."""
-    clock = _Clock()
     if algo.iteration == 0:
-        with clock("rollout"):
-            transitions, scored, stats = algo.evaluate(algo.generation)
-        with clock("archive"):
-            statuses, stats = algo.store(algo.generation, transitions, scored, stats)
-        if on_iteration(algo.report(statuses, stats, {}, clock.pop())):
+        started = time.perf_counter()
+        transitions, scored, stats = algo.evaluate(algo.generation)
+        statuses, stats = algo.store(algo.generation, transitions, scored, stats)
+        if on_iteration(algo.report(statuses, stats, {}, time.perf_counter() - started)):
             return algo
     while algo.env_steps < max_env_steps:
+        started = time.perf_counter()
         algo.iteration += 1
-        with clock("archive"):
-            generation = algo.select()  # 1. select
-        with clock("update"):
-            generation, losses = algo.update(generation)  # 2. update
-        with clock("rollout"):
-            transitions, scored, stats = algo.evaluate(generation)  # 3. evaluate
-        with clock("archive"):
-            statuses, stats = algo.store(generation, transitions, scored, stats)  # 4. store
-        if on_iteration(algo.report(statuses, stats, losses, clock.pop())):  # 5. report
+        generation = algo.select()  # 1. select
+        generation, losses = algo.update(generation)  # 2. update
+        transitions, scored, stats = algo.evaluate(generation)  # 3. evaluate
+        statuses, stats = algo.store(generation, transitions, scored, stats)  # 4. store
+        report = algo.report(statuses, stats, losses, time.perf_counter() - started)  # 5. report
+        if on_iteration(report):
             break
     return algo
-
-
-class _Clock:
-    """Wall time per phase of an iteration."""
-
-    def __init__(self):
-        self.times: dict[str, float] = {}
-        self._start = time.perf_counter()
-        self._phase = ""
-
-    def __call__(self, phase: str) -> _Clock:
-        self._phase = phase
-        return self
-
-    def __enter__(self) -> None:
-        self._t0 = time.perf_counter()
-
-    def __exit__(self, *exc) -> None:
-        self.times[self._phase] = self.times.get(self._phase, 0.0) + time.perf_counter() - self._t0
-
-    def pop(self) -> dict[str, float]:
-        times = {"update": 0.0, "rollout": 0.0, "archive": 0.0, **self.times}
-        now = time.perf_counter()
-        times["iteration"] = now - self._start
-        self._start, self.times = now, {}
-        return times
