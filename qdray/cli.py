@@ -86,53 +86,92 @@ def run_experiment(
     output_dir: Path | None = None,
     stop_at_goal: bool = False,
     address: str | None = None,
+    resume: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Runs one experiment in this process and returns its summary."""
+    """Runs one experiment (or, with ``resume``, a checkpoint's run onwards) and returns its
+    summary. The MLflow run, progress lines, checkpoints and outputs are handled here; the
+    algorithm is :func:`qdray.loop.train`."""
     import torch
 
-    from qdray.loop import QDRL, train
+    from qdray.checkpoint import save_checkpoint
+    from qdray.config import to_toml
+    from qdray.loop import QDRL, RunSeeds, train
     from qdray.tracking import Tracker
 
     torch.set_num_threads(cfg.runtime.torch_threads)
     tracker = Tracker(cfg) if cfg.tracking.enabled else None
-    run_id = tracker.start() if tracker else None
+    if tracker and resume and resume.get("mlflow_run_id"):
+        run_id = tracker.resume(resume["mlflow_run_id"])
+    else:
+        run_id = tracker.start() if tracker else None
+    run_name = run_id or f"{cfg.qdrl.variant}-seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    checkpoint_dir = (
+        Path(resume["checkpoint_dir"]) if resume else Path(cfg.checkpoint.dir).resolve() / run_name
+    )
+    if tracker and not resume:
+        tracker.set_tag("checkpoint_dir", str(checkpoint_dir))
     progress = None if quiet else Progress(cfg.qdrl.max_env_steps)
     t0 = time.perf_counter()
+    wall_before = resume["wall_s"] if resume else 0.0
+
+    parts = None
+    if cfg.runtime.backend == "ray":
+        from qdray.distributed import RayParts, init_ray
+
+        init_ray(address)
+        parts = RayParts(cfg, RunSeeds(cfg.seed))
+    algo = QDRL(cfg, parts)
+    if resume:
+        algo.load_state_dict(resume["state"])
+
+    def checkpoint() -> Path:
+        return save_checkpoint(
+            checkpoint_dir,
+            {
+                "config": to_toml(cfg),
+                "mlflow_run_id": run_id,
+                "wall_s": wall_before + time.perf_counter() - t0,
+                "state": algo.state_dict(),
+            },
+        )
 
     def on_iteration(report) -> bool:
         if tracker:
             tracker.log_iteration(report.env_steps, report.metrics, report.iteration)
         if progress:
             progress(report)
+        every = cfg.checkpoint.every
+        if every and report.iteration % every == 0 and report.iteration > 0:
+            checkpoint()
         return stop_at_goal and algo.goal_reached_at is not None
 
-    parts = None
-    if cfg.runtime.backend == "ray":
-        from qdray.distributed import RayParts, init_ray
-        from qdray.loop import RunSeeds
-
-        init_ray(address)
-        parts = RayParts(cfg, RunSeeds(cfg.seed))
-    algo = QDRL(cfg, parts)
     try:
         train(algo, cfg.qdrl.max_env_steps, on_iteration)
-    except BaseException:
+    except BaseException as err:
         if tracker:
             tracker.finish(
-                None, status="KILLED" if sys.exc_info()[0] is KeyboardInterrupt else "FAILED"
+                None, status="KILLED" if isinstance(err, KeyboardInterrupt) else "FAILED"
+            )
+        if (checkpoint_dir / "checkpoint.pt").exists():
+            print(
+                f"qdray: the run stopped; its last checkpoint is in {checkpoint_dir}: "
+                f"qdray resume {checkpoint_dir}",
+                file=sys.stderr,
             )
         raise
+    final = checkpoint()
     summary = {
         "env_steps": algo.env_steps,
         "best_return": algo.best_return,
         "goal_reached_at": algo.goal_reached_at,
-        "wall_s": round(time.perf_counter() - t0, 3),
+        "wall_s": round(wall_before + time.perf_counter() - t0, 3),
         "mlflow_run_id": run_id,
         "iterations": algo.iteration,
         "gradient_steps": algo.gradient_steps,
         "archive_size": len(algo.archive),
         "variant": cfg.qdrl.variant,
         "seed": cfg.seed,
+        "checkpoint": str(final),
     }
     if output_dir is not None or tracker:
         import tempfile
@@ -162,7 +201,14 @@ def _print_summary(summary: dict[str, Any]) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config, args.set, seed=args.seed, qdrl__max_env_steps=args.max_env_steps)
+    cfg = load_config(
+        args.config,
+        args.set,
+        seed=args.seed,
+        qdrl__max_env_steps=args.max_env_steps,
+        runtime__workers=args.workers,
+        runtime__backend="local" if args.local else None,
+    )
     summary = run_experiment(
         cfg,
         Path(args.summary) if args.summary else None,
@@ -170,6 +216,43 @@ def _cmd_run(args: argparse.Namespace) -> int:
         output_dir=Path(args.out) if args.out else None,
         stop_at_goal=args.stop_at_goal,
         address=args.address,
+    )
+    _print_summary(summary)
+    return 0
+
+
+def _cmd_resume(args: argparse.Namespace) -> int:
+    from qdray.checkpoint import find_checkpoint, load_checkpoint
+    from qdray.config import load_config_text
+
+    where = Path(args.run)
+    if not where.exists():  # an MLflow run id: its checkpoint folder is a tag of the run
+        from mlflow.tracking import MlflowClient
+
+        from qdray.tracking import tracking_uri
+
+        try:
+            tags = MlflowClient(tracking_uri=tracking_uri()).get_run(args.run).data.tags
+        except Exception:
+            raise ConfigError(
+                f"{args.run}: neither a checkpoint folder nor an MLflow run id"
+            ) from None
+        where = Path(tags.get("checkpoint_dir", ""))
+    try:
+        path = find_checkpoint(where)
+    except FileNotFoundError as err:
+        raise ConfigError(str(err)) from None
+    saved = load_checkpoint(path)
+    cfg = load_config_text(saved["config"])
+    if args.max_env_steps is not None:
+        cfg.qdrl.max_env_steps = args.max_env_steps
+    resume = {**saved, "checkpoint_dir": str(path.parent)}
+    summary = run_experiment(
+        cfg,
+        Path(args.summary) if args.summary else None,
+        quiet=args.quiet,
+        address=args.address,
+        resume=resume,
     )
     _print_summary(summary)
     return 0
@@ -223,6 +306,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--out", metavar="DIR", help="also write archive.csv and coverage.png here")
     run.set_defaults(func=_cmd_run)
+
+    resume = sub.add_parser("resume", help="continue a run from its last checkpoint")
+    resume.add_argument("run", help="a checkpoint folder, or the run's MLflow run id")
+    resume.add_argument("--max-env-steps", type=int, help="a new env-step budget")
+    resume.add_argument("--summary", metavar="FILE", help="also write the summary as JSON")
+    resume.add_argument("--address", help="Ray cluster to join")
+    resume.add_argument("--quiet", action="store_true", help="no progress lines")
+    resume.set_defaults(func=_cmd_resume)
 
     keys = sub.add_parser("keys", help="list every config key with its default and help")
     keys.set_defaults(func=_cmd_keys)

@@ -119,6 +119,15 @@ class TrackingConfig:
     flush_every_s: float = _help("seconds between metric flushes to the store", default=5.0)
 
 
+@dataclass
+class CheckpointConfig:
+    every: int = _help("iterations between checkpoints; 0: only at the end", default=10)
+    dir: str = _help(
+        "folder for checkpoints, one subfolder per run (relative paths: to the working folder)",
+        default="checkpoints",
+    )
+
+
 BACKENDS = ("ray", "local")
 
 
@@ -149,6 +158,7 @@ class ExperimentConfig:
     archive: ArchiveConfig = field(default_factory=ArchiveConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
 
     @property
     def variant(self) -> Variant:
@@ -276,6 +286,7 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     _check_positive("archive.k", cfg.archive.k)
     _check_positive("runtime.torch_threads", cfg.runtime.torch_threads)
     _check_choice("runtime.backend", cfg.runtime.backend, BACKENDS)
+    _check_positive("checkpoint.every", cfg.checkpoint.every, strict=False)
     if not 1 <= cfg.runtime.workers <= cfg.qdrl.n_actors:
         raise ConfigError(
             f"runtime.workers: must be in 1..qdrl.n_actors ({cfg.qdrl.n_actors}), "
@@ -309,6 +320,11 @@ def _set_nested(data: dict[str, Any], path: list[str], value: Any) -> None:
             raise ConfigError(f"{'.'.join(path)}: '{part}' is not a table")
         node = child
     node[path[-1]] = value
+
+
+def load_config_text(text: str) -> ExperimentConfig:
+    """A config from TOML text (a checkpoint's copy of its run's config)."""
+    return validate(_build(ExperimentConfig, tomllib.loads(text)))
 
 
 def load_config(

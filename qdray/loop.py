@@ -128,6 +128,18 @@ class Learner:
         losses["time/update_s"] = time.perf_counter() - started
         return self.learner.actor_params(), losses
 
+    def state_dict(self) -> dict:
+        return {
+            "learner": self.learner.state_dict(),
+            "buffer": self.buffer.state_dict(),
+            "rng": self.rng.bit_generator.state,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.learner.load_state_dict(state["learner"])
+        self.buffer.load_state_dict(state["buffer"])
+        self.rng.bit_generator.state = state["rng"]
+
     def add(self, *parts: Episodes) -> int:
         """Stores the transitions of the given rollouts; returns the buffer's size."""
         for ep in parts:
@@ -152,6 +164,12 @@ class Evaluator:
         kwargs = {"reward_type": cfg.env.reward} if cfg.env.id == "qdray/PointMaze-v0" else {}
         self.env = make_vec(cfg.env.id, num_envs, **kwargs)
         self.rng = np.random.default_rng(seed)
+
+    def state_dict(self) -> dict:
+        return {"rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.rng.bit_generator.state = state["rng"]
 
     def evaluate(
         self, params: np.ndarray, start: int = 0, stop: int | None = None
@@ -212,6 +230,13 @@ class ArchiveKeeper:
 
     def snapshot(self) -> Archive:
         return self.archive
+
+    def state_dict(self) -> dict:
+        return {"archive": self.archive.state_dict(), "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.archive.load_state_dict(state["archive"])
+        self.rng.bit_generator.state = state["rng"]
 
     def add(self, params: np.ndarray, iteration: int, *scored: Episodes) -> list[AddStatus]:
         """(params, quality, return, final outcome) of each actor; ``scored`` are the rollouts of
@@ -396,6 +421,56 @@ class QDRL:
         }
         return IterationReport(self.iteration, self.env_steps, self.gradient_steps, metrics)
 
+    # --- checkpoints -------------------------------------------------------------------------
+
+    _COUNTERS = (
+        "iteration",
+        "env_steps",
+        "gradient_steps",
+        "last_eval_steps",
+        "best_return",
+        "goal_reached_at",
+    )
+
+    def state_dict(self) -> dict:
+        """Everything the run needs to go on: counters, the generation, and the state of every
+        part (archive, replay buffer, critics and their optimiser, RNG states)."""
+        p = self.parts
+        states = p.get([p.call(p.learner, "state_dict"), p.call(p.archive, "state_dict")])
+        workers = p.get([p.call(w, "state_dict") for w in p.evaluators])
+        return {
+            "counters": {k: getattr(self, k) for k in self._COUNTERS},
+            "generation": {
+                "params": self.generation_params(),
+                "roles": self.generation.roles,
+                "parents": np.asarray(p.get(self.generation.parents)),
+            },
+            "learner": states[0],
+            "archive": states[1],
+            "evaluators": workers,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        p = self.parts
+        if len(state["evaluators"]) != len(p.evaluators):
+            raise ValueError(
+                f"the checkpoint has {len(state['evaluators'])} policy workers, this run "
+                f"{len(p.evaluators)}: resume with the same runtime.workers"
+            )
+        for k, v in state["counters"].items():
+            setattr(self, k, v)
+        g = state["generation"]
+        self.generation = Generation(g["params"], g["roles"], g["parents"])
+        calls = [
+            p.call(p.learner, "load_state_dict", state["learner"]),
+            p.call(p.archive, "load_state_dict", state["archive"]),
+        ]
+        calls += [
+            p.call(w, "load_state_dict", s)
+            for w, s in zip(p.evaluators, state["evaluators"], strict=True)
+        ]
+        p.get(calls)
+
     def generation_params(self) -> np.ndarray:
         """The current generation's parameters, fetched if they live in an actor."""
         return self.parts.get(self.generation.params)
@@ -408,7 +483,7 @@ def train(
 ) -> QDRL:
     """Algorithm 2: evaluate the initial population, then select, update, evaluate, store, report
     until ``max_env_steps`` env steps have been played, or until ``on_iteration`` returns True."""
-    if algo.iteration == 0:
+    if algo.env_steps == 0:  # a resumed run has played its initial episodes already
         started = time.perf_counter()
         transitions, scored, stats = algo.evaluate(algo.generation)
         statuses, stats = algo.store(algo.generation, transitions, scored, stats)

@@ -107,6 +107,22 @@ class Tracker:
         self.log_text(to_toml(c), "config.toml")
         return self.run_id
 
+    def resume(self, run_id: str) -> str:
+        """Logs into an existing run (a resumed one) from now on."""
+        from mlflow.tracking import MlflowClient
+
+        self.client = MlflowClient(tracking_uri=self.uri)
+        try:
+            self.client.get_run(run_id)
+        except Exception as err:
+            raise TrackingError(f"MLflow run {run_id} in {self.uri}: {err}") from None
+        self.client.update_run(run_id, status="RUNNING")
+        self.run_id = run_id
+        return run_id
+
+    def set_tag(self, key: str, value: str) -> None:
+        self.client.set_tag(self.run_id, key, value)
+
     def log_iteration(self, env_steps: int, metrics: dict[str, float], iteration: int) -> None:
         from mlflow.entities import Metric
 
