@@ -8,7 +8,7 @@ BIN := $(VENV)/bin
 CONFIG ?= experiments/point_maze/qd-td3.toml
 SEED ?= 0
 
-.PHONY: help install run smoke test lint format bench point-maze-seeds clean
+.PHONY: help install run smoke test lint format bench point-maze-seeds ray-start ray-stop submit clean
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-22s %s\n", $$1, $$2}'
@@ -42,6 +42,24 @@ format: install  ## ruff format
 bench: install  ## the learner benchmark against Stable-Baselines3 (installs the bench extra)
 	$(BIN)/pip install -q -e ".[bench]"
 	$(BIN)/qdray bench learner
+
+# A local Ray head, the way a cluster's head is started; servers listen on 127.0.0.1 and Ray's
+# token authentication (~/.ray/auth_token) stays on.
+RAY_PORT ?= 6379
+RAY_DASHBOARD_PORT ?= 8265
+RAY_JOBS ?= http://127.0.0.1:$(RAY_DASHBOARD_PORT)
+
+ray-start: install  ## start a local Ray head (then: make submit, or ray job submit)
+	$(BIN)/ray start --head --port=$(RAY_PORT) --node-ip-address=127.0.0.1 \
+	  --dashboard-host=127.0.0.1 --dashboard-port=$(RAY_DASHBOARD_PORT) --disable-usage-stats
+
+ray-stop: install  ## stop the local Ray head
+	$(BIN)/ray stop
+
+submit: install  ## the main job through `ray job submit` to RAY_JOBS (CONFIG=, SEED=)
+	$(BIN)/ray job submit --address $(RAY_JOBS) --working-dir . \
+	  --runtime-env-json '{"env_vars": {"MLFLOW_TRACKING_URI": "sqlite:///$(CURDIR)/mlflow.db"}}' \
+	  -- $(CURDIR)/$(BIN)/python -m qdray.cli run $(CONFIG) --seed $(SEED)
 
 SEEDS ?= 0 1 2 3 4
 VARIANTS ?= qd-td3 d-td3-pareto d-td3 q-td3-pareto q-td3
