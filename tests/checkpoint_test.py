@@ -21,20 +21,70 @@ def workdir(tmp_path, monkeypatch):
 
 
 def test_resumed_run_matches_the_uninterrupted_one(workdir):
-    assert main(["run", str(SMOKE), *LOCAL, "--max-env-steps", "8000", "--summary", "full.json", "--quiet"]) == 0
-    assert main(["run", str(SMOKE), *LOCAL, "--max-env-steps", "4000", "--summary", "part.json", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "run",
+                str(SMOKE),
+                *LOCAL,
+                "--max-env-steps",
+                "8000",
+                "--summary",
+                "full.json",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "run",
+                str(SMOKE),
+                *LOCAL,
+                "--max-env-steps",
+                "4000",
+                "--summary",
+                "part.json",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     part = json.loads((workdir / "part.json").read_text())
     full = json.loads((workdir / "full.json").read_text())
     # Resume by MLflow run id: the checkpoint folder is found through the run's tag.
-    assert main(["resume", part["mlflow_run_id"], "--max-env-steps", "8000", "--summary", "resumed.json", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "resume",
+                part["mlflow_run_id"],
+                "--max-env-steps",
+                "8000",
+                "--summary",
+                "resumed.json",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     resumed = json.loads((workdir / "resumed.json").read_text())
     assert resumed["mlflow_run_id"] == part["mlflow_run_id"]  # logged into the same run
-    for key in ("env_steps", "best_return", "goal_reached_at", "iterations", "gradient_steps", "archive_size"):
+    for key in (
+        "env_steps",
+        "best_return",
+        "goal_reached_at",
+        "iterations",
+        "gradient_steps",
+        "archive_size",
+    ):
         assert resumed[key] == full[key], key
     a = load_checkpoint(Path(full["checkpoint"]).parent)["state"]
     b = load_checkpoint(Path(resumed["checkpoint"]).parent)["state"]
     np.testing.assert_array_equal(a["generation"]["params"], b["generation"]["params"])
-    np.testing.assert_array_equal(a["archive"]["archive"]["outcomes"], b["archive"]["archive"]["outcomes"])
+    np.testing.assert_array_equal(
+        a["archive"]["archive"]["outcomes"], b["archive"]["archive"]["outcomes"]
+    )
 
     from mlflow.tracking import MlflowClient
 

@@ -62,3 +62,45 @@ def test_resources_fit_the_cluster(cpus, workers):
     total = plan["parameter_server"] + plan["archive"] + workers * plan["worker"]
     assert total <= cpus + 1e-9
     assert min(plan.values()) > 0
+
+
+def test_a_killed_policy_worker_is_restarted_and_its_episodes_played_again():
+    cfg = load_config(SMOKE, ["qdrl.max_env_steps=4000", "runtime.workers=2"])
+    parts = RayParts(cfg, RunSeeds(cfg.seed))
+    algo = QDRL(cfg, parts)
+    train(algo, 1600)  # the initial episodes and an iteration
+    before = algo.env_steps
+    generation = algo.select()
+    generation, losses = algo.update(generation)
+    transitions, scored, stats = algo.evaluate(generation)
+    victim = parts.evaluators[0]
+    ray.kill(victim, no_restart=False)  # mid-iteration: its rollout is in flight or queued
+    statuses, stats = algo.store(generation, transitions, scored, stats)
+    assert len(stats.scored_returns) == cfg.qdrl.n_actors  # every actor's episode came back
+    assert algo.env_steps > before
+    algo.iteration += 1
+    train(algo, 4000)
+    assert algo.env_steps >= 4000
+    buffer_size = ray.get(parts.learner.add.remote())  # adding nothing returns the size
+    assert buffer_size == algo.env_steps  # nothing lost, nothing stored twice
+    parts.shutdown()
+
+
+def test_a_dead_parameter_server_ends_the_run_with_a_clear_error(tmp_path, monkeypatch, capsys):
+    from qdray.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    import qdray.distributed.runtime as runtime
+
+    original = runtime.RayParts.__init__
+
+    def doomed(self, cfg, seeds):
+        original(self, cfg, seeds)
+        ray.kill(self.learner, no_restart=True)
+
+    monkeypatch.setattr(runtime.RayParts, "__init__", doomed)
+    rc = main(["run", str(SMOKE), "--max-env-steps", "2400", "--quiet"])
+    assert rc == 1
+    err = capsys.readouterr().err
+    assert "a Ray actor of the run failed" in err

@@ -17,10 +17,21 @@ GCS_PORT, DASHBOARD_PORT = "6391", "8276"
 def head():
     env = {**os.environ, "PATH": f"{BIN}:{os.environ['PATH']}"}
     subprocess.run(
-        [BIN / "ray", "start", "--head", f"--port={GCS_PORT}", "--node-ip-address=127.0.0.1",
-         "--dashboard-host=127.0.0.1", f"--dashboard-port={DASHBOARD_PORT}", "--num-cpus=2",
-         "--disable-usage-stats"],
-        check=True, capture_output=True, env=env, timeout=180,
+        [
+            BIN / "ray",
+            "start",
+            "--head",
+            f"--port={GCS_PORT}",
+            "--node-ip-address=127.0.0.1",
+            "--dashboard-host=127.0.0.1",
+            f"--dashboard-port={DASHBOARD_PORT}",
+            "--num-cpus=2",
+            "--disable-usage-stats",
+        ],
+        check=True,
+        capture_output=True,
+        env=env,
+        timeout=180,
     )
     yield env
     subprocess.run([BIN / "ray", "stop", "--force"], capture_output=True, env=env, timeout=120)
@@ -31,11 +42,33 @@ def test_submitted_run_succeeds_and_logs_to_mlflow(head, tmp_path):
     summary = tmp_path / "summary.json"
     runtime_env = {"env_vars": {"MLFLOW_TRACKING_URI": f"sqlite:///{store}"}}
     out = subprocess.run(
-        [BIN / "ray", "job", "submit", "--address", f"http://127.0.0.1:{DASHBOARD_PORT}",
-         "--working-dir", str(ROOT), "--runtime-env-json", json.dumps(runtime_env), "--",
-         str(BIN / "python"), "-m", "qdray.cli", "run", "experiments/point_maze/smoke.toml",
-         "--max-env-steps", "2400", "--summary", str(summary), "--quiet"],
-        capture_output=True, text=True, env=head, timeout=900, cwd=ROOT,
+        [
+            BIN / "ray",
+            "job",
+            "submit",
+            "--address",
+            f"http://127.0.0.1:{DASHBOARD_PORT}",
+            "--working-dir",
+            str(ROOT),
+            "--runtime-env-json",
+            json.dumps(runtime_env),
+            "--",
+            str(BIN / "python"),
+            "-m",
+            "qdray.cli",
+            "run",
+            "experiments/point_maze/smoke.toml",
+            "--max-env-steps",
+            "2400",
+            "--summary",
+            str(summary),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        env=head,
+        timeout=900,
+        cwd=ROOT,
     )
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     assert "succeeded" in out.stdout + out.stderr
