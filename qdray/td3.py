@@ -288,8 +288,10 @@ class BatchedActors:
         if params.ndim != 2 or params.shape[1] != p:
             raise ValueError(f"params: expected shape (n, {p}), got {params.shape}")
         self.n_actors, self.obs_dim, self.action_dim = params.shape[0], obs_dim, action_dim
-        flat = torch.from_numpy(np.ascontiguousarray(params, dtype=np.float32))
-        self._layers = unflatten_layers(flat, sizes)
+        flat = np.ascontiguousarray(params, dtype=np.float32)
+        if not flat.flags.writeable:  # e.g. fetched from Ray's object store; torch wants to own it
+            flat = flat.copy()
+        self._layers = unflatten_layers(torch.from_numpy(flat), sizes)
         # One output buffer per layer, reused by every call (act runs once per env step).
         self._buffers = [torch.empty(self.n_actors, 1, out) for _, out in sizes]
         self._actions = self._buffers[-1].numpy().reshape(self.n_actors, action_dim)
