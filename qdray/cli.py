@@ -93,9 +93,7 @@ def run_experiment(
     algorithm is :func:`qdray.loop.train`."""
     import torch
 
-    from qdray.checkpoint import save_checkpoint
-    from qdray.config import to_toml
-    from qdray.loop import QDRL, RunSeeds, train
+    from qdray.loop import RunSeeds
     from qdray.tracking import Tracker
 
     torch.set_num_threads(cfg.runtime.torch_threads)
@@ -110,16 +108,55 @@ def run_experiment(
     )
     if tracker and not resume:
         tracker.set_tag("checkpoint_dir", str(checkpoint_dir))
-    progress = None if quiet else Progress(cfg.qdrl.max_env_steps)
-    t0 = time.perf_counter()
-    wall_before = resume["wall_s"] if resume else 0.0
 
     parts = None
+    connected = False
     if cfg.runtime.backend == "ray":
         from qdray.distributed import RayParts, init_ray
 
-        init_ray(address)
+        connected = init_ray(address)
         parts = RayParts(cfg, RunSeeds(cfg.seed))
+    try:
+        return _run(
+            cfg,
+            parts,
+            tracker,
+            run_id,
+            checkpoint_dir,
+            resume,
+            summary_path,
+            quiet,
+            output_dir,
+            stop_at_goal,
+        )
+    finally:
+        if parts is not None:
+            import ray
+
+            parts.shutdown()
+            if connected:
+                ray.shutdown()
+
+
+def _run(
+    cfg,
+    parts,
+    tracker,
+    run_id,
+    checkpoint_dir,
+    resume,
+    summary_path,
+    quiet,
+    output_dir,
+    stop_at_goal,
+) -> dict[str, Any]:
+    from qdray.checkpoint import save_checkpoint
+    from qdray.config import to_toml
+    from qdray.loop import QDRL, train
+
+    progress = None if quiet else Progress(cfg.qdrl.max_env_steps)
+    t0 = time.perf_counter()
+    wall_before = resume["wall_s"] if resume else 0.0
     algo = QDRL(cfg, parts)
     if resume:
         algo.load_state_dict(resume["state"])

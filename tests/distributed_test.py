@@ -16,6 +16,8 @@ SMOKE = Path(__file__).resolve().parents[1] / "experiments" / "point_maze" / "sm
 
 @pytest.fixture(scope="module", autouse=True)
 def cluster():
+    if ray.is_initialized():
+        ray.shutdown()
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield
     ray.shutdown()

@@ -35,16 +35,18 @@ PolicyWorker = ray.remote(_PolicyWorker)
 ArchiveActor = ray.remote(ArchiveKeeper)
 
 
-def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
+def init_ray(address: str | None = None, num_cpus: int | None = None) -> bool:
     """Joins the cluster at ``address`` (or ``RAY_ADDRESS``), else starts an embedded local Ray.
-    Inside a Ray job (``ray job submit``) the job's cluster is joined."""
+    Inside a Ray job (``ray job submit``) the job's cluster is joined. Returns whether this call
+    connected (so the caller knows to disconnect)."""
     if ray.is_initialized():
-        return
+        return False
     kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
     if address or os.environ.get("RAY_ADDRESS"):
         ray.init(address=address or os.environ["RAY_ADDRESS"])
     else:
         ray.init(num_cpus=num_cpus, **kwargs)
+    return True
 
 
 def plan_resources(total_cpus: float, n_workers: int) -> dict[str, float]:
