@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -79,13 +81,20 @@ def write_outputs(algo, directory: Path) -> list[Path]:
     return [csv, png]
 
 
+@dataclass
+class RunOptions:
+    """How a run is watched and recorded (the algorithm's settings are in the config)."""
+
+    summary_path: Path | None = None  # also write the summary as JSON here
+    quiet: bool = False  # no progress lines
+    output_dir: Path | None = None  # also write archive.csv and coverage.png here
+    stop_at_goal: bool = False  # end at the first episode that reaches the goal
+    address: str | None = None  # Ray cluster to join (else RAY_ADDRESS, else embedded)
+
+
 def run_experiment(
     cfg: ExperimentConfig,
-    summary_path: Path | None = None,
-    quiet: bool = False,
-    output_dir: Path | None = None,
-    stop_at_goal: bool = False,
-    address: str | None = None,
+    options: RunOptions | None = None,
     resume: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Runs one experiment (or, with ``resume``, a checkpoint's run onwards) and returns its
@@ -93,8 +102,9 @@ def run_experiment(
     algorithm is :func:`qdray.loop.train`."""
     import torch
 
-    from qdray.loop import RunSeeds
     from qdray.tracking import Tracker
+
+    options = options or RunOptions()
 
     torch.set_num_threads(cfg.runtime.torch_threads)
     tracker = Tracker(cfg) if cfg.tracking.enabled else None
@@ -109,52 +119,47 @@ def run_experiment(
     if tracker and not resume:
         tracker.set_tag("checkpoint_dir", str(checkpoint_dir))
 
-    parts = None
-    connected = False
-    if cfg.runtime.backend == "ray":
-        from qdray.distributed import RayParts, init_ray
+    with _parts_for(cfg, options.address) as parts:
+        return _train_and_record(cfg, options, parts, tracker, checkpoint_dir, resume)
 
-        connected = init_ray(address)
-        parts = RayParts(cfg, RunSeeds(cfg.seed))
+
+@contextlib.contextmanager
+def _parts_for(cfg: ExperimentConfig, address: str | None):
+    """The run's Ray actors (None for the local backend), released when the run ends; an
+    embedded Ray started here is shut down too."""
+    if cfg.runtime.backend != "ray":
+        yield None
+        return
+    import ray
+
+    from qdray.distributed import RayParts, init_ray
+    from qdray.loop import RunSeeds
+
+    connected = init_ray(address)
+    parts = RayParts(cfg, RunSeeds(cfg.seed))
     try:
-        return _run(
-            cfg,
-            parts,
-            tracker,
-            run_id,
-            checkpoint_dir,
-            resume,
-            summary_path,
-            quiet,
-            output_dir,
-            stop_at_goal,
-        )
+        yield parts
     finally:
-        if parts is not None:
-            import ray
-
-            parts.shutdown()
-            if connected:
-                ray.shutdown()
+        parts.shutdown()
+        if connected:
+            ray.shutdown()
 
 
-def _run(
-    cfg,
+def _train_and_record(
+    cfg: ExperimentConfig,
+    options: RunOptions,
     parts,
     tracker,
-    run_id,
-    checkpoint_dir,
-    resume,
-    summary_path,
-    quiet,
-    output_dir,
-    stop_at_goal,
+    checkpoint_dir: Path,
+    resume: dict[str, Any] | None,
 ) -> dict[str, Any]:
+    """Trains, with progress lines, MLflow metrics, checkpoints, outputs and the summary."""
     from qdray.checkpoint import save_checkpoint
     from qdray.config import to_toml
     from qdray.loop import QDRL, train
 
-    progress = None if quiet else Progress(cfg.qdrl.max_env_steps)
+    run_id = tracker.run_id if tracker else None
+    progress = None if options.quiet else Progress(cfg.qdrl.max_env_steps)
     t0 = time.perf_counter()
     wall_before = resume["wall_s"] if resume else 0.0
     algo = QDRL(cfg, parts)
@@ -180,7 +185,7 @@ def _run(
         every = cfg.checkpoint.every
         if every and report.iteration % every == 0 and report.iteration > 0:
             checkpoint()
-        return stop_at_goal and algo.goal_reached_at is not None
+        return options.stop_at_goal and algo.goal_reached_at is not None
 
     try:
         train(algo, cfg.qdrl.max_env_steps, on_iteration)
@@ -210,19 +215,19 @@ def _run(
         "seed": cfg.seed,
         "checkpoint": str(final),
     }
-    if output_dir is not None or tracker:
+    if options.output_dir is not None or tracker:
         import tempfile
 
         with tempfile.TemporaryDirectory() as tmp:
-            files = write_outputs(algo, output_dir or Path(tmp))
+            files = write_outputs(algo, options.output_dir or Path(tmp))
             if tracker:
                 for f in files:
                     tracker.client.log_artifact(tracker.run_id, str(f))
     if tracker:
         tracker.finish(summary)
-    if summary_path is not None:
-        summary_path.parent.mkdir(parents=True, exist_ok=True)
-        summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+    if options.summary_path is not None:
+        options.summary_path.parent.mkdir(parents=True, exist_ok=True)
+        options.summary_path.write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
 
@@ -246,14 +251,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
         runtime__workers=args.workers,
         runtime__backend="local" if args.local else None,
     )
-    summary = run_experiment(
-        cfg,
-        Path(args.summary) if args.summary else None,
+    options = RunOptions(
+        summary_path=Path(args.summary) if args.summary else None,
         quiet=args.quiet,
         output_dir=Path(args.out) if args.out else None,
         stop_at_goal=args.stop_at_goal,
         address=args.address,
     )
+    summary = run_experiment(cfg, options)
     _print_summary(summary)
     return 0
 
@@ -284,13 +289,12 @@ def _cmd_resume(args: argparse.Namespace) -> int:
     if args.max_env_steps is not None:
         cfg.qdrl.max_env_steps = args.max_env_steps
     resume = {**saved, "checkpoint_dir": str(path.parent)}
-    summary = run_experiment(
-        cfg,
-        Path(args.summary) if args.summary else None,
+    options = RunOptions(
+        summary_path=Path(args.summary) if args.summary else None,
         quiet=args.quiet,
         address=args.address,
-        resume=resume,
     )
+    summary = run_experiment(cfg, options, resume)
     _print_summary(summary)
     return 0
 
