@@ -11,6 +11,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from qdray.config import ConfigError, ExperimentConfig, describe_keys, load_config
 from qdray.tracking import TrackingError
 
@@ -51,31 +53,29 @@ class Progress:
         )
 
 
-def write_outputs(algo, directory: Path) -> list[Path]:
+def write_outputs(algo, table: dict, directory: Path) -> list[Path]:
     """The final archive as a table (outcome, returns, novelty, iteration added) and its
-    coverage map, written into ``directory``."""
+    coverage map, written into ``directory``.
+
+    Args:
+        algo: the run.
+        table: ``algo.archive_table()``.
+        directory: where to write ``archive.csv`` and ``coverage.png``.
+    """
     import pandas as pd
 
     from qdray.plots import plot_coverage
 
     directory.mkdir(parents=True, exist_ok=True)
-    archive = algo.archive
-    table = pd.DataFrame(
-        {f"outcome_{i}": archive.outcomes[:, i] for i in range(archive.outcomes.shape[1])}
-    )
-    table["quality"] = archive.quality
-    table["episode_return"] = archive.episode_returns
-    table["novelty"] = archive.member_novelty()
-    table["iteration"] = archive.iterations
-    table["id"] = archive.ids
     csv = directory / "archive.csv"
-    table.to_csv(csv, index=False)
+    pd.DataFrame(table).to_csv(csv, index=False)
+    outcomes = np.stack([v for k, v in table.items() if k.startswith("outcome_")], axis=1)
     png = plot_coverage(
         algo.env_info,
-        archive.outcomes,
-        archive.iterations,
+        outcomes,
+        table["iteration"],
         directory / "coverage.png",
-        title=f"{algo.cfg.qdrl.variant} seed {algo.cfg.seed}: {len(archive)} members, "
+        title=f"{algo.cfg.qdrl.variant} seed {algo.cfg.seed}: {len(outcomes)} members, "
         f"{algo.env_steps:,} steps",
     )
     return [csv, png]
@@ -202,6 +202,7 @@ def _train_and_record(
             )
         raise
     final = checkpoint()
+    table = algo.archive_table()
     summary = {
         "env_steps": algo.env_steps,
         "best_return": algo.best_return,
@@ -210,7 +211,7 @@ def _train_and_record(
         "mlflow_run_id": run_id,
         "iterations": algo.iteration,
         "gradient_steps": algo.gradient_steps,
-        "archive_size": len(algo.archive),
+        "archive_size": len(table["id"]),
         "variant": cfg.qdrl.variant,
         "seed": cfg.seed,
         "checkpoint": str(final),
@@ -219,7 +220,7 @@ def _train_and_record(
         import tempfile
 
         with tempfile.TemporaryDirectory() as tmp:
-            files = write_outputs(algo, options.output_dir or Path(tmp))
+            files = write_outputs(algo, table, options.output_dir or Path(tmp))
             if tracker:
                 for f in files:
                     tracker.client.log_artifact(tracker.run_id, str(f))

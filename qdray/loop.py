@@ -231,6 +231,20 @@ class ArchiveKeeper:
     def snapshot(self) -> Archive:
         return self.archive
 
+    def table(self) -> dict[str, np.ndarray]:
+        """The members without their parameters: one column per outcome dimension, quality,
+        episode return, novelty, iteration added, id."""
+        a = self.archive
+        columns = {f"outcome_{i}": a.outcomes[:, i].copy() for i in range(a.outcomes.shape[1])}
+        columns.update(
+            quality=a.quality.copy(),
+            episode_return=a.episode_returns.copy(),
+            novelty=a.member_novelty(),
+            iteration=a.iterations.copy(),
+            id=a.ids.copy(),
+        )
+        return columns
+
     def state_dict(self) -> dict:
         return {"archive": self.archive.state_dict(), "rng": self.rng.bit_generator.state}
 
@@ -334,8 +348,12 @@ class QDRL:
 
     @property
     def archive(self) -> Archive:
-        """The archive itself (in-process runs; a Ray run fetches it from its actor)."""
+        """The archive itself, parameters included (a Ray run fetches it from its actor)."""
         return self.parts.get(self.parts.call(self.parts.archive, "snapshot"))
+
+    def archive_table(self) -> dict[str, np.ndarray]:
+        """The archive's members as columns, without their parameters (cheap to fetch)."""
+        return self.parts.get(self.parts.call(self.parts.archive, "table"))
 
     # --- the five steps ---------------------------------------------------------------------
 
