@@ -12,7 +12,6 @@ All validation happens here, before any work starts: a bad file or override rais
 from __future__ import annotations
 
 import dataclasses
-import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -184,8 +183,6 @@ def _coerce(key: str, value: Any, tp: Any) -> Any:
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{key}: expected a list of {_type_name(inner)}, got {value!r}")
         return tuple(_coerce(f"{key}[{i}]", v, inner) for i, v in enumerate(value))
-    if origin in (typing.Union, types.UnionType):
-        raise TypeError(f"unsupported annotation for {key}")  # no such field today
     if tp is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{key}: expected true or false, got {value!r}")
@@ -255,7 +252,7 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     q = cfg.variant.quality_fraction
     if 0 < q < 1 and (cfg.qdrl.n_actors * q) != int(cfg.qdrl.n_actors * q):
         raise ConfigError(
-            f"qdrl.n_actors: {cfg.variant and cfg.qdrl.variant} splits the population half/half, "
+            f"qdrl.n_actors: {cfg.qdrl.variant} splits the population half/half, "
             f"so N must be even, got {cfg.qdrl.n_actors}"
         )
     _check_positive("qdrl.gradient_steps_ratio", cfg.qdrl.gradient_steps_ratio)

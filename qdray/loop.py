@@ -1,9 +1,11 @@
-"""The QD-RL loop (Algorithm 2 of the paper), over the algorithm's parts.
+"""The QD-RL loop (Algorithm 2 of the paper), over the algorithm's three parts.
 
 :func:`train` is the loop itself and reads like the pseudo-code: select, update, evaluate, store,
-report. :class:`QDRL` holds the parts (archive, replay buffer, population learner, evaluator) in
-one process and gives each step of the loop one method; the Ray runtime implements the same
-methods with the parts in Ray actors.
+report. The parts are plain classes: :class:`Learner` (replay buffer and population learner),
+:class:`Evaluator` (environments and rollouts) and :class:`ArchiveKeeper` (archive and
+selection). :class:`QDRL`, the driver, gives each step of the loop one method and reaches the
+parts through ``parts.call``: :class:`LocalParts` runs them in this process, the Ray runtime
+(``qdray.distributed.RayParts``) in Ray actors.
 """
 
 from __future__ import annotations

@@ -63,7 +63,7 @@ class Tracker:
 
     def start(self) -> str:
         """Checks the store, creates the experiment if needed, starts the run; returns its id."""
-        from mlflow.entities import Param, RunTag
+        from mlflow.entities import Param
         from mlflow.tracking import MlflowClient
 
         os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
@@ -98,12 +98,8 @@ class Tracker:
         run = self.client.create_run(exp_id, run_name=run_name, tags=tags)
         self.run_id = run.info.run_id
         params = [Param(k, str(v)) for k, v in flatten(to_dict(c)).items()]
-        for i in range(0, len(params), 100):
-            self.client.log_batch(
-                self.run_id,
-                params=params[i : i + 100],
-                tags=[RunTag("mlflow.runName", run_name)] if i == 0 else [],
-            )
+        for i in range(0, len(params), 100):  # MLflow takes at most 100 params per batch
+            self.client.log_batch(self.run_id, params=params[i : i + 100])
         self.log_text(to_toml(c), "config.toml")
         return self.run_id
 
