@@ -207,6 +207,8 @@ def _train_and_record(
         "env_steps": algo.env_steps,
         "best_return": algo.best_return,
         "goal_reached_at": algo.goal_reached_at,
+        "best_score": algo.best_score if algo.last_scores is not None else None,
+        "steps_to_threshold": algo.threshold_reached_at,
         "wall_s": round(wall_before + time.perf_counter() - t0, 3),
         "mlflow_run_id": run_id,
         "iterations": algo.iteration,

@@ -67,6 +67,7 @@ class EpisodeStats:
     env_steps: int  # all steps played, noiseless archive episodes included
     scored_returns: np.ndarray  # (n_actors,) the returns that went to the archive
     scored_reached_goal: np.ndarray  # (n_actors,) bool
+    scored_final_outcomes: np.ndarray  # (n_actors, outcome_dim): the archive's outcomes
     rollout_s: float = 0.0  # wall time of the rollout (the slowest evaluator's)
 
     @staticmethod
@@ -77,6 +78,7 @@ class EpisodeStats:
             env_steps=sum(p.env_steps for p in parts),
             scored_returns=np.concatenate([p.scored_returns for p in parts]),
             scored_reached_goal=np.concatenate([p.scored_reached_goal for p in parts]),
+            scored_final_outcomes=np.concatenate([p.scored_final_outcomes for p in parts]),
             rollout_s=max(p.rollout_s for p in parts),
         )
 
@@ -197,6 +199,7 @@ class Evaluator:
             transitions.env_steps,
             scored.returns,
             scored.reached_goal,
+            scored.final_outcomes,
             time.perf_counter() - started,
         )
         return transitions, scored, stats
@@ -347,6 +350,9 @@ class QDRL:
         self.last_eval_steps = 0
         self.best_return = -np.inf
         self.goal_reached_at: int | None = None
+        self.best_score = -np.inf
+        self.threshold_reached_at: int | None = None
+        self.last_scores: np.ndarray | None = None
 
     @property
     def archive(self) -> Archive:
@@ -411,6 +417,16 @@ class QDRL:
         self.best_return = max(self.best_return, float(stats.returns.max()))
         if self.goal_reached_at is None and stats.reached_goal.any():
             self.goal_reached_at = self.env_steps
+        self.last_scores = self.scores(stats.scored_final_outcomes)
+        if self.last_scores is not None:
+            self.best_score = max(self.best_score, float(self.last_scores.max()))
+            threshold = self.env_info.score_threshold
+            if (
+                threshold is not None
+                and self.threshold_reached_at is None
+                and self.last_scores.max() >= threshold
+            ):
+                self.threshold_reached_at = self.env_steps
         return statuses, stats
 
     def report(self, statuses, stats: EpisodeStats, losses, iteration_s: float):
@@ -432,6 +448,7 @@ class QDRL:
             "return/mean": float(stats.scored_returns.mean()),
             "return/best_so_far": self.best_return,
             "goal/episodes_in_goal": float(stats.scored_reached_goal.sum()),
+            **self._score_metrics(),
             **archive,
             "archive/added_new": float((statuses == AddStatus.NEW).sum()),
             "archive/improved": float((statuses == AddStatus.IMPROVE_EXISTING).sum()),
@@ -440,6 +457,24 @@ class QDRL:
             **times,
         }
         return IterationReport(self.iteration, self.env_steps, self.gradient_steps, metrics)
+
+    def scores(self, final_outcomes: np.ndarray) -> np.ndarray | None:
+        """The paper's score of each episode: minus the distance from its final outcome to the
+        goal (Table 2 reports the population's best). None for an environment without a goal."""
+        goal = self.env_info.goal
+        if goal is None:
+            return None
+        return -np.linalg.norm(np.asarray(final_outcomes)[:, :2] - np.asarray(goal[:2]), axis=1)
+
+    def _score_metrics(self) -> dict[str, float]:
+        scores = self.last_scores
+        if scores is None:
+            return {}
+        return {
+            "score/best": float(scores.max()),
+            "score/mean": float(scores.mean()),
+            "score/best_so_far": self.best_score,
+        }
 
     # --- checkpoints -------------------------------------------------------------------------
 
@@ -450,6 +485,8 @@ class QDRL:
         "last_eval_steps",
         "best_return",
         "goal_reached_at",
+        "best_score",
+        "threshold_reached_at",
     )
 
     def state_dict(self) -> dict:

@@ -110,3 +110,31 @@ def test_train_stops_when_the_callback_says_so():
 
     algo = train(QDRL(cfg), cfg.qdrl.max_env_steps, stop_after_two)
     assert seen == [0, 1, 2] and algo.iteration == 2
+
+
+def test_score_is_minus_the_final_distance_to_the_goal():
+    import dataclasses
+
+    cfg = load_config(SMOKE, ["qdrl.max_env_steps=2400"])
+    algo = QDRL(cfg)
+    goal = np.asarray(algo.env_info.goal[:2])
+    reports = []
+    train(algo, cfg.qdrl.max_env_steps, reports.append)
+    best = [r.metrics["score/best"] for r in reports]
+    assert all(-3.0 < b <= 0.0 for b in best)
+    np.testing.assert_allclose(
+        [r.metrics["score/best_so_far"] for r in reports], np.maximum.accumulate(best)
+    )
+    assert all(r.metrics["score/mean"] <= r.metrics["score/best"] for r in reports)
+    # The archive keeps scored outcomes only, so its best score cannot beat the run's.
+    archive_scores = -np.linalg.norm(algo.archive.outcomes - goal, axis=1)
+    assert archive_scores.max() <= algo.best_score + 1e-12
+    assert algo.threshold_reached_at is None  # POINT-MAZE has no threshold
+
+    # A threshold that the same run crosses part-way.
+    threshold = float(np.median(best))
+    crossing = next(r.env_steps for r in reports if r.metrics["score/best"] >= threshold)
+    again = QDRL(cfg)
+    again.env_info = dataclasses.replace(again.env_info, score_threshold=threshold)
+    train(again, cfg.qdrl.max_env_steps)
+    assert again.threshold_reached_at == crossing

@@ -40,7 +40,10 @@ class EnvInfo:
         max_episode_steps: steps after which an episode is truncated.
         outcome_bounds: `(low, high)` per outcome dimension, for coverage metrics and plots.
         walls: `(x_min, x_max, y_min, y_max)` of each wall, for pictures of the maze.
-        goal: `(x, y, half_size)` of the goal square, for pictures of the maze.
+        goal: `(x, y, half_size)` of the goal square, for pictures of the maze and the score
+            (minus the final distance to the goal's centre).
+        score_threshold: the score whose first crossing a run reports as
+            `threshold_reached_at` (Table 2's "steps to -10"); None where the paper gives none.
     """
 
     id: str
@@ -52,6 +55,7 @@ class EnvInfo:
     outcome_bounds: tuple[tuple[float, float], ...]
     walls: tuple[tuple[float, float, float, float], ...] = ()
     goal: tuple[float, float, float] | None = None
+    score_threshold: float | None = None
 
 
 ENVS: dict[str, EnvInfo] = {
