@@ -13,9 +13,10 @@ from typing import Any
 
 import gymnasium
 
-from qdray.envs import point_maze
+from qdray.envs import ant_maze, point_maze
 
 POINT_MAZE_ID = "qdray/PointMaze-v0"
+ANT_MAZE_ID = "qdray/AntMaze-v0"
 
 if POINT_MAZE_ID not in gymnasium.registry:
     # The env truncates itself at 200 steps; max_episode_steps=None keeps gymnasium.make from
@@ -24,6 +25,12 @@ if POINT_MAZE_ID not in gymnasium.registry:
         id=POINT_MAZE_ID,
         entry_point="qdray.envs.point_maze:PointMazeEnv",
         max_episode_steps=None,
+    )
+if ANT_MAZE_ID not in gymnasium.registry:
+    gymnasium.register(
+        id=ANT_MAZE_ID,
+        entry_point="qdray.envs.ant_maze:AntMazeEnv",
+        max_episode_steps=None,  # the env truncates itself at 3000 steps
     )
 
 
@@ -83,6 +90,18 @@ ENVS: dict[str, EnvInfo] = {
         ),
         goal=(float(point_maze.GOAL[0]), float(point_maze.GOAL[1]), point_maze.GOAL_HALF_SIZE),
     ),
+    ANT_MAZE_ID: EnvInfo(
+        id=ANT_MAZE_ID,
+        make_vec=ant_maze.AntMazeVec,
+        obs_dim=ant_maze.AntMazeVec.obs_dim,
+        action_dim=ant_maze.AntMazeVec.action_dim,
+        outcome_dim=ant_maze.AntMazeVec.outcome_dim,
+        max_episode_steps=ant_maze.MAX_EPISODE_STEPS,
+        outcome_bounds=ant_maze.OUTCOME_BOUNDS,
+        # The inner walls A, B, C; the border walls lie on the edges of the outcome bounds.
+        walls=ant_maze.WALLS,
+        goal=(float(ant_maze.GOAL[0]), float(ant_maze.GOAL[1]), ant_maze.GOAL_HALF_SIZE),
+    ),
 }
 
 
@@ -92,7 +111,8 @@ def make_vec(env_id: str, num_envs: int, **kwargs: Any) -> Any:
     Args:
         env_id: a key of `ENVS`.
         num_envs: batch size.
-        **kwargs: passed to the environment's constructor (e.g. `reward_type`).
+        **kwargs: passed to the environment's constructor (e.g. `reward_type`, or
+            `max_episode_steps` for ANT-MAZE).
 
     Returns:
         The batched environment.
