@@ -1,4 +1,4 @@
-"""``qdray run | keys | bench``: the command line."""
+"""``qdray run | resume | sweep | keys | bench``: the command line."""
 
 from __future__ import annotations
 
@@ -90,6 +90,8 @@ class RunOptions:
     output_dir: Path | None = None  # also write archive.csv and coverage.png here
     stop_at_goal: bool = False  # end at the first episode that reaches the goal
     address: str | None = None  # Ray cluster to join (else RAY_ADDRESS, else embedded)
+    tags: dict[str, str] | None = None  # more MLflow tags of the run (a sweep's)
+    on_report: Any = None  # also called with every iteration's report
 
 
 def run_experiment(
@@ -107,7 +109,7 @@ def run_experiment(
     options = options or RunOptions()
 
     torch.set_num_threads(cfg.runtime.torch_threads)
-    tracker = Tracker(cfg) if cfg.tracking.enabled else None
+    tracker = Tracker(cfg, tags=options.tags) if cfg.tracking.enabled else None
     if tracker and resume and resume.get("mlflow_run_id"):
         run_id = tracker.resume(resume["mlflow_run_id"])
     else:
@@ -182,6 +184,8 @@ def _train_and_record(
             tracker.log_iteration(report.env_steps, report.metrics, report.iteration)
         if progress:
             progress(report)
+        if options.on_report:
+            options.on_report(report)
         every = cfg.checkpoint.every
         if every and report.iteration % every == 0 and report.iteration > 0:
             checkpoint()
@@ -266,32 +270,35 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_resume(args: argparse.Namespace) -> int:
+def load_resume(run: str) -> tuple[ExperimentConfig, dict[str, Any]]:
+    """The config and the saved state of a run to resume: ``run`` is its checkpoint folder or
+    its MLflow run id (whose tag ``checkpoint_dir`` names the folder)."""
     from qdray.checkpoint import find_checkpoint, load_checkpoint
     from qdray.config import load_config_text
 
-    where = Path(args.run)
+    where = Path(run)
     if not where.exists():  # an MLflow run id: its checkpoint folder is a tag of the run
         from mlflow.tracking import MlflowClient
 
         from qdray.tracking import tracking_uri
 
         try:
-            tags = MlflowClient(tracking_uri=tracking_uri()).get_run(args.run).data.tags
+            tags = MlflowClient(tracking_uri=tracking_uri()).get_run(run).data.tags
         except Exception:
-            raise ConfigError(
-                f"{args.run}: neither a checkpoint folder nor an MLflow run id"
-            ) from None
+            raise ConfigError(f"{run}: neither a checkpoint folder nor an MLflow run id") from None
         where = Path(tags.get("checkpoint_dir", ""))
     try:
         path = find_checkpoint(where)
     except FileNotFoundError as err:
         raise ConfigError(str(err)) from None
     saved = load_checkpoint(path)
-    cfg = load_config_text(saved["config"])
+    return load_config_text(saved["config"]), {**saved, "checkpoint_dir": str(path.parent)}
+
+
+def _cmd_resume(args: argparse.Namespace) -> int:
+    cfg, resume = load_resume(args.run)
     if args.max_env_steps is not None:
         cfg.qdrl.max_env_steps = args.max_env_steps
-    resume = {**saved, "checkpoint_dir": str(path.parent)}
     options = RunOptions(
         summary_path=Path(args.summary) if args.summary else None,
         quiet=args.quiet,
@@ -300,6 +307,33 @@ def _cmd_resume(args: argparse.Namespace) -> int:
     summary = run_experiment(cfg, options, resume)
     _print_summary(summary)
     return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from qdray.sweep import load_sweep, run_sweep
+
+    sweep = load_sweep(args.sweep, args.set)
+    if args.dry_run:
+        for m in sweep.members:
+            print(f"{m.key:40s} {m.config_path}  {' '.join(m.overrides)}")
+        return 0
+    summary = run_sweep(sweep, address=args.address, quiet=args.quiet)
+    for row in summary["members"]:
+        best, steps = row["best_return"], row["env_steps"]
+        print(
+            f"{row['member']:40s} {row['status']:9s} "
+            f"best {'-' if best is None else f'{best:.2f}'} "
+            f"steps {'-' if steps is None else f'{steps:,.0f}'}"
+        )
+    print(
+        f"sweep {summary['sweep']}: {summary['finished']}/{len(summary['members'])} finished "
+        f"in {_fmt_duration(summary['wall_s'])} "
+        f"| MLflow parent run {summary['mlflow_parent_run_id']}"
+    )
+    if args.summary:
+        Path(args.summary).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.summary).write_text(json.dumps(summary, indent=2) + "\n")
+    return 0 if summary["failed"] == 0 else 1
 
 
 def _cmd_keys(args: argparse.Namespace) -> int:
@@ -358,6 +392,19 @@ def build_parser() -> argparse.ArgumentParser:
     resume.add_argument("--address", help="Ray cluster to join")
     resume.add_argument("--quiet", action="store_true", help="no progress lines")
     resume.set_defaults(func=_cmd_resume)
+
+    sweep = sub.add_parser(
+        "sweep", help="run a grid of experiments (variants x seeds, any key) with Ray Tune"
+    )
+    sweep.add_argument("sweep", help="sweep TOML, e.g. experiments/point_maze/table1.toml")
+    sweep.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override for every member"
+    )
+    sweep.add_argument("--address", help="Ray cluster to join (default: RAY_ADDRESS, else local)")
+    sweep.add_argument("--summary", metavar="FILE", help="also write the sweep's summary as JSON")
+    sweep.add_argument("--dry-run", action="store_true", help="list the members and stop")
+    sweep.add_argument("--quiet", action="store_true", help="no Tune status lines")
+    sweep.set_defaults(func=_cmd_sweep)
 
     keys = sub.add_parser("keys", help="list every config key with its default and help")
     keys.set_defaults(func=_cmd_keys)

@@ -379,18 +379,20 @@ def flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def toml_value(v: Any) -> str:
+    """One value as a TOML literal (what ``--set key=VALUE`` and config files read)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
 def to_toml(cfg: ExperimentConfig) -> str:
     """Writes the config back as TOML (top-level keys first, then one table per component)."""
-
-    def fmt(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, list):
-            return "[" + ", ".join(fmt(x) for x in v) + "]"
-        return repr(v)
-
+    fmt = toml_value
     data = to_dict(cfg)
     lines = [f"{k} = {fmt(v)}" for k, v in data.items() if not isinstance(v, dict)]
     for k, v in data.items():

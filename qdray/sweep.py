@@ -1,0 +1,416 @@
+"""``qdray sweep``: a grid of runs on a Ray cluster, with Ray Tune, as one MLflow parent run.
+
+A sweep file names the grid and what every member shares::
+
+    name = "table1-point-maze"          # the sweep id: MLflow tag `sweep_id`, Tune's folder
+    experiment = "qdray-point-maze"     # MLflow experiment of the parent and every member
+    cpus_per_member = 1                 # what Tune reserves for each member
+    max_concurrent = 0                  # 0: as many at once as the cluster's CPUs hold
+
+    [grid]                              # the cartesian product, in this order
+    config = ["qd-td3.toml", "q-td3.toml"]   # config files, relative to the sweep file
+    seed = [0, 1, 2, 3, 4]
+    "td3.lr" = [3e-4, 1e-3]             # any config key
+
+    [set]                               # overrides every member gets
+    "qdrl.max_env_steps" = 200_000
+
+Every member is one Tune trial running one ``qdray run`` in process (``runtime.backend =
+"local"``) on the CPUs Tune gives it, logging its own MLflow run, a child of the sweep's parent
+run. A member is known by its key (``qd-td3,seed=0,lr=0.001``) through the tags ``sweep_id`` and
+``qdray.member``, so running the same sweep again skips the members that finished, resumes from
+its last checkpoint each member that was stopped, and starts the others.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomllib
+
+from qdray.config import ConfigError, ExperimentConfig, load_config, to_toml, toml_value
+
+SWEEP_KEYS = {"name", "experiment", "cpus_per_member", "max_concurrent", "grid", "set"}
+NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+ROLE_TAG = "qdray.role"
+MEMBER_TAG = "qdray.member"
+SWEEP_TAG = "sweep_id"
+REPORT_EVERY_S = 10.0
+
+
+@dataclass
+class Member:
+    """One run of the grid: its key, the config it came from and its validated config."""
+
+    key: str
+    config_path: Path
+    overrides: list[str]
+    cfg: ExperimentConfig
+
+
+@dataclass
+class Sweep:
+    """A validated sweep file: every member's config is checked before anything runs."""
+
+    name: str
+    path: Path
+    experiment: str
+    members: list[Member]
+    cpus_per_member: float = 1.0
+    max_concurrent: int = 0
+    grid: dict[str, list[Any]] = field(default_factory=dict)
+
+
+def _member_key(config_path: Path | None, assignment: dict[str, Any]) -> str:
+    parts = [config_path.stem] if config_path is not None else []
+    # The last part of a dotted key is enough to tell members apart (``lr=0.001``); a grid whose
+    # keys end alike is refused as giving two members the same key.
+    parts += [f"{k.rsplit('.', 1)[-1]}={v}" for k, v in assignment.items()]
+    return ",".join(parts) or "default"
+
+
+def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Sweep:
+    """Reads and checks a sweep file; ``overrides`` (``key=value``) apply to every member last.
+
+    Raises:
+        ConfigError: one line naming the sweep key or the member and config key at fault.
+    """
+    path = Path(path).resolve()
+    if not path.is_file():
+        raise ConfigError(f"sweep file not found: {path}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from None
+    unknown = set(data) - SWEEP_KEYS
+    if unknown:
+        raise ConfigError(
+            f"{path.name}: unknown sweep key(s) {sorted(unknown)}; known: {sorted(SWEEP_KEYS)}"
+        )
+    name = data.get("name", path.stem)
+    if not isinstance(name, str) or not NAME_PATTERN.match(name):
+        raise ConfigError(f"name: letters, digits, '_', '.', '-' only, got {name!r}")
+    grid = data.get("grid", {})
+    if not isinstance(grid, dict):
+        raise ConfigError("grid: expected a table of key = [values]")
+    for key, values in grid.items():
+        if not isinstance(values, list) or not values:
+            raise ConfigError(f"grid.{key}: expected a non-empty list of values, got {values!r}")
+    shared = data.get("set", {})
+    if not isinstance(shared, dict):
+        raise ConfigError("set: expected a table of key = value")
+    cpus = data.get("cpus_per_member", 1)
+    if isinstance(cpus, bool) or not isinstance(cpus, int | float) or cpus <= 0:
+        raise ConfigError(f"cpus_per_member: expected a positive number, got {cpus!r}")
+    concurrent = data.get("max_concurrent", 0)
+    if isinstance(concurrent, bool) or not isinstance(concurrent, int) or concurrent < 0:
+        raise ConfigError(f"max_concurrent: expected an integer >= 0, got {concurrent!r}")
+
+    configs = [path.parent / c for c in grid.get("config", [])] or [None]
+    for c in configs:
+        if c is not None and not c.is_file():
+            raise ConfigError(f"grid.config: config file not found: {c}")
+    axes = {k: v for k, v in grid.items() if k != "config"}
+    base = [f"{k}={toml_value(v)}" for k, v in shared.items()]
+    members: list[Member] = []
+    for config_path in configs:
+        for values in itertools.product(*axes.values()):
+            assignment = dict(zip(axes, values, strict=True))
+            key = _member_key(config_path, assignment)
+            member_overrides = base + [f"{k}={toml_value(v)}" for k, v in assignment.items()]
+            try:
+                cfg = load_config(config_path, [*member_overrides, *overrides])
+            except ConfigError as err:
+                raise ConfigError(f"member {key}: {err}") from None
+            members.append(Member(key, config_path or path, member_overrides, cfg))
+    keys = [m.key for m in members]
+    if len(set(keys)) != len(keys):
+        raise ConfigError(f"{path.name}: the grid gives two members the same key")
+    experiment = data.get("experiment", members[0].cfg.tracking.experiment)
+    if not isinstance(experiment, str) or not experiment:
+        raise ConfigError(f"experiment: expected a non-empty string, got {experiment!r}")
+    for m in members:
+        m.cfg.tracking.experiment = experiment
+        m.cfg.tracking.run_name = m.key
+        # Tune gives every member its own CPUs: the member runs in process on them.
+        m.cfg.runtime.backend = "local"
+    return Sweep(name, path, experiment, members, float(cpus), concurrent, grid)
+
+
+# --- the MLflow side ------------------------------------------------------------------------
+
+
+def _client():
+    from mlflow.tracking import MlflowClient
+
+    from qdray.tracking import tracking_uri
+
+    return MlflowClient(tracking_uri=tracking_uri())
+
+
+def _experiment_id(client, name: str) -> str:
+    from qdray.tracking import TrackingError, tracking_uri
+
+    uri = tracking_uri()
+    try:
+        exp = client.get_experiment_by_name(name)
+    except Exception as err:
+        raise TrackingError(f"MLflow tracking store {uri} cannot be reached: {err}") from None
+    if exp is not None:
+        return exp.experiment_id
+    location = None
+    if uri.startswith("sqlite:///"):
+        location = (Path(uri[len("sqlite:///") :]).parent / "mlruns").as_uri()
+    return client.create_experiment(name, artifact_location=location)
+
+
+def member_runs(client, experiment_id: str, sweep_name: str) -> dict[str, Any]:
+    """The latest MLflow run of each member of the sweep, by member key."""
+    runs = client.search_runs(
+        [experiment_id],
+        filter_string=f"tags.{SWEEP_TAG} = '{sweep_name}' and tags.`{ROLE_TAG}` = 'member'",
+        order_by=["attributes.start_time DESC"],
+        max_results=10_000,
+    )
+    latest: dict[str, Any] = {}
+    for run in runs:
+        latest.setdefault(run.data.tags.get(MEMBER_TAG, ""), run)
+    return latest
+
+
+def _parent_run(client, experiment_id: str, sweep: Sweep) -> str:
+    """The sweep's parent run: the one a previous start of the sweep made, else a new one."""
+    runs = client.search_runs(
+        [experiment_id],
+        filter_string=f"tags.{SWEEP_TAG} = '{sweep.name}' and tags.`{ROLE_TAG}` = 'sweep'",
+        order_by=["attributes.start_time DESC"],
+        max_results=1,
+    )
+    if runs:
+        run_id = runs[0].info.run_id
+        client.update_run(run_id, status="RUNNING")
+        return run_id
+    from qdray import __version__
+    from qdray.tracking import git_commit
+
+    tags = {SWEEP_TAG: sweep.name, ROLE_TAG: "sweep", "qdray_version": __version__}
+    if commit := git_commit():
+        tags["git_commit"] = commit
+    run = client.create_run(experiment_id, run_name=f"sweep {sweep.name}", tags=tags)
+    run_id = run.info.run_id
+    client.log_param(run_id, "members", len(sweep.members))
+    for key, values in sweep.grid.items():
+        client.log_param(run_id, f"grid.{key}", json.dumps(values)[:6000])
+    client.log_artifact(run_id, str(sweep.path))
+    return run_id
+
+
+# --- one member, inside a Tune trial --------------------------------------------------------
+
+
+def _run_member(trial_config: dict, members: dict, tracking: str, checkpoint_root: str) -> None:
+    """A Tune function trainable: one member's run, resumed when it has a checkpoint."""
+    from ray import tune
+
+    from qdray.cli import RunOptions, load_resume, run_experiment
+    from qdray.config import load_config_text
+
+    spec = members[trial_config["member"]]
+    os.environ["MLFLOW_TRACKING_URI"] = tracking
+    cfg = load_config_text(spec["config"])
+    cfg.checkpoint.dir = checkpoint_root
+    resume = None
+    if spec["resume_run"]:
+        cfg, resume = load_resume(spec["resume_run"])
+        cfg.qdrl.max_env_steps = spec["max_env_steps"]
+    last = [0.0]
+
+    def report(r) -> None:
+        now = time.monotonic()
+        if now - last[0] >= REPORT_EVERY_S:
+            last[0] = now
+            m = r.metrics
+            tune.report(
+                {
+                    "env_steps": r.env_steps,
+                    "iteration": r.iteration,
+                    "best_return": m["return/best_so_far"],
+                    "archive_size": m["archive/size"],
+                }
+            )
+
+    options = RunOptions(quiet=True, tags=spec["tags"], on_report=report)
+    summary = run_experiment(cfg, options, resume)
+    tune.report(
+        {
+            "env_steps": summary["env_steps"],
+            "iteration": summary["iterations"],
+            "best_return": summary["best_return"],
+            "archive_size": summary["archive_size"],
+            "wall_s": summary["wall_s"],
+            "mlflow_run_id": summary["mlflow_run_id"],
+            "done_member": True,
+        }
+    )
+
+
+# --- the sweep ------------------------------------------------------------------------------
+
+
+def plan(sweep: Sweep, client, experiment_id: str) -> dict[str, str]:
+    """What each member needs: ``done``, ``resume`` (an unfinished run with a checkpoint) or
+    ``start`` (no run, or one that stopped before its first checkpoint)."""
+    from qdray.checkpoint import CHECKPOINT_FILE
+
+    runs = member_runs(client, experiment_id, sweep.name)
+    out = {}
+    for m in sweep.members:
+        run = runs.get(m.key)
+        if run is None:
+            out[m.key] = "start"
+        elif run.info.status == "FINISHED":
+            out[m.key] = "done"
+        elif (Path(run.data.tags.get("checkpoint_dir", "/-")) / CHECKPOINT_FILE).is_file():
+            out[m.key] = "resume"
+        else:
+            out[m.key] = "start"
+    return out
+
+
+def run_sweep(
+    sweep: Sweep,
+    address: str | None = None,
+    quiet: bool = False,
+    storage: Path | None = None,
+) -> dict[str, Any]:
+    """Runs the members that are not done, as many at once as the cluster holds, and returns
+    the sweep's summary (one row per member, from MLflow).
+
+    Args:
+        sweep: from :func:`load_sweep`.
+        address: Ray cluster to join (else ``RAY_ADDRESS``, else an embedded local Ray).
+        quiet: no Tune status lines.
+        storage: Tune's folder (default ``<cwd>/sweeps``); one subfolder per sweep.
+    """
+    from qdray.tracking import tracking_uri
+
+    client = _client()
+    experiment_id = _experiment_id(client, sweep.experiment)
+    todo = plan(sweep, client, experiment_id)
+    parent = _parent_run(client, experiment_id, sweep)
+    runs = member_runs(client, experiment_id, sweep.name)
+    counts = {s: sum(v == s for v in todo.values()) for s in ("done", "resume", "start")}
+    print(
+        f"sweep {sweep.name}: {len(sweep.members)} members, {counts['done']} done, "
+        f"{counts['resume']} to resume, {counts['start']} to start | MLflow parent run {parent}",
+        file=sys.stderr,
+        flush=True,
+    )
+    started = time.perf_counter()
+    pending = [m for m in sweep.members if todo[m.key] != "done"]
+    status = "FINISHED"
+    try:
+        if pending:
+            _fit(sweep, pending, todo, runs, parent, address, quiet, storage, tracking_uri())
+    except BaseException as err:
+        status = "KILLED" if isinstance(err, KeyboardInterrupt) else "FAILED"
+        raise
+    finally:
+        summary = _summarise(client, experiment_id, sweep, parent, time.perf_counter() - started)
+        if status == "FINISHED" and summary["failed"]:
+            status = "FAILED"
+        client.set_terminated(parent, status=status)
+    return summary
+
+
+def _fit(sweep, pending, todo, runs, parent, address, quiet, storage, uri) -> None:
+    import ray
+    from ray import tune
+
+    from qdray.distributed import init_ray
+
+    specs = {}
+    for m in pending:
+        specs[m.key] = {
+            "config": to_toml(m.cfg),
+            "resume_run": runs[m.key].info.run_id if todo[m.key] == "resume" else None,
+            "max_env_steps": m.cfg.qdrl.max_env_steps,
+            "tags": {
+                SWEEP_TAG: sweep.name,
+                ROLE_TAG: "member",
+                MEMBER_TAG: m.key,
+                "mlflow.parentRunId": parent,
+            },
+        }
+    checkpoint_root = str(Path(pending[0].cfg.checkpoint.dir).resolve() / sweep.name)
+    connected = init_ray(address)
+    try:
+        trainable = tune.with_parameters(
+            _run_member, members=specs, tracking=uri, checkpoint_root=checkpoint_root
+        )
+        trainable = tune.with_resources(trainable, {"cpu": sweep.cpus_per_member})
+        tuner = tune.Tuner(
+            trainable,
+            param_space={"member": tune.grid_search([m.key for m in pending])},
+            tune_config=tune.TuneConfig(
+                max_concurrent_trials=sweep.max_concurrent or None,
+                trial_name_creator=lambda t: t.config["member"],
+                trial_dirname_creator=lambda t: re.sub(r"[^A-Za-z0-9_.-]", "_", t.config["member"]),
+            ),
+            run_config=tune.RunConfig(
+                name=sweep.name,
+                storage_path=str((storage or Path.cwd() / "sweeps").resolve()),
+                verbose=0 if quiet else 1,
+            ),
+        )
+        tuner.fit()
+    finally:
+        if connected:
+            ray.shutdown()
+
+
+def _summarise(client, experiment_id, sweep: Sweep, parent: str, wall_s: float) -> dict[str, Any]:
+    """One row per member from its MLflow run; logged on the parent as ``members.csv``."""
+    import tempfile
+
+    import pandas as pd
+
+    runs = member_runs(client, experiment_id, sweep.name)
+    rows = []
+    for m in sweep.members:
+        run = runs.get(m.key)
+        metrics = run.data.metrics if run else {}
+        rows.append(
+            {
+                "member": m.key,
+                "status": run.info.status if run else "MISSING",
+                "mlflow_run_id": run.info.run_id if run else None,
+                "env_steps": metrics.get("summary/env_steps"),
+                "best_return": metrics.get("summary/best_return"),
+                "goal_reached_at": metrics.get("summary/goal_reached_at"),
+                "wall_s": metrics.get("summary/wall_s"),
+            }
+        )
+    table = pd.DataFrame(rows)
+    with tempfile.TemporaryDirectory() as tmp:
+        csv = Path(tmp) / "members.csv"
+        table.to_csv(csv, index=False)
+        client.log_artifact(parent, str(csv))
+    finished = int((table["status"] == "FINISHED").sum())
+    client.log_metric(parent, "members_finished", finished)
+    return {
+        "sweep": sweep.name,
+        "mlflow_parent_run_id": parent,
+        "members": rows,
+        "finished": finished,
+        "failed": len(rows) - finished,
+        "wall_s": round(wall_s, 3),
+    }

@@ -1,0 +1,175 @@
+"""`qdray sweep`: the grid, its checks, a real sweep on Ray Tune, and a sweep interrupted and
+started again."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from qdray.config import ConfigError
+from qdray.sweep import load_sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "experiments" / "point_maze" / "smoke.toml"
+BIN = Path(sys.executable).parent
+
+
+def write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+def sweep_file(tmp_path, name="tiny", grid="seed = [0, 1]", extra="", steps=2000) -> Path:
+    return write(
+        tmp_path / f"{name}.toml",
+        f"""name = "{name}"
+experiment = "qdray-sweep-test"
+{extra}
+[grid]
+config = ["{SMOKE}"]
+{grid}
+
+[set]
+"qdrl.max_env_steps" = {steps}
+""",
+    )
+
+
+def test_the_grid_is_the_product_of_its_axes(tmp_path):
+    path = sweep_file(tmp_path, grid='seed = [0, 1, 2]\n"qdrl.variant" = ["qd-td3", "q-td3"]')
+    sweep = load_sweep(path, ["td3.lr=1e-3"])
+    assert [m.key for m in sweep.members] == [
+        f"smoke,seed={s},variant={v}" for s in (0, 1, 2) for v in ("qd-td3", "q-td3")
+    ]
+    m = sweep.members[3]
+    assert (m.cfg.seed, m.cfg.qdrl.variant, m.cfg.qdrl.max_env_steps) == (1, "q-td3", 2000)
+    assert m.cfg.td3.lr == 1e-3  # the command line's override reaches every member
+    assert {x.cfg.tracking.experiment for x in sweep.members} == {"qdray-sweep-test"}
+    assert {x.cfg.runtime.backend for x in sweep.members} == {"local"}
+    assert m.cfg.tracking.run_name == m.key
+
+
+def test_config_files_relative_to_the_sweep_file(tmp_path):
+    (tmp_path / "cfg").mkdir()
+    write(tmp_path / "cfg" / "a.toml", SMOKE.read_text())
+    write(tmp_path / "cfg" / "b.toml", SMOKE.read_text().replace('"qd-td3"', '"d-td3"'))
+    path = write(tmp_path / "s.toml", '[grid]\nconfig = ["cfg/a.toml", "cfg/b.toml"]\n')
+    sweep = load_sweep(path)
+    assert sweep.name == "s" and [m.key for m in sweep.members] == ["a", "b"]
+    assert [m.cfg.qdrl.variant for m in sweep.members] == ["qd-td3", "d-td3"]
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('nme = "x"\n', "unknown sweep key"),
+        ('name = "a b"\n', "name:"),
+        ("[grid]\nseed = []\n", "grid.seed"),
+        ('[grid]\nconfig = ["missing.toml"]\n', "config file not found"),
+        ("cpus_per_member = 0\n", "cpus_per_member"),
+        ('[grid]\n"td3.lr" = [1e-3, -1.0]\n', "member lr=-1.0: td3.lr"),
+        ('[grid]\n"td3.lr" = [1e-3]\n"archive.lr" = [1]\n', "archive.lr"),
+        ("[grid]\nseed = [0, 0]\n", "the same key"),
+    ],
+)
+def test_bad_sweep_files_are_one_line_errors(tmp_path, text, message):
+    with pytest.raises(ConfigError, match=message.replace(".", r"\.")) as err:
+        load_sweep(write(tmp_path / "bad.toml", text))
+    assert "\n" not in str(err.value)
+
+
+def qdray(*args, cwd, **kwargs):
+    env = {k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI", "RAY_ADDRESS")}
+    return subprocess.run(
+        [BIN / "qdray", *map(str, args)],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        **kwargs,
+    )
+
+
+def store_runs(tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    exp = client.get_experiment_by_name("qdray-sweep-test")
+    return client.search_runs([exp.experiment_id])
+
+
+def test_a_sweep_runs_every_member_under_one_parent_and_a_rerun_does_nothing(tmp_path):
+    path = sweep_file(tmp_path, grid='seed = [0, 1]\n"qdrl.variant" = ["qd-td3", "q-td3"]')
+    done = qdray("sweep", path, "--quiet", "--summary", "s.json", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["finished"] == 4 and summary["failed"] == 0
+
+    runs = store_runs(tmp_path)
+    parents = [r for r in runs if r.data.tags.get("qdray.role") == "sweep"]
+    children = [r for r in runs if r.data.tags.get("qdray.role") == "member"]
+    assert len(parents) == 1 and parents[0].info.status == "FINISHED"
+    parent = parents[0].info.run_id
+    assert summary["mlflow_parent_run_id"] == parent
+    assert sorted(r.info.run_name for r in children) == sorted(
+        f"smoke,seed={s},variant={v}" for s in (0, 1) for v in ("qd-td3", "q-td3")
+    )
+    for r in children:
+        assert r.info.status == "FINISHED"
+        assert r.data.tags["mlflow.parentRunId"] == parent
+        assert r.data.tags["sweep_id"] == "tiny"
+        assert r.data.metrics["summary/env_steps"] >= 2000
+        assert r.data.tags["variant"] == r.info.run_name.rsplit("=", 1)[1]
+
+    again = qdray("sweep", path, "--quiet", cwd=tmp_path)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "4 done, 0 to resume, 0 to start" in again.stderr
+    assert len(store_runs(tmp_path)) == 5  # no run was added
+
+
+def test_an_interrupted_sweep_finishes_only_what_is_missing(tmp_path):
+    # Two members of several checkpointed iterations, one at a time, so the second waits.
+    path = sweep_file(
+        tmp_path,
+        grid="seed = [0, 1]",
+        extra="max_concurrent = 1",
+        steps=40_000,
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI", "RAY_ADDRESS")}
+    first = subprocess.Popen(
+        [BIN / "qdray", "sweep", path, "--quiet", "--set", "checkpoint.every=2"],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    deadline = time.monotonic() + 240
+    while not list((tmp_path / "checkpoints").rglob("checkpoint.pt")):
+        assert first.poll() is None, first.stderr.read()[-3000:]
+        assert time.monotonic() < deadline, "no checkpoint was written"
+        time.sleep(0.5)
+    time.sleep(1.0)
+    os.killpg(first.pid, signal.SIGINT)  # Ctrl-C
+    first.communicate(timeout=120)
+    before = {r.info.run_name: r for r in store_runs(tmp_path)}
+    interrupted = before["smoke,seed=0"]
+    assert interrupted.info.status != "FINISHED"
+
+    again = qdray("sweep", path, "--quiet", "--set", "checkpoint.every=2", cwd=tmp_path)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "0 done, 1 to resume" in again.stderr
+    after = store_runs(tmp_path)
+    members = [r for r in after if r.data.tags.get("qdray.role") == "member"]
+    assert sorted(r.info.run_name for r in members) == ["smoke,seed=0", "smoke,seed=1"]
+    resumed = next(r for r in members if r.info.run_name == "smoke,seed=0")
+    assert resumed.info.run_id == interrupted.info.run_id  # resumed into the same run
+    assert all(r.info.status == "FINISHED" for r in members)
+    assert all(r.data.metrics["summary/env_steps"] >= 40_000 for r in members)
