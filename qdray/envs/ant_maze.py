@@ -210,7 +210,7 @@ def goal_distance(xy: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("ij,ij->i", diff, diff))
 
 
-def _reset_data(model: mujoco.MjModel, data: mujoco.MjData, qpos, qvel) -> None:
+def reset_data(model: mujoco.MjModel, data: mujoco.MjData, qpos, qvel) -> None:
     """Puts `data` in a fresh state (warmstart included) at `qpos`, `qvel`, as gymnasium does."""
     mujoco.mj_resetData(model, data)
     data.qpos[:] = qpos
@@ -274,7 +274,7 @@ class AntMazeEnv(gymnasium.Env):
             qvel = np.asarray(options["qvel"], dtype=np.float64).reshape(NV)
         else:
             qpos, qvel = (a[0] for a in sample_start(self.np_random, 1))
-        _reset_data(self.model, self.data, qpos, qvel)
+        reset_data(self.model, self.data, qpos, qvel)
         self._steps = 0
         return self._observation()
 
@@ -298,19 +298,32 @@ class AntMazeEnv(gymnasium.Env):
         return obs, reward, False, self._steps >= self.max_episode_steps, info
 
 
+# What carries over from one env step to the next: time, qpos, qvel and the solver's warmstart
+# (the model has no activations, plugins or mocap bodies; ctrl is set before every step).
+STEP_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS | mujoco.mjtState.mjSTATE_WARMSTART
+_QPOS = slice(1, 1 + NQ)  # the state vector's layout: time, qpos, qvel, warmstart
+_QVEL = slice(1 + NQ, 1 + NQ + NV)
+
+
 class AntMazeVec:
     """A batch of ANT-MAZE episodes stepped together, for rollouts.
 
-    One `MjModel` is shared, each episode has its own `MjData`. Every call steps all episodes;
-    the caller counts steps against `max_episode_steps` (this class never truncates, and nothing
-    terminates an episode).
+    Every call steps all episodes; the caller counts steps against `max_episode_steps` (this class
+    never truncates, and nothing terminates an episode).
 
-    Stepping is a plain loop of ``mj_step(model, data, nstep=FRAME_SKIP)`` over the episodes, the
-    fastest option on one core: ``mujoco.rollout`` stepping all episodes from their state vectors
-    measured the same speed single-threaded (about 3450 env steps/s both, 20 episodes, within
-    noise) since physics dominates both, but it does not carry the solver's warmstart from one
-    call to the next, so its trajectories drift from `AntMazeEnv`'s; its threads would not help
-    a worker that owns one core.
+    How it steps, the fastest single-core option measured (20 episodes with a 20 x 256 x 256
+    BatchedActors inference between env steps, as in a rollout; env steps per CPU second, the
+    machine shared with other work): one `MjModel` and ONE scratch `MjData`; each episode is a
+    `STEP_STATE` vector, loaded with ``mj_setState``, stepped with ``mj_step(model, data,
+    nstep=FRAME_SKIP)`` and saved with ``mj_getState``. One `MjData` per episode gives the same
+    numbers bit for bit but was about 2% slower (median of 12 interleaved 200-step rollouts: 3006
+    against 3076 steps/s; it was faster in 3 of the 12 pairs), presumably as its 20 working sets
+    compete for the cache with each other and with the policy's weights; it also takes three
+    times the memory (15 against 5 MiB resident for 20 episodes).
+    ``mujoco.rollout`` single-threaded measured the same as this within noise, and it does not
+    hand back the solver's warmstart, so its trajectories drift from `AntMazeEnv`'s (by 1e-3 in
+    300 steps); its threads would not help a worker that owns one core. Physics is about 90% of a
+    rollout's time either way.
 
     Args:
         num_envs: number of episodes in the batch.
@@ -327,12 +340,9 @@ class AntMazeVec:
         self.num_envs = num_envs
         self.max_episode_steps = _check_max_steps(max_episode_steps)
         self.model = build_model()
-        self.datas = [mujoco.MjData(self.model) for _ in range(num_envs)]
-        # Views into each MjData, taken once (attribute access builds a new numpy view each time).
-        self._ctrl = [d.ctrl for d in self.datas]
-        self._state = [(d.qpos, d.qvel) for d in self.datas]
-        self._qpos = np.empty((num_envs, NQ))
-        self._qvel = np.empty((num_envs, NV))
+        self._data = mujoco.MjData(self.model)
+        self._ctrl = self._data.ctrl  # a view, taken once
+        self._states = np.zeros((num_envs, mujoco.mj_stateSize(self.model, STEP_STATE)))
         self._diff = np.empty((num_envs, 2))
 
     def reset(self, rng: np.random.Generator) -> np.ndarray:
@@ -345,15 +355,14 @@ class AntMazeVec:
             Observations, `(num_envs, 29)` float32.
         """
         qpos, qvel = sample_start(rng, self.num_envs)
-        for i, data in enumerate(self.datas):
-            _reset_data(self.model, data, qpos[i], qvel[i])
-        self._gather()
-        return observe(self._qpos, self._qvel, np.empty((self.num_envs, OBS_DIM), np.float32))
+        for i, state in enumerate(self._states):
+            reset_data(self.model, self._data, qpos[i], qvel[i])
+            mujoco.mj_getState(self.model, self._data, state, STEP_STATE)
+        return self._observe()
 
-    def _gather(self) -> None:
-        for i, (qpos, qvel) in enumerate(self._state):
-            self._qpos[i] = qpos
-            self._qvel[i] = qvel
+    def _observe(self) -> np.ndarray:
+        obs = np.empty((self.num_envs, OBS_DIM), np.float32)
+        return observe(self._states[:, _QPOS], self._states[:, _QVEL], obs)
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Steps every episode once (`FRAME_SKIP` physics steps).
@@ -371,15 +380,19 @@ class AntMazeVec:
             raise ValueError(
                 f"actions must have shape {(self.num_envs, ACTION_DIM)}, got {actions.shape}"
             )
-        model = self.model
-        for ctrl, data, action in zip(self._ctrl, self.datas, actions, strict=True):
+        model, data, ctrl = self.model, self._data, self._ctrl
+        for state, action in zip(self._states, actions, strict=True):
+            mujoco.mj_setState(model, data, state, STEP_STATE)
             ctrl[:] = action
             mujoco.mj_step(model, data, nstep=FRAME_SKIP)
-        self._gather()
-        outcome = self._qpos[:, :2].copy()
-        obs = observe(self._qpos, self._qvel, np.empty((self.num_envs, OBS_DIM), np.float32))
+            mujoco.mj_getState(model, data, state, STEP_STATE)
+        outcome = self._states[:, _QPOS][:, :2].copy()
         # goal_distance without its temporaries: the same operations, so the same numbers.
         diff = np.subtract(outcome, GOAL, out=self._diff)
         reward = np.sqrt(np.einsum("ij,ij->i", diff, diff))
         np.negative(reward, out=reward)
-        return obs, reward, np.zeros(self.num_envs, bool), outcome
+        return self._observe(), reward, np.zeros(self.num_envs, bool), outcome
+
+    def state(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of episode `i`'s qpos `(15,)` and qvel `(14,)`."""
+        return self._states[i, _QPOS].copy(), self._states[i, _QVEL].copy()

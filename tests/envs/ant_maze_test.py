@@ -241,6 +241,10 @@ def test_vec_matches_env_step_for_step():
             np.testing.assert_array_equal(next_obs[i], obs)
             assert reward[i] == r and not term and trunc == (t == steps - 1)
             np.testing.assert_array_equal(outcome[i], info["outcome"])
+    for i, env in enumerate(singles):
+        qpos_i, qvel_i = vec.state(i)
+        np.testing.assert_array_equal(qpos_i, env.data.qpos)
+        np.testing.assert_array_equal(qvel_i, env.data.qvel)
 
 
 def test_vec_returns_fresh_arrays():
