@@ -144,6 +144,12 @@ class RuntimeConfig:
         "torch intra-op threads of the learner (1 is fastest for the POINT-MAZE networks)",
         default=1,
     )
+    device: str = _help(
+        "where the learner (the parameter server's critics and generation) computes: 'auto' "
+        "(a GPU when the parameter server has one: on Ray it asks for one when the cluster has "
+        "any), 'cpu', or a torch device such as 'cuda' or 'cuda:1'",
+        default="auto",
+    )
 
 
 @dataclass
@@ -249,6 +255,9 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     _check_choice("qdrl.selection_quality", cfg.qdrl.selection_quality, SELECTION_QUALITY)
     _check_choice("rollout.archive_episode", cfg.rollout.archive_episode, ARCHIVE_EPISODES)
     _check_positive("qdrl.n_actors", cfg.qdrl.n_actors)
+    device = cfg.runtime.device
+    if device not in ("auto", "cpu") and not device.startswith("cuda"):
+        raise ConfigError(f"runtime.device: 'auto', 'cpu' or 'cuda[:N]', got {device!r}")
     q = cfg.variant.quality_fraction
     if 0 < q < 1 and (cfg.qdrl.n_actors * q) != int(cfg.qdrl.n_actors * q):
         raise ConfigError(

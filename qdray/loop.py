@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from qdray.archive import AddStatus, Archive, novelty
-from qdray.config import ExperimentConfig
+from qdray.config import ConfigError, ExperimentConfig
 from qdray.envs import ENVS, make_vec
 from qdray.pareto import nondominated_fronts, select_generation
 from qdray.replay import ReplayBuffer
@@ -100,6 +100,15 @@ class RunSeeds:
         return [self._rollout, *self._rollout.spawn(n_workers - 1)]
 
 
+def learner_device(setting: str) -> str:
+    """The torch device of ``runtime.device`` in this process ('auto': a GPU if it has one)."""
+    if setting == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if setting.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"runtime.device = {setting!r}, but this process sees no GPU")
+    return setting
+
+
 class Learner:
     """The replay buffer and the population learner: step 2 of the loop, and the buffer's half of
     step 4. The Ray runtime hosts it in the ``ParameterServer`` actor."""
@@ -109,7 +118,13 @@ class Learner:
         self.cfg = cfg
         kinds = tuple(sorted(set(_roles_for(cfg).tolist())))
         self.learner = PopulationLearner(
-            cfg.td3, info.obs_dim, info.action_dim, cfg.qdrl.n_actors, kinds, seeds.learner
+            cfg.td3,
+            info.obs_dim,
+            info.action_dim,
+            cfg.qdrl.n_actors,
+            kinds,
+            seeds.learner,
+            device=learner_device(cfg.runtime.device),
         )
         self.buffer = ReplayBuffer(
             cfg.replay.capacity, info.obs_dim, info.action_dim, info.outcome_dim

@@ -329,6 +329,17 @@ def _adam(params: list[Tensor], lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(params, lr=lr, fused=True)
 
 
+def _to_cpu(value: Any) -> Any:
+    """A nested optimiser state with every tensor on the CPU (a checkpoint loads anywhere)."""
+    if isinstance(value, Tensor):
+        return value.cpu()
+    if isinstance(value, dict):
+        return {k: _to_cpu(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(_to_cpu(v) for v in value)
+    return value
+
+
 class PopulationLearner:
     """Shared twin critics per active kind and the TD3 update of a whole generation (eq. 1, 2).
 
@@ -343,6 +354,10 @@ class PopulationLearner:
         kinds: active critic roles, e.g. ``(QUALITY, DIVERSITY)`` for QD-TD3, ``(DIVERSITY,)``
             for D-TD3, ``(QUALITY,)`` for Q-TD3.
         seed: seeds the learner's own torch.Generator (critic init, target smoothing noise).
+        device: where the critics, the generation and the batches live (``"cpu"``, ``"cuda"``,
+            ``"cuda:1"``...). Parameters come in and go out as numpy arrays whatever the device;
+            the critics are initialised on the CPU first, so a seed gives the same initial
+            critics everywhere (the smoothing noise then comes from a generator on the device).
     """
 
     def __init__(
@@ -353,6 +368,7 @@ class PopulationLearner:
         n_actors: int,
         kinds: tuple[int, ...],
         seed: int,
+        device: str | torch.device = "cpu",
     ) -> None:
         kinds = tuple(int(k) for k in kinds)
         if not kinds or len(set(kinds)) != len(kinds) or not set(kinds) <= set(KIND_NAMES):
@@ -369,14 +385,18 @@ class PopulationLearner:
         self.n_actors, self.kinds = n_actors, kinds
         self.actors_per_kind = n_actors // len(kinds)
         self._actor_sizes = _layer_sizes(obs_dim, action_dim, tuple(config.actor_hidden))
+        self.device = torch.device(device)
         self._generator = torch.Generator().manual_seed(int(seed))
 
         self._critic = [
-            t.requires_grad_()
+            t.to(self.device).requires_grad_()
             for t in init_critic_layers(
                 2 * len(kinds), obs_dim, action_dim, tuple(config.critic_hidden), self._generator
             )
         ]
+        if self.device.type != "cpu":
+            # Drawing the smoothing noise on the device: no host-to-device copy per step.
+            self._generator = torch.Generator(device=self.device).manual_seed(int(seed))
         self._critic_target = [t.detach().clone() for t in self._critic]
         self._critic_opt = _adam(self._critic, config.lr)
         # Detached views of each kind's twin 1, for the actor step: its backward then computes
@@ -423,6 +443,7 @@ class PopulationLearner:
         # Grouping the actors by role makes each kind's actors one contiguous block of the stacks.
         self._order = np.argsort(slot, kind="stable")
         flat = torch.from_numpy(np.ascontiguousarray(actor_params[self._order], dtype=np.float32))
+        flat = flat.to(self.device)
         self._actors = [t.requires_grad_() for t in unflatten_layers(flat, self._actor_sizes)]
         self._actor_target = (
             [t.detach().clone() for t in self._actors] if self.config.use_target_actor else []
@@ -433,7 +454,7 @@ class PopulationLearner:
     def actor_params(self) -> np.ndarray:
         """``(n, p)`` float32 flat parameters of the generation, in set_generation's order."""
         self._require_generation()
-        flat = flatten_layers(self._actors).numpy()
+        flat = flatten_layers(self._actors).cpu().numpy()
         out = np.empty_like(flat)
         out[self._order] = flat
         return out
@@ -486,14 +507,15 @@ class PopulationLearner:
                     f"{name}: expected shape {shape} (from rewards), got {array.shape}"
                 )
 
-        def as_tensor(x: np.ndarray) -> Tensor:
-            return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+        def as_tensor(x: np.ndarray, dtype=np.float32) -> Tensor:
+            t = torch.from_numpy(np.ascontiguousarray(x, dtype=dtype))
+            return t.to(self.device, non_blocking=True) if self.device.type != "cpu" else t
 
         obs_t, actions_t, next_obs_t = as_tensor(obs), as_tensor(actions), as_tensor(next_obs)
         by_kind = {QUALITY: rewards, DIVERSITY: novelty}
         # (G, K, 1, B): each critic's own reward, broadcast over its kind's actors.
         reward_t = as_tensor(np.stack([by_kind[k] for k in self.kinds], axis=1))[:, :, None]
-        terminated_t = torch.from_numpy(np.ascontiguousarray(terminated, dtype=bool))
+        terminated_t = as_tensor(terminated, bool)
 
         critic_losses, q_means, actor_losses = [], [], []
         for g in range(g_steps):
@@ -537,7 +559,9 @@ class PopulationLearner:
             target_actors = self._actor_target if cfg.use_target_actor else self._actors
             next_actions = actor_forward(target_actors, next_obs)
             if cfg.target_noise > 0:
-                noise = torch.randn(next_actions.shape, generator=self._generator)
+                noise = torch.randn(
+                    next_actions.shape, generator=self._generator, device=self.device
+                )
                 noise.mul_(cfg.target_noise).clamp_(-cfg.target_noise_clip, cfg.target_noise_clip)
                 next_actions.add_(noise).clamp_(-1.0, 1.0)
             # Kind k's twins both judge the target actions of kind k's actors only.
@@ -598,9 +622,9 @@ class PopulationLearner:
         return {
             "kinds": self.kinds,
             "shapes": [tuple(t.shape) for t in self._critic],
-            "critic": [t.detach().clone() for t in self._critic],
-            "critic_target": [t.clone() for t in self._critic_target],
-            "critic_optimizer": copy.deepcopy(self._critic_opt.state_dict()),
+            "critic": [t.detach().cpu().clone() for t in self._critic],
+            "critic_target": [t.cpu().clone() for t in self._critic_target],
+            "critic_optimizer": _to_cpu(copy.deepcopy(self._critic_opt.state_dict())),
             "generator": self._generator.get_state(),
             "total_steps": self._total_steps,
         }
@@ -618,8 +642,10 @@ class PopulationLearner:
                 f"match this learner's {self.kinds} / {shapes}"
             )
         with torch.no_grad():
-            torch._foreach_copy_(self._critic, list(state["critic"]))
-            torch._foreach_copy_(self._critic_target, list(state["critic_target"]))
+            torch._foreach_copy_(self._critic, [t.to(self.device) for t in state["critic"]])
+            torch._foreach_copy_(
+                self._critic_target, [t.to(self.device) for t in state["critic_target"]]
+            )
         self._critic_opt.load_state_dict(copy.deepcopy(state["critic_optimizer"]))
         self._generator.set_state(state["generator"])
         self._total_steps = int(state["total_steps"])

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import ray
 
-from qdray.config import load_config
+from qdray.config import ConfigError, load_config
 from qdray.distributed import RayParts
-from qdray.distributed.runtime import plan_resources
+from qdray.distributed.runtime import parameter_server_gpus, plan_resources
 from qdray.loop import QDRL, RunSeeds, train
 
 SMOKE = Path(__file__).resolve().parents[1] / "experiments" / "point_maze" / "smoke.toml"
@@ -64,6 +64,15 @@ def test_resources_fit_the_cluster(cpus, workers):
     total = plan["parameter_server"] + plan["archive"] + workers * plan["worker"]
     assert total <= cpus + 1e-9
     assert min(plan.values()) > 0
+
+
+def test_the_parameter_server_asks_for_a_gpu_when_there_is_one():
+    assert parameter_server_gpus("auto", 0.0) == 0.0
+    assert parameter_server_gpus("auto", 4.0) == 1.0
+    assert parameter_server_gpus("cuda", 1.0) == 1.0
+    assert parameter_server_gpus("cpu", 4.0) == 0.0
+    with pytest.raises(ConfigError, match="has no GPU"):
+        parameter_server_gpus("cuda", 0.0)
 
 
 def test_a_killed_policy_worker_is_restarted_and_its_episodes_played_again():

@@ -344,3 +344,26 @@ def test_without_target_actor_equals_a_target_actor_that_tracks_fully():
         results.append((learner.update(*_phase(3)), learner.actor_params()))
     assert results[0][0] == pytest.approx(results[1][0], abs=1e-6)
     np.testing.assert_allclose(results[0][1], results[1][1], atol=1e-6)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_learner_on_a_gpu_matches_the_cpu():
+    params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(0))
+    roles = np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY])
+    # Without target noise both devices draw nothing, so they compute the same update.
+    config = TD3Config(
+        actor_hidden=HIDDEN, critic_hidden=HIDDEN, batch_size=BATCH, target_noise=0.0
+    )
+    outs = []
+    for device in ("cpu", "cuda"):
+        learner = PopulationLearner(config, OBS, ACT, 4, (QUALITY, DIVERSITY), 3, device=device)
+        learner.set_generation(params, roles)
+        outs.append((learner.update(*_phase(3)), learner.actor_params(), learner.state_dict()))
+    (loss_cpu, actors_cpu, state_cpu), (loss_gpu, actors_gpu, state_gpu) = outs
+    np.testing.assert_allclose(actors_gpu, actors_cpu, rtol=1e-4, atol=1e-5)
+    for key in loss_cpu:
+        np.testing.assert_allclose(loss_gpu[key], loss_cpu[key], rtol=1e-3, atol=1e-5)
+    # The checkpoint of a GPU learner holds CPU tensors and loads into a CPU learner.
+    assert all(t.device.type == "cpu" for t in state_gpu["critic"])
+    cpu = PopulationLearner(config, OBS, ACT, 4, (QUALITY, DIVERSITY), 3)
+    cpu.load_state_dict(state_gpu)

@@ -9,7 +9,7 @@ import numpy as np
 import ray
 import torch
 
-from qdray.config import ExperimentConfig
+from qdray.config import ConfigError, ExperimentConfig
 from qdray.loop import ArchiveKeeper, Evaluator, Learner, RunSeeds, slice_bounds
 
 
@@ -64,6 +64,18 @@ def plan_resources(total_cpus: float, n_workers: int) -> dict[str, float]:
     return {"parameter_server": ps, "archive": archive, "worker": worker}
 
 
+def parameter_server_gpus(device: str, cluster_gpus: float) -> float:
+    """GPUs the parameter server asks for: one when ``runtime.device`` allows a GPU and the
+    cluster has one (Ray then sets the actor's CUDA_VISIBLE_DEVICES), else none."""
+    if device == "cpu":
+        return 0.0
+    if cluster_gpus >= 1:
+        return 1.0
+    if device != "auto":
+        raise ConfigError(f"runtime.device = {device!r}, but the Ray cluster has no GPU")
+    return 0.0
+
+
 class RayParts:
     """The parts of the loop as Ray actors; ``call`` returns object refs.
 
@@ -76,9 +88,12 @@ class RayParts:
     def __init__(self, cfg: ExperimentConfig, seeds: RunSeeds):
         n_workers = cfg.runtime.workers
         bounds = slice_bounds(cfg.qdrl.n_actors, n_workers)
-        cpus = plan_resources(ray.cluster_resources().get("CPU", 1.0), n_workers)
-        # The learner runs on the CPU for now, so the parameter server asks for no GPU.
-        self.learner = ParameterServer.options(num_cpus=cpus["parameter_server"]).remote(cfg, seeds)
+        cluster = ray.cluster_resources()
+        cpus = plan_resources(cluster.get("CPU", 1.0), n_workers)
+        gpus = parameter_server_gpus(cfg.runtime.device, cluster.get("GPU", 0.0))
+        self.learner = ParameterServer.options(
+            num_cpus=cpus["parameter_server"], num_gpus=gpus
+        ).remote(cfg, seeds)
         self.archive = ArchiveActor.options(num_cpus=cpus["archive"]).remote(cfg, seeds)
         # A worker that dies is restarted and its unfinished rollouts run again on it.
         self.evaluators = [
@@ -87,7 +102,7 @@ class RayParts:
             ).remote(cfg, int(b - a), seed)
             for a, b, seed in zip(bounds[:-1], bounds[1:], seeds.rollout(n_workers), strict=True)
         ]
-        self.resources = cpus
+        self.resources = {**cpus, "parameter_server_gpus": gpus}
 
     def call(self, handle, method: str, *args, num_returns: int = 1):
         return getattr(handle, method).options(num_returns=num_returns).remote(*args)
