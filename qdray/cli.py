@@ -81,6 +81,27 @@ def write_outputs(algo, table: dict, directory: Path) -> list[Path]:
     return [csv, png]
 
 
+def log_coverage(tracker, algo, name: str) -> None:
+    """Logs the archive's coverage map now as the artifact ``name`` (a path in the run)."""
+    import tempfile
+
+    from qdray.plots import plot_coverage
+
+    table = algo.archive_table()
+    outcomes = np.stack([v for k, v in table.items() if k.startswith("outcome_")], axis=1)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / Path(name).name
+        plot_coverage(
+            algo.env_info,
+            outcomes,
+            table["iteration"],
+            path,
+            title=f"{algo.cfg.qdrl.variant} seed {algo.cfg.seed}: iteration {algo.iteration}, "
+            f"{algo.env_steps:,} steps",
+        )
+        tracker.client.log_artifact(tracker.run_id, str(path), str(Path(name).parent))
+
+
 @dataclass
 class RunOptions:
     """How a run is watched and recorded (the algorithm's settings are in the config)."""
@@ -186,6 +207,9 @@ def _train_and_record(
             progress(report)
         if options.on_report:
             options.on_report(report)
+        maps = cfg.tracking.coverage_every
+        if tracker and maps and report.iteration % maps == 0 and report.iteration > 0:
+            log_coverage(tracker, algo, f"coverage/iteration_{report.iteration:06d}.png")
         every = cfg.checkpoint.every
         if every and report.iteration % every == 0 and report.iteration > 0:
             checkpoint()
@@ -230,6 +254,8 @@ def _train_and_record(
             if tracker:
                 for f in files:
                     tracker.client.log_artifact(tracker.run_id, str(f))
+    if tracker and cfg.tracking.log_checkpoint:
+        tracker.client.log_artifact(tracker.run_id, str(final), "checkpoint")
     if tracker:
         tracker.finish(summary)
     if options.summary_path is not None:

@@ -116,6 +116,16 @@ class TrackingConfig:
     run_name: str = _help("MLflow run name; empty: variant and seed", default="")
     enabled: bool = _help("log to MLflow", default=True)
     flush_every_s: float = _help("seconds between metric flushes to the store", default=5.0)
+    coverage_every: int = _help(
+        "iterations between coverage maps logged as artifacts (coverage/iteration_NNNNNN.png); "
+        "0: only the final one",
+        default=25,
+    )
+    log_checkpoint: bool = _help(
+        "log the final checkpoint (archive with parameters, replay buffer, critics) as an "
+        "artifact; it is large on ANT-MAZE (the archive's parameters)",
+        default=True,
+    )
 
 
 @dataclass

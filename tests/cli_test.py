@@ -19,7 +19,18 @@ def workdir(tmp_path, monkeypatch):
 
 def test_run_logs_to_mlflow_and_writes_the_summary(workdir, capsys):
     rc = main(
-        ["run", str(SMOKE), "--seed", "1", "--max-env-steps", "4000", "--summary", "out/s.json"]
+        [
+            "run",
+            str(SMOKE),
+            "--seed",
+            "1",
+            "--max-env-steps",
+            "4000",
+            "--summary",
+            "out/s.json",
+            "--set",
+            "tracking.coverage_every=1",
+        ]
     )
     assert rc == 0
     summary = json.loads((workdir / "out" / "s.json").read_text())
@@ -43,8 +54,32 @@ def test_run_logs_to_mlflow_and_writes_the_summary(workdir, capsys):
     assert len(history) >= 2
     assert [m.step for m in history] == sorted(m.step for m in history)
     assert history[-1].step == summary["env_steps"]  # env steps are the step axis
+    metrics = set(run.data.metrics)
+    for key in (
+        "return/best",
+        "return/mean",
+        "archive/size",
+        "archive/coverage",
+        "pareto/front_size",
+        "critic_loss/quality",
+        "critic_loss/diversity",
+        "actor_loss/quality",
+        "env_steps",
+        "gradient_steps",
+        "score/best",
+        "time/update_s",
+        "time/rollout_s",
+        "time/archive_s",
+        "summary/best_return",
+    ):
+        assert key in metrics, key
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
-    assert {"config.toml", "summary.json"} <= artifacts
+    assert {"config.toml", "summary.json", "archive.csv", "coverage.png"} <= artifacts
+    assert {a.path for a in client.list_artifacts(run.info.run_id, "checkpoint")} == {
+        "checkpoint/checkpoint.pt"
+    }
+    maps = {a.path for a in client.list_artifacts(run.info.run_id, "coverage")}
+    assert maps == {f"coverage/iteration_{i:06d}.png" for i in range(1, summary["iterations"] + 1)}
 
 
 @pytest.mark.parametrize(
