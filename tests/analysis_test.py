@@ -1,0 +1,414 @@
+"""qdray.analysis and the analysis notebooks, on a small MLflow store made here: runs with the
+tags, metrics and artifacts that qdray records, a few seeds per variant, both mazes, a sweep."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from qdray import analysis as qa
+
+POINT, ANT = qa.POINT_MAZE, qa.ANT_MAZE
+STEPS = [100, 200, 300, 400, 500]
+
+# POINT-MAZE: final archive/best_return per (variant, seed); no Q-TD3 runs.
+POINT_FINAL = {
+    "qd-td3": {0: -30.0, 1: -28.0, 2: -29.0},
+    "d-td3-pareto": {0: -40.0, 1: -30.0},
+    "d-td3": {0: -150.0, 1: -50.0},
+    "q-td3-pareto": {0: -128.0, 1: -128.0},
+}
+# ANT-MAZE: score/best curves at STEPS. The mean of QD-TD3's two curves first reaches -10 at
+# step 400 (-8), although seed 0 gets there at 200 and seed 1 at 500.
+ANT_SCORE = {
+    "qd-td3": {0: [-30.0, -5.0, -5.0, -5.0, -5.0], 1: [-30.0, -30.0, -16.0, -11.0, -9.0]},
+    "q-td3": {0: [-30.0, -27.0, -26.0, -26.0, -26.0], 1: [-30.0, -25.0, -24.0, -24.0, -24.0]},
+}
+
+
+def _make_run(
+    client,
+    exp_id,
+    variant,
+    env,
+    seed,
+    tmp,
+    *,
+    final=None,
+    score=None,
+    status="FINISHED",
+    start=None,
+    tags=None,
+    env_steps=500,
+):
+    from mlflow.entities import Metric
+
+    run_tags = {
+        "variant": variant,
+        "env": env,
+        "seed": str(seed),
+        "qdray_version": "0.1.0",
+        "git_commit": "0" * 40,
+        **(tags or {}),
+    }
+    run = client.create_run(
+        exp_id, run_name=f"{variant}-seed{seed}", tags=run_tags, start_time=start
+    )
+    rid = run.info.run_id
+    metrics = []
+    for i, step in enumerate(STEPS):
+        metrics.append(Metric("env_steps", float(step), 0, step))
+        metrics.append(Metric("iteration", float(i), 0, step))
+        if final is not None:  # a curve rising to `final`
+            metrics.append(Metric("archive/best_return", final - 10.0 * (4 - i), 0, step))
+            metrics.append(Metric("return/best", final - 20.0, 0, step))
+        if score is not None:
+            metrics.append(Metric("score/best", score[i], 0, step))
+            metrics.append(Metric("score/mean", score[i] - 5, 0, step))
+    summary = {"env_steps": env_steps, "wall_s": 1.5, "best_return": (final or -100.0) + 1.0}
+    metrics += [Metric(f"summary/{k}", float(v), 0, 0) for k, v in summary.items()]
+    client.log_batch(rid, metrics=metrics)
+    folder = tmp / rid
+    folder.mkdir()
+    n = 6
+    pd.DataFrame(
+        {
+            "outcome_0": np.linspace(-0.9, 0.9, n),
+            "outcome_1": np.linspace(-0.9, 0.5, n),
+            "quality": np.arange(n, dtype=float),
+            "episode_return": np.arange(n, dtype=float),
+            "novelty": np.ones(n),
+            "iteration": np.arange(n),
+            "id": np.arange(n),
+        }
+    ).to_csv(folder / "archive.csv", index=False)
+    (folder / "summary.json").write_text(json.dumps(summary))
+    (folder / "config.toml").write_text(f'seed = {seed}\n[qdrl]\nvariant = "{variant}"\n')
+    for name in ("archive.csv", "summary.json", "config.toml"):
+        client.log_artifact(rid, str(folder / name))
+    client.set_terminated(rid, status=status)
+    return rid
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """The store's URI; its runs are described by POINT_FINAL and ANT_SCORE, plus: an older
+    duplicate of QD-TD3 seed 0 on POINT-MAZE and a FAILED run (both left out of the tables), an
+    experiment with only a failed run, and a sweep of two member runs under a parent run."""
+    from mlflow.tracking import MlflowClient
+
+    root = tmp_path_factory.mktemp("store")
+    uri = f"sqlite:///{root / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    art = (root / "mlruns").as_uri()
+    files = root / "files"
+    files.mkdir()
+    point = client.create_experiment("qdray-point-maze", artifact_location=art)
+    ant = client.create_experiment("qdray-ant-maze", artifact_location=art)
+    failed = client.create_experiment("only-failed", artifact_location=art)
+    sweeps = client.create_experiment("qdray-sweeps", artifact_location=art)
+    _make_run(client, point, "qd-td3", POINT, 0, files, final=-500.0, start=1_000)  # older
+    for variant, seeds in POINT_FINAL.items():
+        for seed, final in seeds.items():
+            _make_run(client, point, variant, POINT, seed, files, final=final, start=10_000)
+    _make_run(client, point, "qd-td3", POINT, 3, files, final=0.0, status="FAILED")
+    for variant, seeds in ANT_SCORE.items():
+        for seed, score in seeds.items():
+            _make_run(client, ant, variant, ANT, seed, files, score=score)
+    _make_run(client, failed, "qd-td3", POINT, 0, files, final=-1.0, status="FAILED")
+    parent = client.create_run(sweeps, tags={"sweep_id": "sw1", "qdray.role": "sweep"})
+    client.set_terminated(parent.info.run_id)
+    for seed in (0, 1):
+        member = {"qdray.role": "member", "mlflow.parentRunId": parent.info.run_id}
+        member["qdray.member"] = f"qd-td3,seed={seed}"
+        tags = {"sweep_id": "sw1", **member}
+        _make_run(client, sweeps, "qd-td3", POINT, seed, files, final=-20.0 - seed, tags=tags)
+        for lr in (0.001, 0.0003):  # sweep sw2: a grid over the learning rate too
+            member["qdray.member"] = f"qd-td3,seed={seed},lr={lr}"
+            tags = {"sweep_id": "sw2", **member}
+            final = -40.0 - seed if lr == 0.001 else -60.0 - seed
+            _make_run(client, sweeps, "qd-td3", POINT, seed, files, final=final, tags=tags)
+    return uri
+
+
+@pytest.fixture(scope="module")
+def point_runs(store):
+    return qa.load_runs("qdray-point-maze", tracking_uri=store)
+
+
+@pytest.fixture(scope="module")
+def ant_runs(store):
+    return qa.load_runs("qdray-ant-maze", tracking_uri=store)
+
+
+def test_load_runs_of_an_experiment(store, point_runs):
+    # 9 finished runs of POINT_FINAL and the older duplicate; the FAILED run is left out.
+    assert len(point_runs) == sum(len(s) for s in POINT_FINAL.values()) + 1
+    assert set(point_runs["status"]) == {"FINISHED"}
+    for col in ("run_id", "variant", "env", "seed", "archive/best_return", "summary/env_steps"):
+        assert col in point_runs
+    assert point_runs["seed"].dtype == "Int64"
+    assert set(point_runs["env"]) == {POINT}
+    everything = qa.load_runs("qdray-point-maze", tracking_uri=store, statuses=None)
+    assert len(everything) == len(point_runs) + 1
+    assert "FAILED" in set(everything["status"])
+    both = qa.load_runs(["qdray-point-maze", "qdray-ant-maze", "absent"], tracking_uri=store)
+    assert set(both["env"]) == {POINT, ANT}
+
+
+def test_load_runs_of_a_sweep_leaves_the_parent_out(store):
+    runs = qa.load_runs(sweep="sw1", tracking_uri=store)
+    assert sorted(runs["seed"]) == [0, 1]
+    assert set(runs["role"]) == {"member"}
+    assert runs["parent_run_id"].notna().all()
+
+
+def test_a_sweep_over_a_setting_gives_a_row_per_setting(store):
+    assert qa.member_setting("qd-td3,seed=0,lr=0.001") == "lr=0.001"
+    assert qa.member_setting("qd-td3,seed=3") == ""
+    assert qa.member_setting("seed=1,variant=d-td3,tau=0.01") == "tau=0.01"
+    assert qa.member_setting(None) == ""
+    runs = qa.load_runs(sweep="sw2", tracking_uri=store)
+    t = qa.table1(runs).data
+    qd = t[t["variant"] == "qd-td3"].set_index("setting")
+    assert qd["algorithm"].tolist() == ["QD-TD3 (lr=0.0003)", "QD-TD3 (lr=0.001)"]
+    assert qd.loc["lr=0.001", "seeds"] == 2  # not deduplicated against the other setting
+    assert qd.loc["lr=0.001", "return_mean"] == pytest.approx(-40.5)
+    assert qd.loc["lr=0.0003", "return_mean"] == pytest.approx(-60.5)
+    assert len(t) == 2 + len(qa.VARIANTS) - 1
+    curves = qa.learning_curves(runs, "archive/best_return")
+    assert sorted(set(curves["setting"])) == ["lr=0.0003", "lr=0.001"]
+
+
+def test_no_runs_is_a_clear_error(store):
+    with pytest.raises(qa.AnalysisError, match="no MLflow experiment named 'nope'"):
+        qa.load_runs("nope", tracking_uri=store)
+    with pytest.raises(qa.AnalysisError, match="no runs in sweep 'nope'"):
+        qa.load_runs(sweep="nope", tracking_uri=store)
+    with pytest.raises(qa.AnalysisError, match="no FINISHED runs in experiment 'only-failed'"):
+        qa.load_runs("only-failed", tracking_uri=store)
+
+
+def test_table1_rows_numbers_and_paper_columns(point_runs):
+    t = qa.table1(point_runs)
+    d = t.data.set_index("variant")
+    assert list(d.index) == list(qa.VARIANTS)
+    for col in (
+        "opt_quality",
+        "opt_diversity",
+        "pareto_selection",
+        "seeds",
+        "return_mean",
+        "return_std",
+        "paper_return_mean",
+        "paper_return_std",
+    ):
+        assert col in d
+    for variant, seeds in POINT_FINAL.items():
+        values = np.array(list(seeds.values()))
+        assert d.loc[variant, "seeds"] == len(values)  # the older duplicate does not count
+        assert d.loc[variant, "return_mean"] == pytest.approx(values.mean())
+        assert d.loc[variant, "return_std"] == pytest.approx(values.std(ddof=0))
+        assert d.loc[variant, "any_episode_return_mean"] == pytest.approx(values.mean() + 1)
+    assert d.loc["qd-td3", "return_std"] == pytest.approx(math.sqrt(2 / 3))
+    assert list(d["paper_return_mean"]) == [-29, -35, -111, -128, -128]
+    assert list(d["paper_return_std"]) == [1, 3, 59, 0, 0]
+    ticks = t.display.set_index("Algorithm")[["Opt. Quality", "Opt. Diversity", "Pareto selection"]]
+    assert ticks.loc["QD-TD3"].tolist() == ["✓", "✓", "✓"]
+    assert ticks.loc["D-TD3 + PARETO"].tolist() == ["X", "✓", "✓"]
+    assert ticks.loc["D-TD3"].tolist() == ["X", "✓", "X"]
+    assert ticks.loc["Q-TD3 + PARETO"].tolist() == ["✓", "X", "✓"]
+    assert ticks.loc["Q-TD3"].tolist() == ["✓", "X", "X"]
+    shown = t.display.set_index("Algorithm")
+    assert shown.loc["QD-TD3", "Episode return (± std)"] == "-29.0 ± 0.8"
+    assert shown.loc["QD-TD3", "Paper (± std)"] == "-29 ± 1"
+
+
+def test_table1_a_variant_without_runs_is_a_dash_row_with_a_note(point_runs):
+    t = qa.table1(point_runs)
+    row = t.display.set_index("Algorithm").loc["Q-TD3"]
+    assert row["Episode return (± std)"] == qa.DASH
+    assert row["Seeds"] == qa.DASH
+    assert math.isnan(t.data.set_index("variant").loc["q-td3", "return_mean"])
+    assert any("Q-TD3: no runs" in n for n in t.notes)
+    assert any("older run" in n for n in t.notes)
+
+
+def test_table2_ours_then_the_paper_quoted(ant_runs):
+    t = qa.table2(ant_runs)
+    d = t.data
+    ours, quoted = d[d["source"] == "qdray"], d[d["source"] == "paper"]
+    assert list(ours["variant"]) == ["qd-td3", "q-td3"]
+    assert list(quoted["algorithm"]) == [
+        "QD-TD3",
+        "NS-ES",
+        "NSR-ES",
+        "NSRA-ES",
+        "ME-ES-EXPLORE-EXPLOIT",
+        "ME-ES-EXPLORE",
+        "ME-ES-EXPLOIT",
+        "Q-TD3",
+    ]
+    qd = ours.set_index("variant").loc["qd-td3"]
+    assert qd["final_mean"] == pytest.approx(-7.0)  # last scores -5 and -9
+    assert qd["final_std"] == pytest.approx(2.0)
+    assert qd["sampled_steps"] == 500
+    assert qd["steps_to_threshold"] == 400  # the mean curve's first step at -10 or above
+    assert qd["seeds_reaching_threshold"] == 2
+    assert qd["ratio_to_qd_td3"] == 1
+    q = ours.set_index("variant").loc["q-td3"]
+    assert q["final_mean"] == pytest.approx(-25.0)
+    assert q["final_std"] == pytest.approx(1.0)
+    assert math.isinf(q["steps_to_threshold"]) and math.isinf(q["ratio_to_qd_td3"])
+    ns = quoted.set_index("algorithm").loc["NS-ES"]
+    assert (ns["final_mean"], ns["final_std"], ns["sampled_steps"]) == (-9, 5.6, 1e10)
+    assert (ns["steps_to_threshold"], ns["ratio_to_qd_td3"]) == (8e9, 16)
+    assert math.isinf(quoted.set_index("algorithm").loc["NSR-ES", "steps_to_threshold"])
+    shown = t.display
+    assert (shown["Source"] == "quoted from the paper").sum() == len(qa.PAPER_TABLE2)
+    assert shown["Algorithm"].iloc[2] == "QD-TD3 (paper)"
+    assert shown["Steps to -10"].tolist()[:2] == ["4e2", "∞"]
+    assert shown["Final Perf. (± std)"].iloc[0] == "-7.0 ± 2.0"
+
+
+def test_table2_without_ant_runs_keeps_dash_rows(point_runs):
+    t = qa.table2(point_runs)
+    ours = t.display[t.display["Source"] == "qdray"]
+    assert ours["Algorithm"].tolist() == ["QD-TD3", "Q-TD3"]
+    assert (ours["Final Perf. (± std)"] == qa.DASH).all()
+    assert any("QD-TD3: no runs" in n for n in t.notes)
+    assert any("other environments left out" in n for n in t.notes)
+    assert len(t.data) == 2 + len(qa.PAPER_TABLE2)
+
+
+def test_mean_curve_on_a_common_grid():
+    a = (np.array([0.0, 10.0, 20.0, 30.0]), np.array([0.0, 1.0, 2.0, 3.0]))
+    b = (np.array([5.0, 15.0, 25.0]), np.array([10.0, 20.0, 30.0]))
+    c = qa.mean_curve([a, b])
+    # From the latest first step (5) to the earliest last step (25), at every recorded step.
+    assert c["step"].tolist() == [5, 10, 15, 20, 25]
+    # Previous value: a is 0 at 5, 1 at 10 and 15, 2 at 20 and 25; b is 10, 10, 20, 20, 30.
+    assert c["mean"].tolist() == [5.0, 5.5, 10.5, 11.0, 16.0]
+    assert c["std"].tolist() == [5.0, 4.5, 9.5, 9.0, 14.0]
+    assert (c["seeds"] == 2).all()
+    linear = qa.mean_curve([a, b], interpolation="linear")
+    assert linear["mean"].tolist() == [5.25, 8.0, 10.75, 13.5, 16.25]
+    everything = qa.mean_curve([a, b], span="all")
+    assert everything["step"].iloc[-1] == 30 and everything["mean"].iloc[-1] == 16.5
+    assert qa.first_step_at(c, 11.0) == 20
+    assert math.isinf(qa.first_step_at(c, 100.0))
+    assert math.isnan(qa.first_step_at(qa.mean_curve([]), 0.0))
+
+
+def test_learning_curves_per_env_and_variant(store, point_runs):
+    curves = qa.learning_curves(point_runs, "archive/best_return")
+    assert set(curves["variant"]) == set(POINT_FINAL)
+    last = curves.groupby("variant").tail(1).set_index("variant")
+    assert (last["step"] == STEPS[-1]).all()
+    assert last.loc["qd-td3", "mean"] == pytest.approx(-29.0)
+    assert last.loc["qd-td3", "seeds"] == 3
+    first = curves.groupby("variant").head(1).set_index("variant")
+    assert first.loc["d-td3", "mean"] == pytest.approx(-100.0 - 40.0)
+    assert qa.learning_curves(point_runs, "no/such_metric").empty
+
+
+def test_representative_seed_is_the_median_one(point_runs):
+    runs, _ = qa.latest_per_seed(point_runs)
+    qd = runs[runs["variant"] == "qd-td3"]
+    assert qa.representative_run(qd, "archive/best_return")["seed"] == 2  # -29 of -30, -28, -29
+    assert qa.representative_run(qd, "absent")["seed"] == 0
+
+
+def test_figures_are_written(tmp_path, point_runs, ant_runs):
+    runs = pd.concat([point_runs, ant_runs], ignore_index=True)
+    f3 = qa.figure3(runs, tmp_path / "f3.png")
+    f5 = qa.figure5(runs, POINT, tmp_path / "f5.png", seeds={"d-td3": 1})
+    for path in (f3, f5):
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(qa.AnalysisError, match="no run of d-td3 seed 7"):
+        qa.figure5(runs, POINT, tmp_path / "f5.png", seeds={"d-td3": 7})
+    with pytest.raises(qa.AnalysisError, match="no runs of"):
+        qa.figure5(point_runs, ANT, tmp_path / "f5.png")
+
+
+def test_source_from_env(monkeypatch):
+    monkeypatch.delenv("QDRAY_SWEEP", raising=False)
+    monkeypatch.delenv("QDRAY_EXPERIMENT", raising=False)
+    assert qa.source_from_env("a") == {"experiment": "a"}
+    monkeypatch.setenv("QDRAY_EXPERIMENT", "b, c")
+    assert qa.source_from_env("a") == {"experiment": ["b", "c"]}
+    monkeypatch.setenv("QDRAY_SWEEP", "sw")
+    assert qa.source_from_env("a") == {"sweep": "sw"}
+
+
+def test_paired_notebooks_match_their_scripts():
+    import jupytext
+
+    for name in qa.NOTEBOOKS:
+        script = jupytext.read(qa.REPO / "analysis" / f"{name}.py")
+        notebook = jupytext.read(qa.REPO / "analysis" / f"{name}.ipynb")
+        assert [c.source for c in script.cells] == [c.source for c in notebook.cells], name
+
+
+def _csv(path: Path) -> pd.DataFrame:
+    return pd.read_csv(path)
+
+
+def test_notebooks_run_headless(store, tmp_path, monkeypatch):
+    monkeypatch.delenv("QDRAY_SWEEP", raising=False)
+    monkeypatch.delenv("QDRAY_EXPERIMENT", raising=False)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", store)
+    monkeypatch.setenv("QDRAY_ANALYSIS_OUT", str(tmp_path))
+    results = qa.run_notebooks()
+    assert results == {name: None for name in qa.NOTEBOOKS}
+    t1 = _csv(tmp_path / "table1.csv")
+    assert t1["variant"].tolist() == list(qa.VARIANTS)
+    assert t1.set_index("variant").loc["qd-td3", "return_mean"] == pytest.approx(-29.0)
+    md1 = (tmp_path / "table1.md").read_text()
+    for label in qa.LABELS.values():
+        assert f"| {label} |" in md1
+    t2 = _csv(tmp_path / "table2.csv")
+    assert len(t2) == 2 + len(qa.PAPER_TABLE2)
+    assert (t2["source"] == "paper").sum() == len(qa.PAPER_TABLE2)
+    ours = t2[t2["source"] == "qdray"].set_index("variant")
+    assert ours.loc["qd-td3", "steps_to_threshold"] == 400
+    md2 = (tmp_path / "table2.md").read_text()
+    assert "| NSRA-ES (paper) | quoted from the paper |" in md2
+    for png in ("figure3.png", "figure5_point_maze.png", "figure5_ant_maze.png"):
+        assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
+    for name in qa.NOTEBOOKS:
+        assert (tmp_path / f"{name}.ipynb").exists()
+    # A sweep: the POINT-MAZE table from its two members.
+    out = tmp_path / "sweep"
+    assert qa.run_notebooks(["table1_point_maze"], out=out, sweep="sw1") == {
+        "table1_point_maze": None
+    }
+    t1 = _csv(out / "table1.csv").set_index("variant")
+    assert t1.loc["qd-td3", "seeds"] == 2
+    assert t1.loc["qd-td3", "return_mean"] == pytest.approx(-20.5)
+
+
+def test_a_failing_notebook_is_reported_and_the_others_run(tmp_path):
+    import jupytext
+
+    for name, code in (("bad", "raise ValueError('no runs here')"), ("good", "x = 1")):
+        nb = jupytext.reads(f"# %%\n{code}\n", fmt="py:percent")
+        jupytext.write(nb, tmp_path / f"{name}.py", fmt="py:percent")
+    results = qa.run_notebooks(["bad", "good"], out=tmp_path / "out", notebooks_dir=tmp_path)
+    assert results["good"] is None
+    assert results["bad"] == "ValueError: no runs here"
+    assert (tmp_path / "out" / "bad.ipynb").exists()
+
+
+def test_plot_coverage_still_writes_a_png(tmp_path):
+    from qdray.envs import ENVS
+    from qdray.plots import plot_coverage
+
+    outcomes = np.array([[0.0, -0.9], [-0.5, 0.8], [0.5, 0.0]])
+    path = plot_coverage(ENVS[POINT], outcomes, np.arange(3), tmp_path / "c" / "coverage.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
