@@ -27,6 +27,8 @@
 # `QDRAY_ANALYSIS_OUT` (default `analysis/output/`). Writes `table1.md` and `table1.csv`.
 
 # %%
+from IPython.display import display
+
 from qdray import analysis as qa
 
 source = qa.source_from_env(default_experiment="qdray-point-maze")
@@ -42,4 +44,4 @@ runs[["variant", "env", "seed", "status", "archive/best_return", "summary/best_r
 table = qa.table1(runs)
 for path in table.write(out):
     print("wrote", path)
-table
+display(table)

@@ -28,6 +28,8 @@
 # `QDRAY_ANALYSIS_OUT` (default `analysis/output/`). Writes `table2.md` and `table2.csv`.
 
 # %%
+from IPython.display import display
+
 from qdray import analysis as qa
 
 source = qa.source_from_env(default_experiment="qdray-ant-maze")
@@ -44,7 +46,7 @@ runs[[c for c in columns if c in runs]]
 table = qa.table2(runs)
 for path in table.write(out):
     print("wrote", path)
-table
+display(table)
 
 # %% [markdown]
 # The mean `score/best` curve of each variant, from which "steps to -10" is read:
