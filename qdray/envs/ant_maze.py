@@ -205,7 +205,12 @@ def observe(qpos: np.ndarray, qvel: np.ndarray, out: np.ndarray) -> np.ndarray:
 
 
 def goal_distance(xy: np.ndarray) -> np.ndarray:
-    """Euclidean distance of each `(n, 2)` torso position to the goal, `(n,)` float64."""
+    """Euclidean distance of each `(n, 2)` torso position to the goal, `(n,)` float64.
+
+    The torso's position is qpos[0:2], the free joint's, i.e. the state the step ended in (the
+    spec says "the torso's (x, y)"; MuJoCo's body ``xpos`` after ``mj_step`` would lag one
+    physics step behind it). The reward and the outcome both use it.
+    """
     diff = np.asarray(xy, dtype=np.float64) - GOAL
     return np.sqrt(np.einsum("ij,ij->i", diff, diff))
 
@@ -333,6 +338,7 @@ class AntMazeVec:
     obs_dim = OBS_DIM
     action_dim = ACTION_DIM
     outcome_dim = OUTCOME_DIM
+    max_episode_steps = MAX_EPISODE_STEPS  # the default; an instance may set a shorter one
 
     def __init__(self, num_envs: int, max_episode_steps: int = MAX_EPISODE_STEPS) -> None:
         if num_envs < 1:
