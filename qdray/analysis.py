@@ -17,7 +17,10 @@ the member runs of one sweep, as a pandas DataFrame, one row a run, with its tag
   run-notebooks``).
 
 Conventions: mean ± std are over seeds, the std with ``ddof=0`` (:data:`STD_DDOF`); when an
-experiment holds several finished runs of one (env, variant, seed), only the latest counts.
+experiment holds several finished runs of one (env, variant, seed), only the latest counts. The
+members of a sweep over more than seeds (``qdray.member`` = ``qd-td3,seed=0,lr=0.001``) are told
+apart by their setting (``lr=0.001``, :func:`member_setting`): each setting is a row of its own.
+Metric histories are cached per (store, run, metric): runs are expected to be finished.
 """
 
 from __future__ import annotations
@@ -178,8 +181,9 @@ def load_runs(
 
     Columns: ``run_id``, ``run_name``, ``experiment``, ``status``, ``start_time``, the tags
     ``variant``, ``env``, ``seed`` (an integer), ``sweep_id``, ``role``, ``parent_run_id``,
-    ``qdray_version``, ``git_commit``, ``tracking_uri``, and one column per metric holding its last
-    value (``summary/best_return``, ``archive/best_return``, ``score/best``, ...).
+    ``qdray_version``, ``git_commit``, ``member`` (a sweep member's key), ``setting`` (see
+    :func:`member_setting`), ``tracking_uri``, and one column per metric holding its last value
+    (``summary/best_return``, ``archive/best_return``, ``score/best``, ...).
 
     Args:
         experiment: an experiment name, or several; names that do not exist are skipped as long as
