@@ -362,6 +362,9 @@ def _fit(sweep, pending, todo, runs, parent, address, quiet, storage, uri) -> No
             param_space={"member": tune.grid_search([m.key for m in pending])},
             tune_config=tune.TuneConfig(
                 max_concurrent_trials=sweep.max_concurrent or None,
+                # A member's process is kept for the next one: torch, MLflow and the envs are
+                # imported once per CPU, not once per member.
+                reuse_actors=True,
                 trial_name_creator=lambda t: t.config["member"],
                 trial_dirname_creator=lambda t: re.sub(r"[^A-Za-z0-9_.-]", "_", t.config["member"]),
             ),
