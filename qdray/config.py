@@ -49,18 +49,25 @@ VARIANTS: dict[str, Variant] = {
     "q-td3": Variant(quality_fraction=1.0, pareto=False),
 }
 
-SELECTION_QUALITY = ("discounted", "undiscounted")
+SELECTION_QUALITY = ("discounted", "undiscounted", "final")
 ARCHIVE_EPISODES = ("noisy", "noiseless")
 POINT_MAZE_REWARDS = ("distance", "squared")
 
 
 @dataclass
 class EnvConfig:
-    id: str = _help("environment id (qdray/PointMaze-v0)", default="qdray/PointMaze-v0")
+    id: str = _help(
+        "environment id: qdray/PointMaze-v0 or qdray/AntMaze-v0", default="qdray/PointMaze-v0"
+    )
     reward: str = _help(
         "POINT-MAZE step reward: 'distance' (minus the distance to the goal, fits the paper's "
         "Table 1) or 'squared' (minus the squared distance, as the paper's text writes it)",
         default="distance",
+    )
+    max_episode_steps: int = _help(
+        "ANT-MAZE episode length; 0: the spec's 3000. Shorter episodes are for quick runs only "
+        "(POINT-MAZE keeps its 200)",
+        default=0,
     )
 
 
@@ -78,7 +85,8 @@ class QDRLConfig:
     )
     selection_quality: str = _help(
         "quality score of an archive member for the Pareto selection and the better-return rule: "
-        "'discounted' (Appendix B) or 'undiscounted' episode return",
+        "'discounted' (Appendix B) or 'undiscounted' episode return, or 'final': the last "
+        "step's reward (minus the final distance to the goal)",
         default="discounted",
     )
 
@@ -261,6 +269,9 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
 
     _check_choice("env.id", cfg.env.id, ENVS)
     _check_choice("env.reward", cfg.env.reward, POINT_MAZE_REWARDS)
+    _check_positive("env.max_episode_steps", cfg.env.max_episode_steps, strict=False)
+    if cfg.env.max_episode_steps and cfg.env.id != "qdray/AntMaze-v0":
+        raise ConfigError(f"env.max_episode_steps: only ANT-MAZE takes it, not {cfg.env.id}")
     _check_choice("qdrl.variant", cfg.qdrl.variant, VARIANTS)
     _check_choice("qdrl.selection_quality", cfg.qdrl.selection_quality, SELECTION_QUALITY)
     _check_choice("rollout.archive_episode", cfg.rollout.archive_episode, ARCHIVE_EPISODES)

@@ -180,7 +180,11 @@ class Evaluator:
     def __init__(self, cfg: ExperimentConfig, num_envs: int, seed: np.random.SeedSequence):
         self.cfg = cfg
         self.info = ENVS[cfg.env.id]
-        kwargs = {"reward_type": cfg.env.reward} if cfg.env.id == "qdray/PointMaze-v0" else {}
+        kwargs: dict = {}
+        if cfg.env.id == "qdray/PointMaze-v0":
+            kwargs["reward_type"] = cfg.env.reward
+        if cfg.env.max_episode_steps:
+            kwargs["max_episode_steps"] = cfg.env.max_episode_steps
         self.env = make_vec(cfg.env.id, num_envs, **kwargs)
         self.rng = np.random.default_rng(seed)
 
@@ -276,9 +280,11 @@ class ArchiveKeeper:
         """(params, quality, return, final outcome) of each actor; ``scored`` are the rollouts of
         consecutive slices of the generation, in order."""
         ep = Episodes.concatenate(list(scored)) if len(scored) > 1 else scored[0]
-        quality = (
-            ep.discounted_returns if self.cfg.qdrl.selection_quality == "discounted" else ep.returns
-        )
+        quality = {
+            "discounted": ep.discounted_returns,
+            "undiscounted": ep.returns,
+            "final": ep.final_rewards,
+        }[self.cfg.qdrl.selection_quality]
         return self.archive.add_batch(params, quality, ep.returns, ep.final_outcomes, iteration)
 
     def stats(self) -> dict[str, float]:

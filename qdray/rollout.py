@@ -38,6 +38,12 @@ class Episodes:
     def env_steps(self) -> int:
         return int(self.lengths.sum())
 
+    @property
+    def final_rewards(self) -> np.ndarray:
+        """``(n,)`` the reward of each episode's last step (on the mazes: minus the final
+        distance to the goal)."""
+        return self.rewards[np.cumsum(self.lengths) - 1]
+
     @staticmethod
     def concatenate(parts: list[Episodes]) -> Episodes:
         """Joins the episodes of several rollouts (e.g. a noisy and a noiseless one)."""

@@ -138,3 +138,35 @@ def test_score_is_minus_the_final_distance_to_the_goal():
     again.env_info = dataclasses.replace(again.env_info, score_threshold=threshold)
     train(again, cfg.qdrl.max_env_steps)
     assert again.threshold_reached_at == crossing
+
+
+ANT_QUICK = SMOKE.parents[1] / "ant_maze" / "quick.toml"
+
+
+@pytest.mark.parametrize("quality", ["discounted", "final"])
+def test_ant_maze_runs_with_short_episodes(quality):
+    cfg = load_config(
+        ANT_QUICK,
+        [
+            "qdrl.n_actors=2",
+            "env.max_episode_steps=50",
+            "qdrl.max_env_steps=300",
+            "qdrl.gradient_steps_ratio=0.05",
+            "td3.batch_size=32",
+            f"qdrl.selection_quality={quality}",
+        ],
+    )
+    reports = []
+    algo = train(QDRL(cfg), cfg.qdrl.max_env_steps, reports.append)
+    assert algo.env_steps == 300 and [r.env_steps for r in reports] == [100, 200, 300]
+    assert algo.gradient_steps == 2 * int(100 * 0.05)
+    last = reports[-1].metrics
+    # A random ant stays near its start, 60 from the goal.
+    assert -62 < last["score/best"] < -58 and algo.threshold_reached_at is None
+    final_scores = -np.linalg.norm(algo.archive.outcomes - algo.env_info.goal[:2], axis=1)
+    # With 'final' the archive's quality is minus the final distance; the discounted return of
+    # 50 steps of about -60 is far below it.
+    if quality == "final":
+        np.testing.assert_allclose(algo.archive.quality, final_scores, rtol=1e-5)
+    else:
+        assert (algo.archive.quality < 10 * final_scores).all()

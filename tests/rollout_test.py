@@ -36,6 +36,8 @@ def test_returns_lengths_and_outcomes_match_a_replay_of_the_episode():
         ep.discounted_returns[0], sum(r * 0.9**t for t, r in enumerate(rewards)), rtol=1e-6
     )
     np.testing.assert_allclose(ep.final_outcomes[0], pos[0], atol=1e-6)
+    np.testing.assert_allclose(ep.final_rewards[0], rewards[-1], rtol=1e-6)
+    np.testing.assert_allclose(ep.final_rewards[1], ep.rewards[399], rtol=1e-6)
     # Transitions are contiguous per episode, and next_obs of step t is obs of step t + 1.
     np.testing.assert_array_equal(ep.next_obs[:199], ep.obs[1:200])
     np.testing.assert_allclose(ep.outcomes[:200], ep.next_obs[:200], atol=1e-6)
@@ -67,6 +69,9 @@ def test_an_episode_that_reaches_the_goal_stops_there():
     ends = np.cumsum(ep.lengths) - 1
     assert ep.terminated[ends].all() and ep.terminated.sum() == 3  # only the last step of each
     assert (ep.returns > -40).all()  # the spec's corner-to-corner route: about -27 to -31
+    # Episodes of unequal lengths: each final reward is its own last step's.
+    np.testing.assert_array_equal(ep.final_rewards, ep.rewards[ends])
+    assert (ep.final_rewards > -0.08).all()  # in the goal square
 
 
 def test_noise_has_the_asked_std_and_correlation():

@@ -101,6 +101,8 @@ ENVS: dict[str, EnvInfo] = {
         # The inner walls A, B, C; the border walls lie on the edges of the outcome bounds.
         walls=ant_maze.WALLS,
         goal=(float(ant_maze.GOAL[0]), float(ant_maze.GOAL[1]), ant_maze.GOAL_HALF_SIZE),
+        # Table 2's "steps to -10": the population's best final distance to the goal under 10.
+        score_threshold=-10.0,
     ),
 }
 
