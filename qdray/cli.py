@@ -369,12 +369,32 @@ def _cmd_keys(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from qdray.bench import bench_learner, bench_ray
-
     if args.what == "learner":
+        from qdray.bench import bench_learner
+
         result = bench_learner(steps=args.steps, baseline=not args.no_baseline)
-    else:
+    elif args.what == "ray":
+        from qdray.bench import bench_ray
+
         result = bench_ray(max_env_steps=args.max_env_steps)
+    elif args.what == "rollout":
+        from qdray.bench_rollout import bench_rollout
+
+        result = bench_rollout(n_envs=args.actors, horizon=args.horizon, repeats=args.repeats)
+    elif args.what == "workers":
+        from qdray.bench_cluster import bench_workers
+
+        result = bench_workers(n_actors=args.actors, horizon=args.horizon, repeats=args.repeats)
+    else:
+        from qdray.bench_cluster import bench_iteration, project_budget
+
+        result = bench_iteration(
+            workers=args.workers, iterations=args.iterations, n_actors=args.actors
+        )
+        gpus = [None] if args.gpu_ms_per_step is None else [None, args.gpu_ms_per_step]
+        result["projections"] = [
+            project_budget(result, cores, gpu) for cores in args.cores for gpu in gpus
+        ]
     print(json.dumps(result, indent=2))
     return 0
 
@@ -435,12 +455,34 @@ def build_parser() -> argparse.ArgumentParser:
     keys = sub.add_parser("keys", help="list every config key with its default and help")
     keys.set_defaults(func=_cmd_keys)
 
-    bench = sub.add_parser("bench", help="benchmarks")
-    bench.add_argument("what", choices=["learner", "ray"])
+    bench = sub.add_parser(
+        "bench",
+        help="benchmarks: learner (against SB3), ray (overhead), rollout (ANT-MAZE against raw "
+        "MuJoCo), workers (rollout scaling), iteration (ANT-MAZE cost split and budget projection)",
+    )
+    bench.add_argument("what", choices=["learner", "ray", "rollout", "workers", "iteration"])
     bench.add_argument("--steps", type=int, default=200, help="gradient steps measured")
     bench.add_argument("--no-baseline", action="store_true", help="skip Stable-Baselines3")
     bench.add_argument(
         "--max-env-steps", type=int, default=40_000, help="run length of `bench ray`"
+    )
+    bench.add_argument("--actors", type=int, default=20, help="ANT-MAZE generation size")
+    bench.add_argument("--horizon", type=int, default=3000, help="ANT-MAZE episode length")
+    bench.add_argument("--repeats", type=int, default=2, help="timed repeats (best reported)")
+    bench.add_argument("--workers", type=int, default=2, help="policy workers of `iteration`")
+    bench.add_argument("--iterations", type=int, default=2, help="iterations of `iteration`")
+    bench.add_argument(
+        "--cores",
+        type=int,
+        nargs="+",
+        default=[16],
+        help="machine sizes to project the paper's 6e8 env steps onto",
+    )
+    bench.add_argument(
+        "--gpu-ms-per-step",
+        type=float,
+        default=None,
+        help="a GPU's time per population gradient step, for the projection with a GPU",
     )
     bench.set_defaults(func=_cmd_bench)
     return parser

@@ -75,6 +75,18 @@ def test_the_parameter_server_asks_for_a_gpu_when_there_is_one():
         parameter_server_gpus("cuda", 0.0)
 
 
+def test_the_rollout_scaling_benchmark_times_both_worker_counts():
+    from qdray.bench_cluster import bench_workers
+
+    result = bench_workers(n_actors=4, horizon=20, repeats=1)
+    assert result["env_steps"] == 4 * 20
+    assert result["one_worker_s"] > 0 and result["two_workers_s"] > 0
+    assert result["speedup"] == pytest.approx(
+        result["one_worker_s"] / result["two_workers_s"], rel=1e-2
+    )
+    assert ray.is_initialized()  # it used the module's cluster and left it running
+
+
 def test_a_killed_policy_worker_is_restarted_and_its_episodes_played_again():
     cfg = load_config(SMOKE, ["qdrl.max_env_steps=4000", "runtime.workers=2"])
     parts = RayParts(cfg, RunSeeds(cfg.seed))

@@ -1,0 +1,180 @@
+"""What an ANT-MAZE iteration costs on Ray, and what the paper's budget would cost on C cores.
+
+``bench_workers`` times the evaluation phase (step 3) of a 20-actor ANT-MAZE generation with 1
+and with 2 policy workers on the same Ray. ``bench_iteration`` runs a few whole iterations of
+ANT-MAZE QD-TD3 on Ray and splits each one into update, rollouts, archive and the rest (transfers
+and the driver), the split that ``project_budget`` scales up to the paper's 6e8 env steps.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+PAPER_ENV_STEPS = 600_000_000
+ANT_CONFIG = "experiments/ant_maze/qd-td3.toml"
+
+
+def _ant_config(overrides: list[str]):
+    from pathlib import Path
+
+    from qdray.config import load_config
+
+    path = Path(__file__).resolve().parents[1] / ANT_CONFIG
+    return load_config(path, ["tracking.enabled=false", "checkpoint.every=0", *overrides])
+
+
+def bench_workers(
+    n_actors: int = 20, horizon: int = 3000, repeats: int = 2, seed: int = 0
+) -> dict[str, Any]:
+    """The evaluation phase of one ANT-MAZE generation with 1 and with 2 policy workers.
+
+    Both runs use the same Ray (embedded, or the one this process joined), the same generation
+    and the same episodes' length; each is timed from the driver's first call to the stats in
+    hand, best of ``repeats`` (the least disturbed by other processes).
+
+    Returns:
+        ``one_worker_s``, ``two_workers_s``, ``speedup`` (their quotient), ``env_steps`` of the
+        phase, the settings, and every repeat's time.
+    """
+    import ray
+
+    from qdray.distributed import RayParts, init_ray
+    from qdray.loop import QDRL, EpisodeStats, RunSeeds
+
+    connected = init_ray()
+    cluster_cpus = ray.cluster_resources().get("CPU", 0.0)
+    try:
+        times: dict[int, list[float]] = {}
+        steps = 0
+        for workers in (1, 2):
+            cfg = _ant_config(
+                [
+                    f"seed={seed}",
+                    f"qdrl.n_actors={n_actors}",
+                    f"env.max_episode_steps={horizon}",
+                    f"runtime.workers={workers}",
+                ]
+            )
+            parts = RayParts(cfg, RunSeeds(cfg.seed))
+            try:
+                algo = QDRL(cfg, parts)
+                ray.get([parts.call(w, "state_dict") for w in parts.evaluators])  # all started
+                times[workers] = []
+                for _ in range(repeats):
+                    started = time.perf_counter()
+                    _, _, stats = algo.evaluate(algo.generation)
+                    steps = EpisodeStats.concatenate(ray.get(stats)).env_steps
+                    times[workers].append(time.perf_counter() - started)
+            finally:
+                parts.shutdown()
+    finally:
+        if connected:
+            ray.shutdown()
+    one, two = min(times[1]), min(times[2])
+    return {
+        "n_actors": n_actors,
+        "horizon": horizon,
+        "env_steps": steps,
+        "cluster_cpus": cluster_cpus,
+        "one_worker_s": round(one, 3),
+        "two_workers_s": round(two, 3),
+        "speedup": round(one / two, 3),
+        "one_worker_all_s": [round(t, 3) for t in times[1]],
+        "two_workers_all_s": [round(t, 3) for t in times[2]],
+    }
+
+
+def bench_iteration(
+    workers: int = 2, iterations: int = 2, n_actors: int = 20, seed: int = 0
+) -> dict[str, Any]:
+    """A few iterations of ANT-MAZE QD-TD3 on Ray (Table 3's settings, full episodes), each split
+    into the phases the run itself reports (``time/*``).
+
+    Returns:
+        The mean over the iterations after the first one (whose update has no batches yet) of
+        ``update_s``, ``rollout_s``, ``archive_s``, ``overhead_s`` (transfers and the driver) and
+        ``iteration_s``; with ``env_steps_per_iteration``, ``gradient_steps_per_iteration`` and
+        what they give per unit: ``update_ms_per_gradient_step`` and
+        ``rollout_core_s_per_env_step`` (the rollout time times the workers: the CPU time an env
+        step costs).
+    """
+    import ray
+
+    from qdray.distributed import RayParts, init_ray
+    from qdray.loop import QDRL, RunSeeds, train
+
+    cfg = _ant_config([f"seed={seed}", f"qdrl.n_actors={n_actors}", f"runtime.workers={workers}"])
+    steps_per_iteration = n_actors * 3000
+    cfg.qdrl.max_env_steps = steps_per_iteration * (iterations + 1)
+    connected = init_ray()
+    reports: list = []
+    try:
+        parts = RayParts(cfg, RunSeeds(cfg.seed))
+        try:
+            train(QDRL(cfg, parts), cfg.qdrl.max_env_steps, reports.append)
+        finally:
+            parts.shutdown()
+    finally:
+        if connected:
+            ray.shutdown()
+    measured = reports[1:]  # iteration 0 only evaluates the initial population
+    mean = {
+        key: sum(r.metrics[f"time/{key}"] for r in measured) / len(measured)
+        for key in ("update_s", "rollout_s", "archive_s", "overhead_s", "iteration_s")
+    }
+    gradient_steps = (reports[-1].gradient_steps - reports[0].gradient_steps) / len(measured)
+    return {
+        "workers": workers,
+        "n_actors": n_actors,
+        "iterations": len(measured),
+        "env_steps_per_iteration": steps_per_iteration,
+        "gradient_steps_per_iteration": gradient_steps,
+        **{k: round(v, 3) for k, v in mean.items()},
+        "update_ms_per_gradient_step": round(1e3 * mean["update_s"] / gradient_steps, 3),
+        "rollout_core_s_per_env_step": mean["rollout_s"]
+        * min(workers, n_actors)
+        / steps_per_iteration,
+    }
+
+
+def project_budget(
+    iteration: dict[str, Any],
+    cores: int,
+    gpu_ms_per_gradient_step: float | None = None,
+    env_steps: int = PAPER_ENV_STEPS,
+) -> dict[str, Any]:
+    """What ``env_steps`` would take on a machine of ``cores`` cores (and optionally a GPU for the
+    learner), from the measured costs of an iteration (``bench_iteration``'s output).
+
+    The model: the phases run one after the other (Algorithm 2); rollouts spread over
+    ``min(cores - 1, N)`` workers (one core is left to the parameter server, the archive and the
+    driver), each running at the measured per-core speed; the update runs on one CPU thread at
+    the measured speed, or on the GPU at ``gpu_ms_per_gradient_step``; archive and overhead as
+    measured.
+    """
+    n = iteration["n_actors"]
+    workers = max(1, min(cores - 1, n))
+    env_per_it = iteration["env_steps_per_iteration"]
+    rollout_s = iteration["rollout_core_s_per_env_step"] * env_per_it / workers
+    update_ms = (
+        gpu_ms_per_gradient_step
+        if gpu_ms_per_gradient_step is not None
+        else iteration["update_ms_per_gradient_step"]
+    )
+    update_s = update_ms * iteration["gradient_steps_per_iteration"] / 1e3
+    iteration_s = rollout_s + update_s + iteration["archive_s"] + iteration["overhead_s"]
+    n_iterations = math.ceil(env_steps / env_per_it)
+    total_s = n_iterations * iteration_s
+    return {
+        "cores": cores,
+        "gpu_ms_per_gradient_step": gpu_ms_per_gradient_step,
+        "workers": workers,
+        "iterations": n_iterations,
+        "iteration_s": round(iteration_s, 3),
+        "rollout_s": round(rollout_s, 3),
+        "update_s": round(update_s, 3),
+        "total_hours": round(total_s / 3600, 1),
+        "total_days": round(total_s / 86400, 2),
+    }
