@@ -43,10 +43,12 @@ class Progress:
         speed = report.env_steps / elapsed if elapsed > 0 else 0.0
         left = (self.total - report.env_steps) / speed if speed > 0 else float("nan")
         m = report.metrics
+        # The paper's score (minus the final distance to the goal) where the env has a goal.
+        score = f"| score {m['score/best_so_far']:7.2f} " if "score/best_so_far" in m else ""
         print(
             f"it {report.iteration:5d} | steps {report.env_steps:>9,}/{self.total:,} "
             f"({100 * report.env_steps / self.total:5.1f}%) | best {m['return/best_so_far']:8.2f} "
-            f"| archive {int(m['archive/size']):5d} | {speed:7.0f} steps/s | "
+            f"{score}| archive {int(m['archive/size']):5d} | {speed:7.0f} steps/s | "
             f"left {_fmt_duration(left) if left == left else '?'}",
             file=self.stream or sys.stderr,
             flush=True,
@@ -266,10 +268,12 @@ def _train_and_record(
 
 def _print_summary(summary: dict[str, Any]) -> None:
     reached = summary["goal_reached_at"]
+    score = summary.get("best_score")
     print(
         f"done: {summary['env_steps']:,} env steps "
         f"| best episode return {summary['best_return']:.2f} "
         f"| goal first reached at {f'{reached:,} env steps' if reached is not None else 'never'} "
+        f"{'' if score is None else f'| best score {score:.2f} '}"
         f"| wall {_fmt_duration(summary['wall_s'])} ({summary['wall_s']:.1f} s) "
         f"| MLflow run {summary['mlflow_run_id'] or '(tracking off)'}"
     )
