@@ -8,10 +8,12 @@ BIN := $(VENV)/bin
 CONFIG ?= experiments/point_maze/qd-td3.toml
 SEED ?= 0
 
-.PHONY: help install run smoke test lint format bench point-maze-seeds ray-start ray-stop submit clean
+.PHONY: help install run smoke test lint format bench point-maze-seeds ray-start ray-stop submit \
+  submit-sweep reproduce-point-maze reproduce-point-maze-quick reproduce-ant-maze \
+  reproduce-ant-maze-quick tables mlflow-ui clean
 
 help:  ## list the targets
-	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-22s %s\n", $$1, $$2}'
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-28s %s\n", $$1, $$2}'
 
 install: $(BIN)/.installed  ## create .venv and install qdray with its dependencies
 
@@ -60,6 +62,73 @@ submit: install  ## the main job through `ray job submit` to RAY_JOBS (CONFIG=, 
 	$(BIN)/ray job submit --address $(RAY_JOBS) --working-dir . \
 	  --runtime-env-json '{"env_vars": {"MLFLOW_TRACKING_URI": "sqlite:///$(CURDIR)/mlflow.db"}}' \
 	  -- $(CURDIR)/$(BIN)/python -m qdray.cli run $(CONFIG) --seed $(SEED)
+
+SWEEP ?= experiments/point_maze/table1-quick.toml
+submit-sweep: install  ## a sweep through `ray job submit` to RAY_JOBS (SWEEP=, default the quick Table 1)
+	$(BIN)/ray job submit --address $(RAY_JOBS) --working-dir . \
+	  --runtime-env-json '{"env_vars": {"MLFLOW_TRACKING_URI": "sqlite:///$(CURDIR)/mlflow.db"}}' \
+	  -- $(CURDIR)/$(BIN)/python -m qdray.cli sweep $(SWEEP) $(SWEEP_ARGS)
+
+# The paper's tables and figures: a sweep (its runs go to MLflow: MLFLOW_TRACKING_URI, else
+# mlflow.db here), then the notebooks on that sweep's runs, written to analysis/output/ (the
+# executed notebooks too; QDRAY_ANALYSIS_OUT=DIR writes them elsewhere). A sweep started again skips the members that finished and resumes the
+# stopped ones. RAY_ADDRESS=... runs the sweep on that cluster; SWEEP_ARGS="--set key=value"
+# changes every member.
+ANALYSIS := $(BIN)/python -m qdray.analysis run-notebooks
+SWEEP_CMD = $(BIN)/qdray sweep $(1) $(if $(RAY_ADDRESS),--address $(RAY_ADDRESS)) $(SWEEP_ARGS)
+
+reproduce-point-maze: install  ## Table 1 + Figures 3/5: the five variants x 5 seeds at 1e6 steps (~9 h on 2 cores)
+	$(call SWEEP_CMD,experiments/point_maze/table1.toml)
+	$(ANALYSIS) table1_point_maze figures --sweep table1-point-maze
+
+reproduce-point-maze-quick: install  ## the same path in about a minute (3,000 steps a run; numbers mean nothing)
+	$(call SWEEP_CMD,experiments/point_maze/table1-quick.toml)
+	$(ANALYSIS) table1_point_maze figures --sweep table1-point-maze-quick
+
+reproduce-ant-maze: install  ## Table 2 + figures: QD-TD3, Q-TD3 x 5 seeds at 6e8 steps, for a cluster (RAY_ADDRESS=)
+	$(call SWEEP_CMD,experiments/ant_maze/table2.toml)
+	$(ANALYSIS) table2_ant_maze figures --sweep table2-ant-maze
+
+reproduce-ant-maze-quick: install  ## the same path in 1-2 minutes (60,000 steps a run; numbers mean nothing)
+	$(call SWEEP_CMD,experiments/ant_maze/table2-quick.toml)
+	$(ANALYSIS) table2_ant_maze figures --sweep table2-ant-maze-quick
+
+# Each notebook is its own run-notebooks call, so one that fails does not stop the others. A
+# table whose experiment (qdray-point-maze for Table 1, qdray-ant-maze for Table 2) has no finished
+# run in the store is skipped, with a line saying so: a store with POINT-MAZE runs only gets Table 1
+# and the figures, and make succeeds. The figures are drawn from both experiments (those with
+# runs). Exit status: non-zero when a notebook that ran failed (the last line names it) or when
+# neither experiment has a run. The store: MLFLOW_TRACKING_URI, else mlflow.db here (a tracking
+# server that does not answer fails the check at once: no HTTP retries for it).
+HAS_RUNS = MLFLOW_HTTP_REQUEST_MAX_RETRIES=$${MLFLOW_HTTP_REQUEST_MAX_RETRIES:-0} $(BIN)/python -c "import sys; from mlflow.tracking import MlflowClient; \
+  from qdray.analysis import default_tracking_uri as uri; c = MlflowClient(uri()); \
+  e = c.get_experiment_by_name('$(1)'); sys.exit(0 if e and c.search_runs([e.experiment_id], \
+  \"attributes.status = 'FINISHED'\", max_results=1) else 3)"
+tables: install  ## Tables 1, 2 and the figures from the store's runs (a table without runs is skipped)
+	@failed=""; have=""; \
+	for pair in table1_point_maze:qdray-point-maze table2_ant_maze:qdray-ant-maze; do \
+	  nb=$${pair%%:*}; exp=$${pair#*:}; \
+	  if $(call HAS_RUNS,$$exp); then \
+	    have="$$have,$$exp"; echo "$(ANALYSIS) $$nb --experiment $$exp"; \
+	    $(ANALYSIS) $$nb --experiment $$exp || failed="$$failed $$nb"; \
+	  elif [ $$? -eq 3 ]; then \
+	    echo "make tables: $$nb skipped: no finished run in MLflow experiment $$exp"; \
+	  else failed="$$failed $$nb"; fi; \
+	done; \
+	if [ -n "$$have" ]; then \
+	  echo "$(ANALYSIS) figures --experiment $${have#,}"; \
+	  $(ANALYSIS) figures --experiment $${have#,} || failed="$$failed figures"; fi; \
+	if [ -n "$$failed" ]; then echo "make tables: FAILED:$$failed" >&2; exit 1; fi; \
+	if [ -z "$$have" ]; then \
+	  echo "make tables: no finished run in qdray-point-maze or qdray-ant-maze" >&2; exit 1; fi; \
+	echo "make tables: done"
+
+MLFLOW_PORT ?= 5000
+MLFLOW_WORKERS ?= 1
+mlflow-ui: install  ## the MLflow UI on this folder's store (mlflow.db, mlruns/) at 127.0.0.1:MLFLOW_PORT
+	$(BIN)/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db \
+	  --default-artifact-root $(CURDIR)/mlruns --artifacts-destination $(CURDIR)/mlruns \
+	  --host 127.0.0.1 --port $(MLFLOW_PORT) --workers $(MLFLOW_WORKERS)
 
 SEEDS ?= 0 1 2 3 4
 VARIANTS ?= qd-td3 d-td3-pareto d-td3 q-td3-pareto q-td3
