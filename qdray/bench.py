@@ -66,12 +66,18 @@ def _init_params(shape: Shape) -> np.ndarray:
     return init_actor_params(shape.n_actors, shape.obs_dim, shape.action_dim, shape.hidden, gen)
 
 
-def _ours_ms_per_step(shape: Shape, steps: int, warmup: int) -> float:
+def _ours_ms_per_step(shape: Shape, steps: int, warmup: int, device: str = "cpu") -> float:
     cfg = TD3Config(
         actor_hidden=shape.hidden, critic_hidden=shape.hidden, batch_size=shape.batch_size
     )
     learner = PopulationLearner(
-        cfg, shape.obs_dim, shape.action_dim, shape.n_actors, (QUALITY, DIVERSITY), seed=0
+        cfg,
+        shape.obs_dim,
+        shape.action_dim,
+        shape.n_actors,
+        (QUALITY, DIVERSITY),
+        seed=0,
+        device=device,
     )
     params = _init_params(shape)
     roles = np.repeat([QUALITY, DIVERSITY], shape.n_actors // 2)
@@ -151,10 +157,14 @@ def _one_thread(run: Callable[[], dict]) -> dict:
         torch.set_num_threads(threads)
 
 
-def bench_learner(steps: int = 200, warmup: int = 20, baseline: bool = True) -> dict:
+def bench_learner(
+    steps: int = 200, warmup: int = 20, baseline: bool = True, device: str = "cpu"
+) -> dict:
     """Median ms per population gradient step (QD-TD3, roles half/half), one CPU thread.
 
     Args:
+        device: where qdray's learner runs (``"cuda"`` on a GPU machine; each call's returned
+            losses synchronise it, so the clock sees the GPU's work). SB3 stays on the CPU.
         steps: timed gradient steps per shape (in calls of two steps).
         warmup: untimed gradient steps before the clock starts.
         baseline: also time SB3's TD3 (if stable_baselines3 is installed).
@@ -169,9 +179,10 @@ def bench_learner(steps: int = 200, warmup: int = 20, baseline: bool = True) -> 
     def run() -> dict:
         results = {}
         for name, shape in SHAPES.items():
-            ours = _ours_ms_per_step(shape, steps, warmup)
+            ours = _ours_ms_per_step(shape, steps, warmup, device)
             row = {
                 "ms_per_step": ours,
+                "device": device,
                 "n_actors": shape.n_actors,
                 "obs_dim": shape.obs_dim,
                 "action_dim": shape.action_dim,

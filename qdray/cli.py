@@ -376,7 +376,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "learner":
         from qdray.bench import bench_learner
 
-        result = bench_learner(steps=args.steps, baseline=not args.no_baseline)
+        result = bench_learner(steps=args.steps, baseline=not args.no_baseline, device=args.device)
     elif args.what == "ray":
         from qdray.bench import bench_ray
 
@@ -467,6 +467,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("what", choices=["learner", "ray", "rollout", "workers", "iteration"])
     bench.add_argument("--steps", type=int, default=200, help="gradient steps measured")
     bench.add_argument("--no-baseline", action="store_true", help="skip Stable-Baselines3")
+    bench.add_argument(
+        "--device", default="cpu", help="device of qdray's learner in `bench learner` (cuda)"
+    )
     bench.add_argument(
         "--max-env-steps", type=int, default=40_000, help="run length of `bench ray`"
     )
