@@ -149,27 +149,15 @@ def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
 
 
 def _client():
-    from mlflow.tracking import MlflowClient
+    from qdray.tracking import client_for, tracking_uri
 
-    from qdray.tracking import tracking_uri
-
-    return MlflowClient(tracking_uri=tracking_uri())
+    return client_for(tracking_uri())
 
 
 def _experiment_id(client, name: str) -> str:
-    from qdray.tracking import TrackingError, tracking_uri
+    from qdray.tracking import experiment_id, tracking_uri
 
-    uri = tracking_uri()
-    try:
-        exp = client.get_experiment_by_name(name)
-    except Exception as err:
-        raise TrackingError(f"MLflow tracking store {uri} cannot be reached: {err}") from None
-    if exp is not None:
-        return exp.experiment_id
-    location = None
-    if uri.startswith("sqlite:///"):
-        location = (Path(uri[len("sqlite:///") :]).parent / "mlruns").as_uri()
-    return client.create_experiment(name, artifact_location=location)
+    return experiment_id(client, tracking_uri(), name)
 
 
 def member_runs(client, experiment_id: str, sweep_name: str) -> dict[str, Any]:

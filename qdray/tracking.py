@@ -8,6 +8,7 @@ the same store). The store is reached once before the run starts, so a wrong URI
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -49,6 +50,61 @@ def git_commit() -> str | None:
     return out.stdout.strip() or None if out.returncode == 0 else None
 
 
+@contextlib.contextmanager
+def store_lock(uri: str):
+    """Held while a process first touches a local sqlite store: MLflow creates and migrates a
+    new database on first use, and two processes doing that at once fail (runs started side by
+    side on a fresh folder). Other stores need no lock."""
+    if not uri.startswith("sqlite:///"):
+        yield
+        return
+    import fcntl
+
+    db = Path(uri[len("sqlite:///") :])
+    db.parent.mkdir(parents=True, exist_ok=True)
+    with open(db.with_name(db.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def client_for(uri: str):
+    """An MlflowClient of the store at ``uri`` (whose construction creates a new local store)."""
+    from mlflow.tracking import MlflowClient
+
+    with store_lock(uri):
+        return MlflowClient(tracking_uri=uri)
+
+
+def experiment_id(client, uri: str, name: str) -> str:
+    """The id of experiment ``name`` in the store at ``uri``, created when it is new (its artifacts
+    beside a local store, in ``mlruns/``).
+
+    Raises:
+        TrackingError: the store cannot be reached.
+    """
+    with store_lock(uri):
+        try:
+            exp = client.get_experiment_by_name(name)
+        except Exception as err:  # any failure to reach the store means the same to the user
+            raise TrackingError(f"MLflow tracking store {uri} cannot be reached: {err}") from None
+        if exp is not None:
+            return exp.experiment_id
+        location = None
+        if uri.startswith("sqlite:///"):
+            location = (Path(uri[len("sqlite:///") :]).parent / "mlruns").as_uri()
+        try:
+            return client.create_experiment(name, artifact_location=location)
+        except Exception:
+            # On a tracking server, another run starting at the same time may have made it.
+            exp = client.get_experiment_by_name(name)
+            if exp is None:
+                raise
+            return exp.experiment_id
+
+
 class Tracker:
     """One MLflow run. ``log_iteration`` buffers; the buffer is flushed every few seconds and at
     the end, so the store is not touched on every iteration."""
@@ -64,25 +120,11 @@ class Tracker:
     def start(self) -> str:
         """Checks the store, creates the experiment if needed, starts the run; returns its id."""
         from mlflow.entities import Param
-        from mlflow.tracking import MlflowClient
 
         os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
         os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
-        self.client = MlflowClient(tracking_uri=self.uri)
-        name = self.cfg.tracking.experiment
-        try:
-            exp = self.client.get_experiment_by_name(name)
-        except Exception as err:  # any failure to reach the store means the same to the user
-            raise TrackingError(
-                f"MLflow tracking store {self.uri} cannot be reached: {err}"
-            ) from None
-        if exp is None:
-            location = None
-            if self.uri.startswith("sqlite:///"):
-                location = (Path(self.uri[len("sqlite:///") :]).parent / "mlruns").as_uri()
-            exp_id = self.client.create_experiment(name, artifact_location=location)
-        else:
-            exp_id = exp.experiment_id
+        self.client = client_for(self.uri)
+        exp_id = experiment_id(self.client, self.uri, self.cfg.tracking.experiment)
         c = self.cfg
         run_name = c.tracking.run_name or f"{c.qdrl.variant}-seed{c.seed}"
         tags = {
@@ -105,9 +147,7 @@ class Tracker:
 
     def resume(self, run_id: str) -> str:
         """Logs into an existing run (a resumed one) from now on."""
-        from mlflow.tracking import MlflowClient
-
-        self.client = MlflowClient(tracking_uri=self.uri)
+        self.client = client_for(self.uri)
         try:
             self.client.get_run(run_id)
         except Exception as err:

@@ -105,3 +105,33 @@ def test_unreachable_tracking_store_fails_before_the_run(workdir, monkeypatch, c
     assert rc == 2
     assert "cannot be reached" in capsys.readouterr().err
     assert not (workdir / "s.json").exists()
+
+
+def test_runs_started_together_on_a_fresh_store_all_succeed(tmp_path):
+    # MLflow creates and migrates a new sqlite store on first use; runs side by side must not
+    # trip over each other doing it.
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    qdray = Path(sys.executable).parent / "qdray"
+    procs = [
+        subprocess.Popen(
+            [qdray, "run", SMOKE, "--local", "--quiet", "--seed", str(seed)]
+            + ["--max-env-steps", "800", "--set", "tracking.coverage_every=0"],
+            cwd=tmp_path,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for seed in range(3)
+    ]
+    outputs = [p.communicate(timeout=300)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0], outputs
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    exp = client.get_experiment_by_name("qdray-smoke")
+    assert len(client.search_runs([exp.experiment_id])) == 3
