@@ -78,11 +78,11 @@ def bench_workers(
         "horizon": horizon,
         "env_steps": steps,
         "cluster_cpus": cluster_cpus,
-        "one_worker_s": round(one, 3),
-        "two_workers_s": round(two, 3),
-        "speedup": round(one / two, 3),
-        "one_worker_all_s": [round(t, 3) for t in times[1]],
-        "two_workers_all_s": [round(t, 3) for t in times[2]],
+        "one_worker_s": one,
+        "two_workers_s": two,
+        "speedup": one / two,
+        "one_worker_all_s": times[1],
+        "two_workers_all_s": times[2],
     }
 
 

@@ -81,9 +81,8 @@ def test_the_rollout_scaling_benchmark_times_both_worker_counts():
     result = bench_workers(n_actors=4, horizon=20, repeats=1)
     assert result["env_steps"] == 4 * 20
     assert result["one_worker_s"] > 0 and result["two_workers_s"] > 0
-    assert result["speedup"] == pytest.approx(
-        result["one_worker_s"] / result["two_workers_s"], rel=1e-2
-    )
+    assert result["speedup"] == pytest.approx(result["one_worker_s"] / result["two_workers_s"])
+    assert result["one_worker_s"] == min(result["one_worker_all_s"])
     assert ray.is_initialized()  # it used the module's cluster and left it running
 
 
