@@ -158,6 +158,11 @@ class RuntimeConfig:
     workers: int = _help(
         "policy workers (Ray backend), each rolling out a slice of the generation", default=1
     )
+    cpus: float = _help(
+        "CPUs the run's Ray actors share (Ray backend); 0: all of the cluster's. A sweep member "
+        "on Ray gets what its sweep reserves for it",
+        default=0.0,
+    )
     torch_threads: int = _help(
         "torch intra-op threads of the learner (1 is fastest for the POINT-MAZE networks)",
         default=1,
@@ -276,6 +281,7 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     _check_choice("qdrl.selection_quality", cfg.qdrl.selection_quality, SELECTION_QUALITY)
     _check_choice("rollout.archive_episode", cfg.rollout.archive_episode, ARCHIVE_EPISODES)
     _check_positive("qdrl.n_actors", cfg.qdrl.n_actors)
+    _check_positive("runtime.cpus", cfg.runtime.cpus, strict=False)
     device = cfg.runtime.device
     if device not in ("auto", "cpu") and not device.startswith("cuda"):
         raise ConfigError(f"runtime.device: 'auto', 'cpu' or 'cuda[:N]', got {device!r}")

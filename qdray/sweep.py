@@ -6,6 +6,7 @@ A sweep file names the grid and what every member shares::
     experiment = "qdray-point-maze"     # MLflow experiment of the parent and every member
     cpus_per_member = 1                 # what Tune reserves for each member
     max_concurrent = 0                  # 0: as many at once as the cluster's CPUs hold
+    member_backend = "local"            # "ray": each member's parts as Ray actors on its CPUs
 
     [grid]                              # the cartesian product, in this order
     config = ["qd-td3.toml", "q-td3.toml"]   # config files, relative to the sweep file
@@ -15,9 +16,13 @@ A sweep file names the grid and what every member shares::
     [set]                               # overrides every member gets
     "qdrl.max_env_steps" = 200_000
 
-Every member is one Tune trial running one ``qdray run`` in process (``runtime.backend =
-"local"``) on the CPUs Tune gives it, logging its own MLflow run, a child of the sweep's parent
-run. A member is known by its key (``qd-td3,seed=0,lr=0.001``) through the tags ``sweep_id`` and
+Every member is one Tune trial running one ``qdray run``, which logs its own MLflow run, a child
+of the sweep's parent run. By default the member runs in process (``runtime.backend = "local"``)
+on the CPUs Tune gives it; with ``member_backend = "ray"`` its parameter server, archive and
+``runtime.workers`` policy workers are Ray actors inside the trial's placement group of
+``cpus_per_member`` CPUs (for ANT-MAZE, whose rollouts want many cores).
+
+A member is known by its key (``qd-td3,seed=0,lr=0.001``) through the tags ``sweep_id`` and
 ``qdray.member``, so running the same sweep again skips the members that finished, resumes from
 its last checkpoint each member that was stopped, and starts the others.
 """
@@ -38,7 +43,19 @@ import tomllib
 
 from qdray.config import ConfigError, ExperimentConfig, load_config, to_toml, toml_value
 
-SWEEP_KEYS = {"name", "experiment", "cpus_per_member", "max_concurrent", "grid", "set"}
+SWEEP_KEYS = {
+    "name",
+    "experiment",
+    "cpus_per_member",
+    "max_concurrent",
+    "member_backend",
+    "grid",
+    "set",
+}
+MEMBER_BACKENDS = ("local", "ray")
+# A member on Ray: its driver (the Tune trial itself) takes this much of its CPUs, its actors
+# (parameter server, archive, policy workers) share the rest.
+MEMBER_DRIVER_CPUS = 0.25
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 ROLE_TAG = "qdray.role"
 MEMBER_TAG = "qdray.member"
@@ -67,6 +84,7 @@ class Sweep:
     cpus_per_member: float = 1.0
     max_concurrent: int = 0
     grid: dict[str, list[Any]] = field(default_factory=dict)
+    member_backend: str = "local"
 
 
 def _member_key(config_path: Path | None, assignment: dict[str, Any]) -> str:
@@ -114,6 +132,14 @@ def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
     if isinstance(concurrent, bool) or not isinstance(concurrent, int) or concurrent < 0:
         raise ConfigError(f"max_concurrent: expected an integer >= 0, got {concurrent!r}")
 
+    backend = data.get("member_backend", "local")
+    if backend not in MEMBER_BACKENDS:
+        raise ConfigError(f"member_backend: one of {MEMBER_BACKENDS}, got {backend!r}")
+    if backend == "ray" and cpus - MEMBER_DRIVER_CPUS < 1:
+        raise ConfigError(
+            f"cpus_per_member: a member on Ray needs at least {1 + MEMBER_DRIVER_CPUS}, got {cpus}"
+        )
+
     configs = [path.parent / c for c in grid.get("config", [])] or [None]
     for c in configs:
         if c is not None and not c.is_file():
@@ -140,9 +166,17 @@ def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
     for m in members:
         m.cfg.tracking.experiment = experiment
         m.cfg.tracking.run_name = m.key
-        # Tune gives every member its own CPUs: the member runs in process on them.
-        m.cfg.runtime.backend = "local"
-    return Sweep(name, path, experiment, members, float(cpus), concurrent, grid)
+        m.cfg.runtime.backend = backend
+        if backend == "ray":
+            # The member's actors share its placement group, less its driver's share.
+            m.cfg.runtime.cpus = float(cpus) - MEMBER_DRIVER_CPUS
+            try:
+                from qdray.distributed.runtime import plan_resources
+
+                plan_resources(m.cfg.runtime.cpus, m.cfg.runtime.workers)
+            except ValueError as err:
+                raise ConfigError(f"member {m.key}: cpus_per_member: {err}") from None
+    return Sweep(name, path, experiment, members, float(cpus), concurrent, grid, backend)
 
 
 # --- the MLflow side ------------------------------------------------------------------------
@@ -344,7 +378,19 @@ def _fit(sweep, pending, todo, runs, parent, address, quiet, storage, uri) -> No
         trainable = tune.with_parameters(
             _run_member, members=specs, tracking=uri, checkpoint_root=checkpoint_root
         )
-        trainable = tune.with_resources(trainable, {"cpu": sweep.cpus_per_member})
+        if sweep.member_backend == "ray":
+            # The trial (the member's driver) takes the first bundle; the member's actors are
+            # placed in the second (Tune captures a trial's child actors in its group).
+            resources = tune.PlacementGroupFactory(
+                [
+                    {"CPU": MEMBER_DRIVER_CPUS},
+                    {"CPU": sweep.cpus_per_member - MEMBER_DRIVER_CPUS},
+                ],
+                strategy="PACK",
+            )
+        else:
+            resources = {"cpu": sweep.cpus_per_member}
+        trainable = tune.with_resources(trainable, resources)
         tuner = tune.Tuner(
             trainable,
             param_space={"member": tune.grid_search([m.key for m in pending])},

@@ -173,3 +173,46 @@ def test_an_interrupted_sweep_finishes_only_what_is_missing(tmp_path):
     assert resumed.info.run_id == interrupted.info.run_id  # resumed into the same run
     assert all(r.info.status == "FINISHED" for r in members)
     assert all(r.data.metrics["summary/env_steps"] >= 40_000 for r in members)
+
+
+def test_members_on_ray_get_the_cpus_of_their_placement_group(tmp_path):
+    path = write(
+        tmp_path / "onray.toml",
+        f"""name = "onray"
+experiment = "qdray-sweep-test"
+cpus_per_member = 2
+member_backend = "ray"
+
+[grid]
+config = ["{SMOKE}"]
+seed = [0]
+
+[set]
+"qdrl.max_env_steps" = 1600
+"runtime.workers" = 2
+""",
+    )
+    sweep = load_sweep(path)
+    assert sweep.members[0].cfg.runtime.backend == "ray"
+    assert sweep.members[0].cfg.runtime.cpus == 1.75  # what the trial leaves to the actors
+    # The whole 2-CPU cluster is the member's placement group: its actors only start if Tune
+    # places them inside it.
+    done = qdray("sweep", path, "--quiet", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    (run,) = [r for r in store_runs(tmp_path) if r.data.tags.get("qdray.role") == "member"]
+    assert run.info.status == "FINISHED"
+    assert run.data.params["runtime.backend"] == "ray"
+    assert run.data.params["runtime.workers"] == "2"
+    assert run.data.metrics["summary/env_steps"] >= 1600
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        ('member_backend = "dask"\n', "member_backend"),
+        ('member_backend = "ray"\ncpus_per_member = 1\n', "at least 1.25"),
+    ],
+)
+def test_members_on_ray_need_a_backend_and_cpus_that_fit(tmp_path, extra, message):
+    with pytest.raises(ConfigError, match=message):
+        load_sweep(sweep_file(tmp_path, extra=extra))

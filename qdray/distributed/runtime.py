@@ -89,7 +89,7 @@ class RayParts:
         n_workers = cfg.runtime.workers
         bounds = slice_bounds(cfg.qdrl.n_actors, n_workers)
         cluster = ray.cluster_resources()
-        cpus = plan_resources(cluster.get("CPU", 1.0), n_workers)
+        cpus = plan_resources(cfg.runtime.cpus or cluster.get("CPU", 1.0), n_workers)
         gpus = parameter_server_gpus(cfg.runtime.device, cluster.get("GPU", 0.0))
         self.learner = ParameterServer.options(
             num_cpus=cpus["parameter_server"], num_gpus=gpus
