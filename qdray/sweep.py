@@ -322,11 +322,41 @@ def run_sweep(
         quiet: no Tune status lines.
         storage: Tune's folder (default ``<cwd>/sweeps``); one subfolder per sweep.
     """
-    from qdray.tracking import tracking_uri
+    import ray
+
+    from qdray.distributed import init_ray
 
     client = _client()
     experiment_id = _experiment_id(client, sweep.experiment)
     todo = plan(sweep, client, experiment_id)
+    pending = [m for m in sweep.members if todo[m.key] != "done"]
+    connected = init_ray(address) if pending else False
+    try:
+        if pending:
+            _check_resources(sweep)  # before anything is written
+        return _run_pending(sweep, client, experiment_id, todo, pending, quiet, storage)
+    finally:
+        if connected:
+            ray.shutdown()
+
+
+def _check_resources(sweep: Sweep) -> None:
+    import ray
+
+    largest = max(
+        (n["Resources"].get("CPU", 0.0) for n in ray.nodes() if n.get("Alive")), default=0.0
+    )
+    if largest < sweep.cpus_per_member:
+        raise ConfigError(
+            f"cpus_per_member = {sweep.cpus_per_member:g}, but the largest node of this Ray "
+            f"cluster has {largest:g} CPUs: no member could start (lower cpus_per_member, "
+            "or run the sweep on a bigger cluster with --address)"
+        )
+
+
+def _run_pending(sweep, client, experiment_id, todo, pending, quiet, storage) -> dict[str, Any]:
+    from qdray.tracking import tracking_uri
+
     parent = _parent_run(client, experiment_id, sweep)
     runs = member_runs(client, experiment_id, sweep.name)
     counts = {s: sum(v == s for v in todo.values()) for s in ("done", "resume", "start")}
@@ -337,11 +367,10 @@ def run_sweep(
         flush=True,
     )
     started = time.perf_counter()
-    pending = [m for m in sweep.members if todo[m.key] != "done"]
     status = "FINISHED"
     try:
         if pending:
-            _fit(sweep, pending, todo, runs, parent, address, quiet, storage, tracking_uri())
+            _fit(sweep, pending, todo, runs, parent, quiet, storage, tracking_uri())
     except BaseException as err:
         status = "KILLED" if isinstance(err, KeyboardInterrupt) else "FAILED"
         raise
@@ -353,11 +382,9 @@ def run_sweep(
     return summary
 
 
-def _fit(sweep, pending, todo, runs, parent, address, quiet, storage, uri) -> None:
-    import ray
+def _fit(sweep, pending, todo, runs, parent, quiet, storage, uri) -> None:
+    """The pending members as Tune trials, on the Ray this process is connected to."""
     from ray import tune
-
-    from qdray.distributed import init_ray
 
     specs = {}
     for m in pending:
@@ -373,45 +400,40 @@ def _fit(sweep, pending, todo, runs, parent, address, quiet, storage, uri) -> No
             },
         }
     checkpoint_root = str(Path(pending[0].cfg.checkpoint.dir).resolve() / sweep.name)
-    connected = init_ray(address)
-    try:
-        trainable = tune.with_parameters(
-            _run_member, members=specs, tracking=uri, checkpoint_root=checkpoint_root
+    trainable = tune.with_parameters(
+        _run_member, members=specs, tracking=uri, checkpoint_root=checkpoint_root
+    )
+    if sweep.member_backend == "ray":
+        # The trial (the member's driver) takes the first bundle; the member's actors are
+        # placed in the second (Tune captures a trial's child actors in its group).
+        resources = tune.PlacementGroupFactory(
+            [
+                {"CPU": MEMBER_DRIVER_CPUS},
+                {"CPU": sweep.cpus_per_member - MEMBER_DRIVER_CPUS},
+            ],
+            strategy="PACK",
         )
-        if sweep.member_backend == "ray":
-            # The trial (the member's driver) takes the first bundle; the member's actors are
-            # placed in the second (Tune captures a trial's child actors in its group).
-            resources = tune.PlacementGroupFactory(
-                [
-                    {"CPU": MEMBER_DRIVER_CPUS},
-                    {"CPU": sweep.cpus_per_member - MEMBER_DRIVER_CPUS},
-                ],
-                strategy="PACK",
-            )
-        else:
-            resources = {"cpu": sweep.cpus_per_member}
-        trainable = tune.with_resources(trainable, resources)
-        tuner = tune.Tuner(
-            trainable,
-            param_space={"member": tune.grid_search([m.key for m in pending])},
-            tune_config=tune.TuneConfig(
-                max_concurrent_trials=sweep.max_concurrent or None,
-                # A member's process is kept for the next one: torch, MLflow and the envs are
-                # imported once per CPU, not once per member.
-                reuse_actors=True,
-                trial_name_creator=lambda t: t.config["member"],
-                trial_dirname_creator=lambda t: re.sub(r"[^A-Za-z0-9_.-]", "_", t.config["member"]),
-            ),
-            run_config=tune.RunConfig(
-                name=sweep.name,
-                storage_path=str((storage or Path.cwd() / "sweeps").resolve()),
-                verbose=0 if quiet else 1,
-            ),
-        )
-        tuner.fit()
-    finally:
-        if connected:
-            ray.shutdown()
+    else:
+        resources = {"cpu": sweep.cpus_per_member}
+    trainable = tune.with_resources(trainable, resources)
+    tuner = tune.Tuner(
+        trainable,
+        param_space={"member": tune.grid_search([m.key for m in pending])},
+        tune_config=tune.TuneConfig(
+            max_concurrent_trials=sweep.max_concurrent or None,
+            # A member's process is kept for the next one: torch, MLflow and the envs are
+            # imported once per CPU, not once per member.
+            reuse_actors=True,
+            trial_name_creator=lambda t: t.config["member"],
+            trial_dirname_creator=lambda t: re.sub(r"[^A-Za-z0-9_.-]", "_", t.config["member"]),
+        ),
+        run_config=tune.RunConfig(
+            name=sweep.name,
+            storage_path=str((storage or Path.cwd() / "sweeps").resolve()),
+            verbose=0 if quiet else 1,
+        ),
+    )
+    tuner.fit()
 
 
 def _summarise(client, experiment_id, sweep: Sweep, parent: str, wall_s: float) -> dict[str, Any]:

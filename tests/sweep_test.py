@@ -216,3 +216,11 @@ seed = [0]
 def test_members_on_ray_need_a_backend_and_cpus_that_fit(tmp_path, extra, message):
     with pytest.raises(ConfigError, match=message):
         load_sweep(sweep_file(tmp_path, extra=extra))
+
+
+def test_members_larger_than_any_node_stop_the_sweep_before_anything_is_written(tmp_path):
+    path = sweep_file(tmp_path, extra="cpus_per_member = 64")
+    done = qdray("sweep", path, "--quiet", cwd=tmp_path)
+    assert done.returncode == 2
+    assert "cpus_per_member = 64, but the largest node of this Ray cluster has" in done.stderr
+    assert store_runs(tmp_path) == []  # no parent run, no member run
