@@ -104,6 +104,34 @@ def log_coverage(tracker, algo, name: str) -> None:
         tracker.client.log_artifact(tracker.run_id, str(path), str(Path(name).parent))
 
 
+def log_episode(tracker, algo, table: dict) -> None:
+    """Logs ``episode.gif``: the episode of the archive member whose final outcome is nearest the
+    goal, rendered offscreen; a machine without offscreen OpenGL gets one line and no picture."""
+    import tempfile
+
+    from qdray.render import RenderError, render_in_subprocess
+
+    outcomes = np.stack([v for k, v in table.items() if k.startswith("outcome_")], axis=1)
+    best = int(np.argmax(algo.scores(outcomes)))
+    p = algo.parts
+    params = p.get(p.call(p.archive, "member_params", best))
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            gif = render_in_subprocess(
+                params,
+                algo.cfg.td3.actor_hidden,
+                Path(tmp) / "episode.gif",
+                seed=algo.cfg.seed,
+                frames=30,
+                max_episode_steps=algo.cfg.env.max_episode_steps or None,
+                title=f"{algo.cfg.qdrl.variant} member {int(table['id'][best])}",
+            )
+        except RenderError as err:
+            print(f"qdray: no episode picture: {err}", file=sys.stderr)
+            return
+        tracker.client.log_artifact(tracker.run_id, str(gif))
+
+
 @dataclass
 class RunOptions:
     """How a run is watched and recorded (the algorithm's settings are in the config)."""
@@ -256,6 +284,8 @@ def _train_and_record(
             if tracker:
                 for f in files:
                     tracker.client.log_artifact(tracker.run_id, str(f))
+    if tracker and cfg.tracking.log_episode and cfg.env.id == "qdray/AntMaze-v0":
+        log_episode(tracker, algo, table)
     if tracker and cfg.tracking.log_checkpoint:
         tracker.client.log_artifact(tracker.run_id, str(final), "checkpoint")
     if tracker:

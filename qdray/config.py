@@ -129,6 +129,11 @@ class TrackingConfig:
         "0: only the final one",
         default=25,
     )
+    log_episode: bool = _help(
+        "ANT-MAZE: log an animated GIF of the best archive member's episode, seen from above "
+        "(episode.gif; needs an offscreen OpenGL context, EGL or OSMesa, else it is skipped)",
+        default=True,
+    )
     log_checkpoint: bool = _help(
         "log the final checkpoint (archive with parameters, replay buffer, critics) as an "
         "artifact; it is large on ANT-MAZE (the archive's parameters)",

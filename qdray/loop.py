@@ -255,6 +255,10 @@ class ArchiveKeeper:
     def snapshot(self) -> Archive:
         return self.archive
 
+    def member_params(self, index: int) -> np.ndarray:
+        """The flat parameters of the member in row ``index`` of :meth:`table`."""
+        return self.archive.params(np.array([index]))[0]
+
     def table(self) -> dict[str, np.ndarray]:
         """The members without their parameters: one column per outcome dimension, quality,
         episode return, novelty, iteration added, id."""

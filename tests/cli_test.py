@@ -135,3 +135,19 @@ def test_runs_started_together_on_a_fresh_store_all_succeed(tmp_path):
     client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
     exp = client.get_experiment_by_name("qdray-smoke")
     assert len(client.search_runs([exp.experiment_id])) == 3
+
+
+def test_an_ant_maze_run_logs_a_picture_of_its_best_episode(workdir):
+    ant = SMOKE.parents[1] / "ant_maze" / "quick.toml"
+    rc = main(
+        ["run", str(ant), "--local", "--quiet", "--max-env-steps", "200", "--summary", "s.json"]
+        + ["--set", "qdrl.n_actors=2", "--set", "env.max_episode_steps=50"]
+    )
+    assert rc == 0
+    summary = json.loads((workdir / "s.json").read_text())
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
+    artifacts = {a.path for a in client.list_artifacts(summary["mlflow_run_id"])}
+    assert "episode.gif" in artifacts
+    assert summary["steps_to_threshold"] is None and -62 < summary["best_score"] < -58
