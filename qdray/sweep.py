@@ -359,6 +359,11 @@ def _run_pending(sweep, client, experiment_id, todo, pending, quiet, storage) ->
 
     parent = _parent_run(client, experiment_id, sweep)
     runs = member_runs(client, experiment_id, sweep.name)
+    for m in pending:
+        # A run stopped before its first checkpoint starts afresh; its old run is closed.
+        old = runs.get(m.key)
+        if todo[m.key] == "start" and old is not None and old.info.status == "RUNNING":
+            client.set_terminated(old.info.run_id, status="KILLED")
     counts = {s: sum(v == s for v in todo.values()) for s in ("done", "resume", "start")}
     print(
         f"sweep {sweep.name}: {len(sweep.members)} members, {counts['done']} done, "
