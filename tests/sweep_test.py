@@ -224,3 +224,24 @@ def test_members_larger_than_any_node_stop_the_sweep_before_anything_is_written(
     assert done.returncode == 2
     assert "cpus_per_member = 64, but the largest node of this Ray cluster has" in done.stderr
     assert store_runs(tmp_path) == []  # no parent run, no member run
+
+
+def test_a_member_stopped_before_its_first_checkpoint_starts_afresh(tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    path = sweep_file(tmp_path, grid="seed = [0]")
+    # What a member killed in its first iterations leaves: a RUNNING run and no checkpoint.
+    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    exp = client.create_experiment("qdray-sweep-test")
+    tags = {"sweep_id": "tiny", "qdray.role": "member", "qdray.member": "smoke,seed=0"}
+    stale = client.create_run(exp, tags={**tags, "checkpoint_dir": str(tmp_path / "none")})
+    done = qdray("sweep", path, "--quiet", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "0 done, 0 to resume, 1 to start" in done.stderr
+    assert client.get_run(stale.info.run_id).info.status == "KILLED"
+    fresh = [
+        r
+        for r in store_runs(tmp_path)
+        if r.data.tags.get("qdray.role") == "member" and r.info.run_id != stale.info.run_id
+    ]
+    assert [r.info.status for r in fresh] == ["FINISHED"]
