@@ -173,7 +173,8 @@ def render_in_subprocess(
             raise RenderError(f"rendering took more than {timeout_s:g} s") from None
     if done.returncode != 0 or not path.is_file():
         lines = (done.stderr or done.stdout).strip().splitlines()
-        raise RenderError(lines[-1] if lines else f"rendering exited with {done.returncode}")
+        last = lines[-1] if lines else f"rendering exited with {done.returncode}"
+        raise RenderError(last.removeprefix(f"{RenderError.__module__}.RenderError: "))
     return path
 
 

@@ -137,7 +137,7 @@ def test_runs_started_together_on_a_fresh_store_all_succeed(tmp_path):
     assert len(client.search_runs([exp.experiment_id])) == 3
 
 
-def test_an_ant_maze_run_logs_a_picture_of_its_best_episode(workdir):
+def test_an_ant_maze_run_logs_a_picture_of_its_best_episode(workdir, capsys):
     ant = SMOKE.parents[1] / "ant_maze" / "quick.toml"
     rc = main(
         ["run", str(ant), "--local", "--quiet", "--max-env-steps", "200", "--summary", "s.json"]
@@ -149,5 +149,7 @@ def test_an_ant_maze_run_logs_a_picture_of_its_best_episode(workdir):
 
     client = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
     artifacts = {a.path for a in client.list_artifacts(summary["mlflow_run_id"])}
-    assert "episode.gif" in artifacts
+    # Where offscreen OpenGL is missing the run says so in one line and logs no picture.
+    no_gl = "qdray: no episode picture: " in capsys.readouterr().err
+    assert ("episode.gif" in artifacts) != no_gl
     assert summary["steps_to_threshold"] is None and -62 < summary["best_score"] < -58

@@ -16,9 +16,14 @@ def _params():
 
 
 def test_an_episode_becomes_an_animated_gif(tmp_path):
-    gif = render_in_subprocess(
-        _params(), HIDDEN, tmp_path / "ep.gif", frames=5, size=64, max_episode_steps=20
-    )
+    try:
+        gif = render_in_subprocess(
+            _params(), HIDDEN, tmp_path / "ep.gif", frames=5, size=64, max_episode_steps=20
+        )
+    except RenderError as err:
+        if "no offscreen OpenGL context" in str(err):  # a machine without EGL: nothing to test
+            pytest.skip(str(err))
+        raise
     image = Image.open(gif)
     assert image.n_frames == 5 and image.size == (64, 64)
     # The maze is drawn: a picture is not one flat colour.
@@ -31,5 +36,6 @@ def test_no_offscreen_context_is_a_render_error(tmp_path, monkeypatch):
         render_in_subprocess(
             _params(), HIDDEN, tmp_path / "ep.gif", frames=2, size=32, max_episode_steps=5
         )
-    assert "\n" not in str(err.value)
+    # One line, MuJoCo's own reason (here: an unknown backend).
+    assert "\n" not in str(err.value) and "MUJOCO_GL: no-such-backend" in str(err.value)
     assert not (tmp_path / "ep.gif").exists()
