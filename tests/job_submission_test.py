@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -41,35 +42,37 @@ def test_submitted_run_succeeds_and_logs_to_mlflow(head, tmp_path):
     store = tmp_path / "mlflow.db"
     summary = tmp_path / "summary.json"
     runtime_env = {"env_vars": {"MLFLOW_TRACKING_URI": f"sqlite:///{store}"}}
-    out = subprocess.run(
-        [
-            BIN / "ray",
-            "job",
-            "submit",
-            "--address",
-            f"http://127.0.0.1:{DASHBOARD_PORT}",
-            "--working-dir",
-            str(ROOT),
-            "--runtime-env-json",
-            json.dumps(runtime_env),
-            "--",
-            str(BIN / "python"),
-            "-m",
-            "qdray.cli",
-            "run",
-            "experiments/point_maze/smoke.toml",
-            "--max-env-steps",
-            "2400",
-            "--summary",
-            str(summary),
-            "--quiet",
-        ],
-        capture_output=True,
-        text=True,
-        env=head,
-        timeout=900,
-        cwd=ROOT,
-    )
+    submit = [
+        BIN / "ray",
+        "job",
+        "submit",
+        "--address",
+        f"http://127.0.0.1:{DASHBOARD_PORT}",
+        "--working-dir",
+        str(ROOT),
+        "--runtime-env-json",
+        json.dumps(runtime_env),
+        "--",
+        str(BIN / "python"),
+        "-m",
+        "qdray.cli",
+        "run",
+        "experiments/point_maze/smoke.toml",
+        "--max-env-steps",
+        "2400",
+        "--summary",
+        str(summary),
+        "--quiet",
+    ]
+    # A head just started may not have its job agent up yet ("No available agent to submit
+    # job"); nothing was submitted then, so asking again is safe.
+    for _ in range(12):
+        out = subprocess.run(
+            submit, capture_output=True, text=True, env=head, timeout=900, cwd=ROOT
+        )
+        if "No available agent" not in out.stderr + out.stdout:
+            break
+        time.sleep(5)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     assert "succeeded" in out.stdout + out.stderr
     result = json.loads(summary.read_text())
