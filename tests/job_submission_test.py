@@ -2,8 +2,11 @@
 
 import json
 import os
+import re
+import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -35,7 +38,45 @@ def head():
         timeout=180,
     )
     yield env
-    subprocess.run([BIN / "ray", "stop", "--force"], capture_output=True, env=env, timeout=120)
+    _stop_head(GCS_PORT)
+
+
+def _stop_head(port: str) -> None:
+    """Stops the processes of the head on ``port`` only. (``ray stop`` would stop every Ray on
+    the machine, a user's embedded Ray or a running sweep included.)"""
+    # Every process of the head names the GCS's port in an argument (host:port, whatever
+    # address Ray picked for the node, or --gcs_server_port=port).
+    marker = re.compile(rb"[:=]" + port.encode() + rb"(\x00|$)")
+
+    def head_pids() -> list[int]:
+        pids = []
+        for proc in Path("/proc").iterdir():
+            if not proc.name.isdigit():
+                continue
+            try:
+                cmdline = (proc / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if marker.search(cmdline):
+                pids.append(int(proc.name))
+        return pids
+
+    for sig, wait_s in ((signal.SIGTERM, 10.0), (signal.SIGKILL, 5.0)):
+        for pid in head_pids():
+            try:
+                os.kill(pid, sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + wait_s
+        while head_pids() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        if not head_pids():
+            break
+    # `ray start` recorded the head as the machine's current cluster, which a later plain
+    # `ray.init()` would try to join: forget it, as `ray stop` does.
+    current = Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster"
+    if current.is_file() and current.read_text().strip().endswith(f":{port}"):
+        current.unlink()
 
 
 def test_submitted_run_succeeds_and_logs_to_mlflow(head, tmp_path):
