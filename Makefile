@@ -55,7 +55,7 @@ ray-start: install  ## start a local Ray head (then: make submit, or ray job sub
 	$(BIN)/ray start --head --port=$(RAY_PORT) --node-ip-address=127.0.0.1 \
 	  --dashboard-host=127.0.0.1 --dashboard-port=$(RAY_DASHBOARD_PORT) --disable-usage-stats
 
-ray-stop: install  ## stop the local Ray head
+ray-stop: install  ## stop the local Ray head (ray stop: every Ray of this machine, embedded ones and sweeps included)
 	$(BIN)/ray stop
 
 submit: install  ## the main job through `ray job submit` to RAY_JOBS (CONFIG=, SEED=)
