@@ -48,7 +48,7 @@ def episode_frames(
     frames: int = 60,
     size: int = 320,
     max_episode_steps: int | None = None,
-) -> tuple[list[np.ndarray], np.ndarray]:
+) -> tuple[list[np.ndarray], list[int], np.ndarray]:
     """Plays one noiseless episode of the policy ``params`` and renders it from above.
 
     Args:
@@ -60,7 +60,8 @@ def episode_frames(
         max_episode_steps: the episode's length (default: the spec's 3000).
 
     Returns:
-        The pictures, ``(size, size, 3)`` uint8 each, and the torso's ``(steps + 1, 2)`` path.
+        The pictures, ``(size, size, 3)`` uint8 each, the step each was taken at, and the
+        torso's ``(steps + 1, 2)`` path.
 
     Raises:
         RenderError: no offscreen OpenGL context (see the module's docstring).
@@ -87,19 +88,20 @@ def episode_frames(
     shots = set(np.linspace(0, steps, max(frames, 2)).round().astype(int).tolist())
     obs, info = env.reset(seed=seed)
     path = [info["outcome"]]
-    pictures = []
+    pictures, taken = [], []
     try:
         for t in range(steps + 1):
             if t in shots:
                 renderer.update_scene(env.data, camera)
                 pictures.append(renderer.render().copy())
+                taken.append(t)
             if t == steps:
                 break
             obs, _, _, _, info = env.step(actor.act(obs[None])[0])
             path.append(info["outcome"])
     finally:
         renderer.close()
-    return pictures, np.asarray(path)
+    return pictures, taken, np.asarray(path)
 
 
 def episode_gif(
@@ -118,12 +120,11 @@ def episode_gif(
 
     from qdray.envs import ant_maze
 
-    pictures, trail = episode_frames(params, hidden, seed, frames, size, max_episode_steps)
+    pictures, taken, trail = episode_frames(params, hidden, seed, frames, size, max_episode_steps)
     steps = len(trail) - 1
     images = []
-    for i, picture in enumerate(pictures):
+    for picture, t in zip(pictures, taken, strict=True):
         image = Image.fromarray(picture)
-        t = round(i * steps / max(len(pictures) - 1, 1))
         score = -float(np.linalg.norm(trail[t] - ant_maze.GOAL))
         ImageDraw.Draw(image).text(
             (4, 4), f"{title} step {t}/{steps} score {score:.1f}".strip(), fill=(255, 255, 255)
