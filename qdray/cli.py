@@ -55,6 +55,11 @@ class Progress:
         )
 
 
+def table_outcomes(table: dict) -> np.ndarray:
+    """``(n, outcome_dim)``: the outcome columns of an archive table (``algo.archive_table()``)."""
+    return np.stack([v for k, v in table.items() if k.startswith("outcome_")], axis=1)
+
+
 def write_outputs(algo, table: dict, directory: Path) -> list[Path]:
     """The final archive as a table (outcome, returns, novelty, iteration added) and its
     coverage map, written into ``directory``.
@@ -71,7 +76,7 @@ def write_outputs(algo, table: dict, directory: Path) -> list[Path]:
     directory.mkdir(parents=True, exist_ok=True)
     csv = directory / "archive.csv"
     pd.DataFrame(table).to_csv(csv, index=False)
-    outcomes = np.stack([v for k, v in table.items() if k.startswith("outcome_")], axis=1)
+    outcomes = table_outcomes(table)
     png = plot_coverage(
         algo.env_info,
         outcomes,
@@ -90,7 +95,7 @@ def log_coverage(tracker, algo, name: str) -> None:
     from qdray.plots import plot_coverage
 
     table = algo.archive_table()
-    outcomes = np.stack([v for k, v in table.items() if k.startswith("outcome_")], axis=1)
+    outcomes = table_outcomes(table)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / Path(name).name
         plot_coverage(
@@ -111,7 +116,7 @@ def log_episode(tracker, algo, table: dict) -> None:
 
     from qdray.render import RenderError, render_in_subprocess
 
-    outcomes = np.stack([v for k, v in table.items() if k.startswith("outcome_")], axis=1)
+    outcomes = table_outcomes(table)
     best = int(np.argmax(algo.scores(outcomes)))
     p = algo.parts
     params = p.get(p.call(p.archive, "member_params", best))
