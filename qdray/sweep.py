@@ -220,12 +220,9 @@ def _parent_run(client, experiment_id: str, sweep: Sweep) -> str:
         run_id = runs[0].info.run_id
         client.update_run(run_id, status="RUNNING")
         return run_id
-    from qdray import __version__
-    from qdray.tracking import git_commit
+    from qdray.tracking import provenance_tags
 
-    tags = {SWEEP_TAG: sweep.name, ROLE_TAG: "sweep", "qdray_version": __version__}
-    if commit := git_commit():
-        tags["git_commit"] = commit
+    tags = {SWEEP_TAG: sweep.name, ROLE_TAG: "sweep", **provenance_tags()}
     run = client.create_run(experiment_id, run_name=f"sweep {sweep.name}", tags=tags)
     run_id = run.info.run_id
     client.log_param(run_id, "members", len(sweep.members))

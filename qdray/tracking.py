@@ -105,6 +105,15 @@ def experiment_id(client, uri: str, name: str) -> str:
             return exp.experiment_id
 
 
+def provenance_tags() -> dict[str, str]:
+    """The tags every qdray run and sweep carries: the qdray version and, in a git checkout,
+    the commit."""
+    tags = {"qdray_version": __version__}
+    if commit := git_commit():
+        tags["git_commit"] = commit
+    return tags
+
+
 class Tracker:
     """One MLflow run. ``log_iteration`` buffers; the buffer is flushed every few seconds and at
     the end, so the store is not touched on every iteration."""
@@ -131,12 +140,9 @@ class Tracker:
             "variant": c.qdrl.variant,
             "env": c.env.id,
             "seed": str(c.seed),
-            "qdray_version": __version__,
+            **provenance_tags(),
             **self.extra_tags,
         }
-        commit = git_commit()
-        if commit:
-            tags["git_commit"] = commit
         run = self.client.create_run(exp_id, run_name=run_name, tags=tags)
         self.run_id = run.info.run_id
         params = [Param(k, str(v)) for k, v in flatten(to_dict(c)).items()]
