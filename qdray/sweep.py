@@ -7,8 +7,10 @@ A sweep file names the grid and what every member shares::
     cpus_per_member = 1                 # what Tune reserves for each member
     max_concurrent = 0                  # 0: as many at once as the cluster's CPUs hold
     member_backend = "local"            # "ray": each member's parts as Ray actors on its CPUs
+    order = ["seed", "config"]          # grid keys, slowest-varying first (default: as written,
+                                        # config first); the order members start in
 
-    [grid]                              # the cartesian product, in this order
+    [grid]                              # the cartesian product
     config = ["qd-td3.toml", "q-td3.toml"]   # config files, relative to the sweep file
     seed = [0, 1, 2, 3, 4]
     "td3.lr" = [3e-4, 1e-3]             # any config key
@@ -49,6 +51,7 @@ SWEEP_KEYS = {
     "cpus_per_member",
     "max_concurrent",
     "member_backend",
+    "order",
     "grid",
     "set",
 }
@@ -145,18 +148,33 @@ def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
         if c is not None and not c.is_file():
             raise ConfigError(f"grid.config: config file not found: {c}")
     axes = {k: v for k, v in grid.items() if k != "config"}
+    # The order members start in: `order`'s keys vary slowest, then the rest as written, config
+    # first. A member's key keeps the written order, so reordering a sweep renames nothing.
+    order = data.get("order", [])
+    if (
+        not isinstance(order, list)
+        or len(set(map(str, order))) != len(order)
+        or not set(order) <= {"config", *axes}
+    ):
+        raise ConfigError(
+            f"order: expected distinct grid keys among {['config', *axes]}, got {order!r}"
+        )
+    written = ["config", *axes]
+    nesting = [*order, *(k for k in written if k not in order)]
+    values_of = {"config": configs, **axes}
     base = [f"{k}={toml_value(v)}" for k, v in shared.items()]
     members: list[Member] = []
-    for config_path in configs:
-        for values in itertools.product(*axes.values()):
-            assignment = dict(zip(axes, values, strict=True))
-            key = _member_key(config_path, assignment)
-            member_overrides = base + [f"{k}={toml_value(v)}" for k, v in assignment.items()]
-            try:
-                cfg = load_config(config_path, [*member_overrides, *overrides])
-            except ConfigError as err:
-                raise ConfigError(f"member {key}: {err}") from None
-            members.append(Member(key, config_path or path, member_overrides, cfg))
+    for combo in itertools.product(*(values_of[k] for k in nesting)):
+        chosen = dict(zip(nesting, combo, strict=True))
+        config_path = chosen["config"]
+        assignment = {k: chosen[k] for k in axes}
+        key = _member_key(config_path, assignment)
+        member_overrides = base + [f"{k}={toml_value(v)}" for k, v in assignment.items()]
+        try:
+            cfg = load_config(config_path, [*member_overrides, *overrides])
+        except ConfigError as err:
+            raise ConfigError(f"member {key}: {err}") from None
+        members.append(Member(key, config_path or path, member_overrides, cfg))
     keys = [m.key for m in members]
     if len(set(keys)) != len(keys):
         raise ConfigError(f"{path.name}: the grid gives two members the same key")

@@ -54,6 +54,20 @@ def test_the_grid_is_the_product_of_its_axes(tmp_path):
     assert m.cfg.tracking.run_name == m.key
 
 
+def test_order_makes_its_keys_vary_slowest_and_keeps_the_keys(tmp_path):
+    (tmp_path / "cfg").mkdir()
+    for name in ("a", "b"):
+        write(tmp_path / "cfg" / f"{name}.toml", SMOKE.read_text())
+    grid = '[grid]\nconfig = ["cfg/a.toml", "cfg/b.toml"]\nseed = [0, 1]\n'
+    as_written = load_sweep(write(tmp_path / "w.toml", grid))
+    assert [m.key for m in as_written.members] == ["a,seed=0", "a,seed=1", "b,seed=0", "b,seed=1"]
+    reordered = load_sweep(write(tmp_path / "r.toml", 'order = ["seed"]\n' + grid))
+    assert [m.key for m in reordered.members] == ["a,seed=0", "b,seed=0", "a,seed=1", "b,seed=1"]
+    assert [(m.cfg.seed, m.config_path.stem) for m in reordered.members] == [
+        (0, "a"), (0, "b"), (1, "a"), (1, "b")
+    ]
+
+
 def test_config_files_relative_to_the_sweep_file(tmp_path):
     (tmp_path / "cfg").mkdir()
     write(tmp_path / "cfg" / "a.toml", SMOKE.read_text())
@@ -75,6 +89,8 @@ def test_config_files_relative_to_the_sweep_file(tmp_path):
         ('[grid]\n"td3.lr" = [1e-3, -1.0]\n', "member lr=-1.0: td3.lr"),
         ('[grid]\n"td3.lr" = [1e-3]\n"archive.lr" = [1]\n', "archive.lr"),
         ("[grid]\nseed = [0, 0]\n", "the same key"),
+        ('order = ["lr"]\n[grid]\nseed = [0]\n', "order:"),
+        ('order = ["seed", "seed"]\n[grid]\nseed = [0]\n', "order:"),
     ],
 )
 def test_bad_sweep_files_are_one_line_errors(tmp_path, text, message):
