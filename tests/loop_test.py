@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from qdray.config import load_config
-from qdray.loop import QDRL, train
+from qdray.archive import novelty
+from qdray.loop import QDRL, _unique_rows, train
 from qdray.td3 import DIVERSITY, QUALITY, BatchedActors
 
 SMOKE = Path(__file__).resolve().parents[1] / "experiments" / "point_maze" / "smoke.toml"
@@ -170,3 +171,17 @@ def test_ant_maze_runs_with_short_episodes(quality):
         np.testing.assert_allclose(algo.archive.quality, final_scores, rtol=1e-5)
     else:
         assert (algo.archive.quality < 10 * final_scores).all()
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_unique_rows_give_every_row_its_own_novelty(dim):
+    rng = np.random.default_rng(0)
+    episodes = rng.uniform(-1, 1, (50, dim)).astype(np.float32)
+    rows = episodes[rng.integers(0, 50, 4000)]  # many copies of few rows, as in a batch
+    first, inverse = _unique_rows(np.ascontiguousarray(rows))
+    assert len(first) == len(np.unique(rows, axis=0))
+    np.testing.assert_array_equal(rows[first][inverse], rows)
+    reference = rng.uniform(-1, 1, (30, dim))
+    np.testing.assert_array_equal(
+        novelty(rows[first], reference, 10)[inverse], novelty(rows, reference, 10)
+    )
