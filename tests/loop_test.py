@@ -5,8 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from qdray.config import load_config
 from qdray.archive import novelty
+from qdray.config import load_config
 from qdray.loop import QDRL, _unique_rows, train
 from qdray.td3 import DIVERSITY, QUALITY, BatchedActors
 

@@ -64,7 +64,10 @@ def test_order_makes_its_keys_vary_slowest_and_keeps_the_keys(tmp_path):
     reordered = load_sweep(write(tmp_path / "r.toml", 'order = ["seed"]\n' + grid))
     assert [m.key for m in reordered.members] == ["a,seed=0", "b,seed=0", "a,seed=1", "b,seed=1"]
     assert [(m.cfg.seed, m.config_path.stem) for m in reordered.members] == [
-        (0, "a"), (0, "b"), (1, "a"), (1, "b")
+        (0, "a"),
+        (0, "b"),
+        (1, "a"),
+        (1, "b"),
     ]
 
 

@@ -14,6 +14,7 @@ from qdray.td3 import (
     BatchedActors,
     PopulationLearner,
     TD3Config,
+    _FusedAdam,
     actor_loss,
     actor_param_dim,
     critic_loss,
@@ -367,3 +368,33 @@ def test_learner_on_a_gpu_matches_the_cpu():
     assert all(t.device.type == "cpu" for t in state_gpu["critic"])
     cpu = PopulationLearner(config, OBS, ACT, 4, (QUALITY, DIVERSITY), 3)
     cpu.load_state_dict(state_gpu)
+
+
+def test_fused_adam_steps_exactly_as_torch_adam_and_shares_its_state():
+    g = _gen(0)
+    shapes = [(4, 3, 5), (4, 1, 5), (4, 5, 1)]
+    ours = [torch.randn(s, generator=g).requires_grad_() for s in shapes]
+    theirs = [t.detach().clone().requires_grad_() for t in ours]
+    opt_ours, opt_theirs = _FusedAdam(ours, lr=1e-2), torch.optim.Adam(theirs, lr=1e-2, fused=True)
+
+    def steps(n):
+        for _ in range(n):
+            grads = [torch.randn(s, generator=g) for s in shapes]
+            for opt, params in ((opt_ours, ours), (opt_theirs, theirs)):
+                opt.zero_grad(set_to_none=True)
+                assert all(p.grad is None for p in params)
+                for p, grad in zip(params, grads, strict=True):
+                    p.grad = grad.clone()
+                opt.step()
+            for a, b in zip(ours, theirs, strict=True):
+                assert torch.equal(a, b)
+
+    steps(3)
+    # Each loads the other's state and both go on identically.
+    state_ours, state_theirs = opt_ours.state_dict(), opt_theirs.state_dict()
+    opt_ours = _FusedAdam(ours, lr=1e-2)
+    opt_ours.load_state_dict(state_theirs)
+    opt_theirs = torch.optim.Adam(theirs, lr=1e-2, fused=True)
+    opt_theirs.load_state_dict(state_ours)
+    steps(3)
+    assert float(opt_ours.state[ours[0]]["step"]) == 6.0
