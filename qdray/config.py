@@ -107,7 +107,7 @@ class RolloutConfig:
         "which episode gives the archive its return and outcome: 'noisy' (the episode that "
         "collects the transitions) or 'noiseless' (a separate episode without noise, whose "
         "transitions are stored as well and whose steps count)",
-        default="noiseless",
+        default="noisy",
     )
 
 
