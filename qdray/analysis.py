@@ -182,8 +182,9 @@ def load_runs(
     Columns: ``run_id``, ``run_name``, ``experiment``, ``status``, ``start_time``, the tags
     ``variant``, ``env``, ``seed`` (an integer), ``sweep_id``, ``role``, ``parent_run_id``,
     ``qdray_version``, ``git_commit``, ``member`` (a sweep member's key), ``setting`` (see
-    :func:`member_setting`), ``tracking_uri``, and one column per metric holding its last value
-    (``summary/best_return``, ``archive/best_return``, ``score/best``, ...).
+    :func:`member_setting`), ``tracking_uri``, the param ``archive_episode`` (which episode gave
+    the archive its returns: ``noisy`` or ``noiseless``), and one column per metric holding its
+    last value (``summary/best_return``, ``archive/best_return``, ``score/best``, ...).
 
     Args:
         experiment: an experiment name, or several; names that do not exist are skipped as long as
@@ -226,6 +227,7 @@ def load_runs(
         }
         row.update({col: tags.get(tag) for tag, col in _TAGS.items()})
         row["tracking_uri"] = uri
+        row["archive_episode"] = run.data.params.get("rollout.archive_episode")
         row.update(run.data.metrics)
         rows.append(row)
     if not rows:
@@ -491,6 +493,12 @@ def _metric(runs: pd.DataFrame, key: str) -> pd.Series:
     return runs[key] if key in runs else pd.Series(np.nan, index=runs.index)
 
 
+def _archive_episodes(runs: pd.DataFrame) -> str:
+    """Which episodes gave the runs' archives their returns, for a table's notes."""
+    kinds = sorted(runs.get("archive_episode", pd.Series(dtype=object)).dropna().unique())
+    return " and ".join(f"{k} episodes" for k in kinds) if kinds else "episodes of unknown kind"
+
+
 def table1(
     runs: pd.DataFrame, metric: str = TABLE1_METRIC, env: str = POINT_MAZE, source: str = ""
 ) -> Table:
@@ -500,11 +508,12 @@ def table1(
     return among the archive's members at the end of the run. The paper's Figure 3a plots "the
     highest return" of the population over training and Table 1 reports where it ends; in the
     paper every episode is an actor's evaluation episode, whose return goes to the archive with
-    the actor. In qdray the episodes that go to the archive are the noiseless ones
-    (``rollout.archive_episode``), while the exploration episodes that feed the replay buffer
-    carry correlated action noise: their best return (``summary/best_return``) is not the return of
-    any policy the run keeps, and a lucky noisy episode can get past a dead end that no policy
-    gets past. That number is shown as a second column ("any episode") for comparison with the
+    the actor. That is qdray's default too (``rollout.archive_episode = "noisy"``): the episode
+    that feeds the replay buffer, with its correlated action noise, gives the archive the actor's
+    return and outcome. With ``"noiseless"`` a separate noiseless episode does, and the best
+    return of the exploration episodes (``summary/best_return``) may then be no kept policy's:
+    a lucky noisy episode can get past a dead end that no policy gets past. That number is shown
+    as a second column ("any episode") for comparison with the
     per-seed summaries. A run without ``metric`` falls back to ``summary/best_return`` (noted).
 
     Args:
@@ -566,7 +575,7 @@ def table1(
     notes.insert(
         0,
         f"{ENV_LABELS.get(env, env)}, {source}. Episode return: the last {metric} (the best "
-        "undiscounted return in the final archive, noiseless episodes); any episode: "
+        f"undiscounted return in the final archive, {_archive_episodes(picked)}); any episode: "
         f"summary/best_return (exploration episodes included); mean ± std over seeds "
         f"(ddof={STD_DDOF}). Paper: Cideron et al. 2020, Table 1.",
     )

@@ -46,7 +46,7 @@ def _make_run(
     tags=None,
     env_steps=500,
 ):
-    from mlflow.entities import Metric
+    from mlflow.entities import Metric, Param
 
     run_tags = {
         "variant": variant,
@@ -72,7 +72,7 @@ def _make_run(
             metrics.append(Metric("score/mean", score[i] - 5, 0, step))
     summary = {"env_steps": env_steps, "wall_s": 1.5, "best_return": (final or -100.0) + 1.0}
     metrics += [Metric(f"summary/{k}", float(v), 0, 0) for k, v in summary.items()]
-    client.log_batch(rid, metrics=metrics)
+    client.log_batch(rid, metrics=metrics, params=[Param("rollout.archive_episode", "noisy")])
     folder = tmp / rid
     folder.mkdir()
     n = 6
@@ -227,6 +227,8 @@ def test_table1_rows_numbers_and_paper_columns(point_runs):
     shown = t.display.set_index("Algorithm")
     assert shown.loc["QD-TD3", "Episode return (± std)"] == "-29.0 ± 0.8"
     assert shown.loc["QD-TD3", "Paper (± std)"] == "-29 ± 1"
+    assert set(point_runs["archive_episode"]) == {"noisy"}
+    assert "final archive, noisy episodes)" in t.notes[0]
 
 
 def test_table1_a_variant_without_runs_is_a_dash_row_with_a_note(point_runs):
