@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import os
 import re
 import sys
@@ -303,19 +304,25 @@ def _run_member(trial_config: dict, members: dict, tracking: str, checkpoint_roo
 
 
 def plan(sweep: Sweep, client, experiment_id: str) -> dict[str, str]:
-    """What each member needs: ``done``, ``resume`` (an unfinished run with a checkpoint) or
-    ``start`` (no run, or one that stopped before its first checkpoint)."""
+    """What each member needs: ``done``, ``resume`` (an unfinished run with a checkpoint),
+    ``extend`` (a finished run with fewer env steps than the member's budget now, e.g. after
+    ``--set qdrl.max_env_steps=...``: it goes on from its final checkpoint in the same MLflow run)
+    or ``start`` (no run, or one that stopped before its first checkpoint)."""
     from qdray.checkpoint import CHECKPOINT_FILE
 
     runs = member_runs(client, experiment_id, sweep.name)
     out = {}
     for m in sweep.members:
         run = runs.get(m.key)
+        saved = run is not None and (
+            (Path(run.data.tags.get("checkpoint_dir", "/-")) / CHECKPOINT_FILE).is_file()
+        )
         if run is None:
             out[m.key] = "start"
         elif run.info.status == "FINISHED":
-            out[m.key] = "done"
-        elif (Path(run.data.tags.get("checkpoint_dir", "/-")) / CHECKPOINT_FILE).is_file():
+            steps = run.data.metrics.get("summary/env_steps", math.inf)
+            out[m.key] = "extend" if saved and steps < m.cfg.qdrl.max_env_steps else "done"
+        elif saved:
             out[m.key] = "resume"
         else:
             out[m.key] = "start"
@@ -379,10 +386,12 @@ def _run_pending(sweep, client, experiment_id, todo, pending, quiet, storage) ->
         old = runs.get(m.key)
         if todo[m.key] == "start" and old is not None and old.info.status == "RUNNING":
             client.set_terminated(old.info.run_id, status="KILLED")
-    counts = {s: sum(v == s for v in todo.values()) for s in ("done", "resume", "start")}
+    counts = {s: sum(v == s for v in todo.values()) for s in ("done", "resume", "extend", "start")}
+    extend = f"{counts['extend']} to extend, " if counts["extend"] else ""
     print(
         f"sweep {sweep.name}: {len(sweep.members)} members, {counts['done']} done, "
-        f"{counts['resume']} to resume, {counts['start']} to start | MLflow parent run {parent}",
+        f"{counts['resume']} to resume, {extend}{counts['start']} to start "
+        f"| MLflow parent run {parent}",
         file=sys.stderr,
         flush=True,
     )
@@ -410,7 +419,7 @@ def _fit(sweep, pending, todo, runs, parent, quiet, storage, uri) -> None:
     for m in pending:
         specs[m.key] = {
             "config": to_toml(m.cfg),
-            "resume_run": runs[m.key].info.run_id if todo[m.key] == "resume" else None,
+            "resume_run": runs[m.key].info.run_id if todo[m.key] in ("resume", "extend") else None,
             "max_env_steps": m.cfg.qdrl.max_env_steps,
             "tags": {
                 SWEEP_TAG: sweep.name,

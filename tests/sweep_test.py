@@ -152,6 +152,47 @@ def test_a_sweep_runs_every_member_under_one_parent_and_a_rerun_does_nothing(tmp
     assert len(store_runs(tmp_path)) == 5  # no run was added
 
 
+def test_a_larger_budget_extends_finished_members_as_if_they_had_run_on(tmp_path):
+    path = sweep_file(tmp_path, grid="seed = [0]", steps=2000)
+    first = qdray("sweep", path, "--quiet", cwd=tmp_path)
+    assert first.returncode == 0, first.stderr[-3000:]
+    (before,) = [r for r in store_runs(tmp_path) if "qdray.member" in r.data.tags]
+
+    longer = qdray("sweep", path, "--quiet", "--set", "qdrl.max_env_steps=4000", cwd=tmp_path)
+    assert longer.returncode == 0, longer.stderr[-3000:]
+    assert "0 done, 0 to resume, 1 to extend, 0 to start" in longer.stderr
+    (after,) = [r for r in store_runs(tmp_path) if "qdray.member" in r.data.tags]
+    assert after.info.run_id == before.info.run_id and after.info.status == "FINISHED"
+    assert (
+        before.data.metrics["summary/env_steps"] < 4000 <= after.data.metrics["summary/env_steps"]
+    )
+
+    # The extended member is the run that would have gone to 4000 steps at once.
+    straight = tmp_path / "straight.json"
+    direct = qdray(
+        "run",
+        SMOKE,
+        "--local",
+        "--quiet",
+        "--seed",
+        "0",
+        "--max-env-steps",
+        "4000",
+        "--set",
+        "tracking.enabled=false",
+        "--summary",
+        straight,
+        cwd=tmp_path,
+    )
+    assert direct.returncode == 0, direct.stderr[-3000:]
+    expected = json.loads(straight.read_text())
+    for key in ("env_steps", "gradient_steps", "iterations", "archive_size", "best_return"):
+        assert after.data.metrics[f"summary/{key}"] == pytest.approx(expected[key], rel=1e-6), key
+
+    again = qdray("sweep", path, "--quiet", "--set", "qdrl.max_env_steps=4000", cwd=tmp_path)
+    assert "1 done, 0 to resume, 0 to start" in again.stderr
+
+
 def test_an_interrupted_sweep_finishes_only_what_is_missing(tmp_path):
     # Two members of several checkpointed iterations, one at a time, so the second waits.
     path = sweep_file(
