@@ -53,7 +53,8 @@ RAY_JOBS ?= http://127.0.0.1:$(RAY_DASHBOARD_PORT)
 
 ray-start: install  ## start a local Ray head (then: make submit, or ray job submit)
 	$(BIN)/ray start --head --port=$(RAY_PORT) --node-ip-address=127.0.0.1 \
-	  --dashboard-host=127.0.0.1 --dashboard-port=$(RAY_DASHBOARD_PORT) --disable-usage-stats
+	  --dashboard-host=127.0.0.1 --dashboard-port=$(RAY_DASHBOARD_PORT) --disable-usage-stats \
+	  $(RAY_START_ARGS)
 
 ray-stop: install  ## stop the local Ray head (ray stop: every Ray of this machine, embedded ones and sweeps included)
 	$(BIN)/ray stop

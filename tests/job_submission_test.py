@@ -4,6 +4,7 @@ import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -15,6 +16,12 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 GCS_PORT, DASHBOARD_PORT = "6391", "8276"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -29,6 +36,10 @@ def head():
             "--node-ip-address=127.0.0.1",
             "--dashboard-host=127.0.0.1",
             f"--dashboard-port={DASHBOARD_PORT}",
+            # Not the default 52365: a Ray already running on the machine (a sweep's embedded
+            # one) may hold it, and the head's job agent then never comes up ("No available
+            # agent to submit job").
+            f"--dashboard-agent-listen-port={_free_port()}",
             "--num-cpus=2",
             "--disable-usage-stats",
         ],
