@@ -572,6 +572,11 @@ def table1(
         )
     if fallback:
         notes.append(f"{fallback} run(s) without {metric}: their summary/best_return is used.")
+    budget = _metric(picked, "summary/env_steps").dropna()
+    if len(budget):
+        low, high = budget.min(), budget.max()
+        span = f"{low:,.0f}" if low == high else f"{low:,.0f} to {high:,.0f}"
+        notes.append(f"Env steps a run: {span}.")
     notes.insert(
         0,
         f"{ENV_LABELS.get(env, env)}, {source}. Episode return: the last {metric} (the best "

@@ -229,6 +229,7 @@ def test_table1_rows_numbers_and_paper_columns(point_runs):
     assert shown.loc["QD-TD3", "Paper (± std)"] == "-29 ± 1"
     assert set(point_runs["archive_episode"]) == {"noisy"}
     assert "final archive, noisy episodes)" in t.notes[0]
+    assert "Env steps a run: 500." in t.notes
 
 
 def test_table1_a_variant_without_runs_is_a_dash_row_with_a_note(point_runs):
