@@ -154,7 +154,8 @@ def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
     order = data.get("order", [])
     if (
         not isinstance(order, list)
-        or len(set(map(str, order))) != len(order)
+        or not all(isinstance(k, str) for k in order)
+        or len(set(order)) != len(order)
         or not set(order) <= {"config", *axes}
     ):
         raise ConfigError(

@@ -94,6 +94,7 @@ def test_config_files_relative_to_the_sweep_file(tmp_path):
         ("[grid]\nseed = [0, 0]\n", "the same key"),
         ('order = ["lr"]\n[grid]\nseed = [0]\n', "order:"),
         ('order = ["seed", "seed"]\n[grid]\nseed = [0]\n', "order:"),
+        ('order = [["seed"]]\n[grid]\nseed = [0]\n', "order:"),
     ],
 )
 def test_bad_sweep_files_are_one_line_errors(tmp_path, text, message):
