@@ -51,6 +51,7 @@ VARIANTS: dict[str, Variant] = {
 
 SELECTION_QUALITY = ("discounted", "undiscounted", "final")
 ARCHIVE_EPISODES = ("noisy", "noiseless")
+ROLE_ASSIGNMENTS = ("by_score", "by_novelty", "random")
 POINT_MAZE_REWARDS = ("distance", "squared")
 
 
@@ -88,6 +89,14 @@ class QDRLConfig:
         "'discounted' (Appendix B) or 'undiscounted' episode return, or 'final': the last "
         "step's reward (minus the final distance to the goal)",
         default="discounted",
+    )
+    role_assignment: str = _help(
+        "which selected members train in which role when a generation has both (QD-TD3): "
+        "'by_novelty', the diversity actors get the most novel, the quality actors any of the "
+        "selected at random (a member may train in both roles); 'by_score', each role gets "
+        "the members best at it; 'random', the selected shuffled and dealt (the paper leaves "
+        "it open; measured in the README)",
+        default="by_novelty",
     )
 
 
@@ -285,6 +294,7 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     _check_choice("qdrl.variant", cfg.qdrl.variant, VARIANTS)
     _check_choice("qdrl.selection_quality", cfg.qdrl.selection_quality, SELECTION_QUALITY)
     _check_choice("rollout.archive_episode", cfg.rollout.archive_episode, ARCHIVE_EPISODES)
+    _check_choice("qdrl.role_assignment", cfg.qdrl.role_assignment, ROLE_ASSIGNMENTS)
     _check_positive("qdrl.n_actors", cfg.qdrl.n_actors)
     _check_positive("runtime.cpus", cfg.runtime.cpus, strict=False)
     device = cfg.runtime.device

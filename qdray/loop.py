@@ -241,6 +241,43 @@ class Evaluator:
         return transitions, scored, stats
 
 
+def _deal_by_score(chosen: np.ndarray, scores: np.ndarray, roles: np.ndarray) -> np.ndarray:
+    """Each role's positions get the chosen members that are best at it: the QUALITY positions
+    those of highest quality, the DIVERSITY positions the most novel (ties: the first in
+    ``chosen``'s order). A member best at both trains in both roles, and then the generation
+    leaves out a chosen member that is best at neither.
+
+    Dealt at random instead, a member at the edge of the explored region goes to a quality
+    actor half the time, whose gradient pulls it back to the reward's dead end, and a diversity
+    actor often starts from a quality-trained policy that heads there (README, "Which member
+    gets which role").
+
+    Args:
+        chosen: ``(n,)`` archive rows.
+        scores: ``(n, 2)`` their (quality, novelty).
+        roles: ``(n,)`` the role of each position.
+    """
+    dealt = np.empty_like(chosen)
+    for role, column in ((QUALITY, 0), (DIVERSITY, 1)):
+        slots = np.flatnonzero(roles == role)
+        best_first = np.argsort(-scores[:, column], kind="stable")
+        dealt[slots] = chosen[best_first[: len(slots)]]
+    return dealt
+
+
+def _deal_by_novelty(
+    chosen: np.ndarray, novelty: np.ndarray, roles: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """The DIVERSITY positions get the most novel chosen members; the QUALITY positions chosen
+    members drawn at random from all of them, so a member may train in both roles."""
+    dealt = np.empty_like(chosen)
+    diversity = np.flatnonzero(roles == DIVERSITY)
+    quality = np.flatnonzero(roles == QUALITY)
+    dealt[diversity] = chosen[np.argsort(-novelty, kind="stable")[: len(diversity)]]
+    dealt[quality] = chosen[rng.permutation(len(chosen))[: len(quality)]]
+    return dealt
+
+
 class ArchiveKeeper:
     """The archive and the selection: step 1 of the loop, and the archive's half of step 4. The
     Ray runtime hosts it in the ``ArchiveActor``."""
@@ -260,8 +297,14 @@ class ArchiveKeeper:
     def select(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """N members from the Pareto fronts of (quality, novelty): their params and ids."""
         started = time.perf_counter()
-        chosen = select_generation(self._scores(), n, self.rng)
-        # select_generation shuffles, so dealing roles by position gives each role random members.
+        scores = self._scores()
+        chosen = select_generation(scores, n, self.rng)
+        # select_generation shuffles: dealt by position, each role gets random members.
+        roles = _roles_for(self.cfg)
+        if self.cfg.qdrl.role_assignment == "by_score" and len(np.unique(roles)) > 1:
+            chosen = _deal_by_score(chosen, scores[chosen], roles)
+        elif self.cfg.qdrl.role_assignment == "by_novelty" and len(np.unique(roles)) > 1:
+            chosen = _deal_by_novelty(chosen, scores[chosen, 1], roles, self.rng)
         out = self.archive.params(chosen), self.archive.ids[chosen].copy()
         self._busy_s += time.perf_counter() - started
         return out

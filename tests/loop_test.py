@@ -7,7 +7,7 @@ import pytest
 
 from qdray.archive import novelty
 from qdray.config import load_config
-from qdray.loop import QDRL, _unique_rows, train
+from qdray.loop import QDRL, _deal_by_novelty, _deal_by_score, _unique_rows, train
 from qdray.td3 import DIVERSITY, QUALITY, BatchedActors
 
 SMOKE = Path(__file__).resolve().parents[1] / "experiments" / "point_maze" / "smoke.toml"
@@ -74,6 +74,61 @@ def test_pareto_variants_select_from_the_archive():
         generation.params[0],
         algo.archive.params(np.flatnonzero(algo.archive.ids == generation.parents[0]))[0],
     )
+
+
+def _best_at_their_role(parents, roles, quality_of, novelty_of) -> bool:
+    """Each role's members score at least as well at it as any member of the other role that
+    does not hold both roles."""
+    for role, score in ((QUALITY, quality_of), (DIVERSITY, novelty_of)):
+        mine = {int(p) for p, r in zip(parents, roles, strict=True) if r == role}
+        others = {int(p) for p, r in zip(parents, roles, strict=True) if r != role} - mine
+        if others and min(score[p] for p in mine) < max(score[p] for p in others):
+            return False
+    return True
+
+
+@pytest.mark.parametrize("assignment", ["by_score", "by_novelty", "random"])
+def test_roles_go_to_the_selected_members_by_score_or_at_random(assignment):
+    algo, _ = run("qdrl.variant=qd-td3", f"qdrl.role_assignment={assignment}", steps=4_000)
+    ids = algo.archive.ids.tolist()
+    quality_of = dict(zip(ids, algo.archive.quality.tolist(), strict=True))
+    novelty_of = dict(zip(ids, algo.archive.member_novelty().tolist(), strict=True))
+    dealt_by_score, most_novel_to_diversity, shared = [], [], []
+    for _ in range(20):
+        generation = algo.select()
+        parents, roles = generation.parents.tolist(), generation.roles
+        assert sorted(roles.tolist()) == [QUALITY, QUALITY, DIVERSITY, DIVERSITY]
+        dealt_by_score.append(_best_at_their_role(parents, roles, quality_of, novelty_of))
+        diversity = [p for p, r in zip(parents, roles, strict=True) if r == DIVERSITY]
+        quality = [p for p, r in zip(parents, roles, strict=True) if r == QUALITY]
+        others = set(quality) - set(diversity)
+        least_novel = min(novelty_of[p] for p in diversity)
+        most_novel_to_diversity.append(
+            not others or least_novel >= max(novelty_of[p] for p in others)
+        )
+        shared.append(bool(set(diversity) & set(quality)))
+    if assignment == "by_score":
+        assert all(dealt_by_score)
+    elif assignment == "by_novelty":
+        # The diversity actors hold the most novel; the quality actors, drawn at random from
+        # all the selected, sometimes hold the same members and then not the best in quality.
+        assert all(most_novel_to_diversity)
+        assert any(shared)
+        assert not all(dealt_by_score)
+    else:
+        assert not all(dealt_by_score)
+        assert not any(shared)
+
+
+def test_deal_by_score_gives_a_member_best_at_both_roles_both():
+    chosen = np.array([10, 11, 12, 13])
+    scores = np.array([[-5.0, 0.1], [-1.0, 0.9], [-3.0, 0.5], [-2.0, 0.2]])  # 11 is best at both
+    roles = np.array([QUALITY, DIVERSITY, QUALITY, DIVERSITY])
+    dealt = _deal_by_score(chosen, scores, roles)
+    np.testing.assert_array_equal(dealt, [11, 11, 13, 12])
+    dealt = _deal_by_novelty(chosen, scores[:, 1], roles, np.random.default_rng(0))
+    np.testing.assert_array_equal(dealt[roles == DIVERSITY], [11, 12])
+    assert set(dealt[roles == QUALITY]) <= set(chosen)
 
 
 def test_no_selection_variants_carry_the_generation_on():
