@@ -182,9 +182,10 @@ def load_runs(
     Columns: ``run_id``, ``run_name``, ``experiment``, ``status``, ``start_time``, the tags
     ``variant``, ``env``, ``seed`` (an integer), ``sweep_id``, ``role``, ``parent_run_id``,
     ``qdray_version``, ``git_commit``, ``member`` (a sweep member's key), ``setting`` (see
-    :func:`member_setting`), ``tracking_uri``, the param ``archive_episode`` (which episode gave
-    the archive its returns: ``noisy`` or ``noiseless``), and one column per metric holding its
-    last value (``summary/best_return``, ``archive/best_return``, ``score/best``, ...).
+    :func:`member_setting`), ``tracking_uri``, the params ``archive_episode`` (which episode gave
+    the archive its returns: ``noisy`` or ``noiseless``) and ``role_assignment`` (how QD-TD3's
+    roles were dealt; ``random`` for runs older than the knob), and one column per metric holding
+    its last value (``summary/best_return``, ``archive/best_return``, ``score/best``, ...).
 
     Args:
         experiment: an experiment name, or several; names that do not exist are skipped as long as
@@ -228,6 +229,8 @@ def load_runs(
         row.update({col: tags.get(tag) for tag, col in _TAGS.items()})
         row["tracking_uri"] = uri
         row["archive_episode"] = run.data.params.get("rollout.archive_episode")
+        # Runs from before the knob dealt QD-TD3's roles at random.
+        row["role_assignment"] = run.data.params.get("qdrl.role_assignment", "random")
         row.update(run.data.metrics)
         rows.append(row)
     if not rows:
@@ -499,6 +502,13 @@ def _archive_episodes(runs: pd.DataFrame) -> str:
     return " and ".join(f"{k} episodes" for k in kinds) if kinds else "episodes of unknown kind"
 
 
+def _role_assignments(runs: pd.DataFrame) -> str | None:
+    """How the QD-TD3 runs dealt their roles, for a table's notes (None: no QD-TD3 run)."""
+    mine = runs[runs["variant"] == "qd-td3"] if "variant" in runs else runs.iloc[:0]
+    kinds = sorted(mine.get("role_assignment", pd.Series(dtype=object)).dropna().unique())
+    return " and ".join(kinds) if kinds else None
+
+
 def table1(
     runs: pd.DataFrame, metric: str = TABLE1_METRIC, env: str = POINT_MAZE, source: str = ""
 ) -> Table:
@@ -577,6 +587,9 @@ def table1(
         low, high = budget.min(), budget.max()
         span = f"{low:,.0f}" if low == high else f"{low:,.0f} to {high:,.0f}"
         notes.append(f"Env steps a run: {span}.")
+    roles = _role_assignments(picked)
+    if roles:
+        notes.append(f"QD-TD3's roles dealt: {roles} (qdrl.role_assignment).")
     notes.insert(
         0,
         f"{ENV_LABELS.get(env, env)}, {source}. Episode return: the last {metric} (the best "

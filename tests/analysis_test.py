@@ -72,7 +72,10 @@ def _make_run(
             metrics.append(Metric("score/mean", score[i] - 5, 0, step))
     summary = {"env_steps": env_steps, "wall_s": 1.5, "best_return": (final or -100.0) + 1.0}
     metrics += [Metric(f"summary/{k}", float(v), 0, 0) for k, v in summary.items()]
-    client.log_batch(rid, metrics=metrics, params=[Param("rollout.archive_episode", "noisy")])
+    params = [Param("rollout.archive_episode", "noisy")]
+    if variant == "qd-td3" and seed != 2:  # seed 2 stands for a run older than the knob
+        params.append(Param("qdrl.role_assignment", "by_novelty"))
+    client.log_batch(rid, metrics=metrics, params=params)
     folder = tmp / rid
     folder.mkdir()
     n = 6
@@ -230,6 +233,7 @@ def test_table1_rows_numbers_and_paper_columns(point_runs):
     assert set(point_runs["archive_episode"]) == {"noisy"}
     assert "final archive, noisy episodes)" in t.notes[0]
     assert "Env steps a run: 500." in t.notes
+    assert "QD-TD3's roles dealt: by_novelty and random (qdrl.role_assignment)." in t.notes
 
 
 def test_table1_a_variant_without_runs_is_a_dash_row_with_a_note(point_runs):
