@@ -78,7 +78,7 @@ submit-sweep: install  ## a sweep through `ray job submit` to RAY_JOBS (SWEEP=, 
 ANALYSIS := $(BIN)/python -m qdray.analysis run-notebooks
 SWEEP_CMD = $(BIN)/qdray sweep $(1) $(if $(RAY_ADDRESS),--address $(RAY_ADDRESS)) $(SWEEP_ARGS)
 
-reproduce-point-maze: install  ## Table 1 + Figures 3/5: the five variants x 5 seeds at 150,000 steps (1 h 17 min on 2 cores)
+reproduce-point-maze: install  ## Table 1 + Figures 3/5: the five variants x 5 seeds at 150,000 steps (1 h 16 min on 2 cores)
 	$(call SWEEP_CMD,experiments/point_maze/table1.toml)
 	$(ANALYSIS) table1_point_maze figures --sweep table1-point-maze
 
