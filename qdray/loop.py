@@ -241,40 +241,47 @@ class Evaluator:
         return transitions, scored, stats
 
 
-def _deal_by_score(chosen: np.ndarray, scores: np.ndarray, roles: np.ndarray) -> np.ndarray:
-    """Each role's positions get the chosen members that are best at it: the QUALITY positions
-    those of highest quality, the DIVERSITY positions the most novel (ties: the first in
-    ``chosen``'s order). A member best at both trains in both roles, and then the generation
-    leaves out a chosen member that is best at neither.
+def _deal_roles(
+    how: str,
+    chosen: np.ndarray,
+    scores: np.ndarray,
+    roles: np.ndarray,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """The selected members in the order that gives position ``j`` the member training in role
+    ``roles[j]`` (``qdrl.role_assignment``):
 
-    Dealt at random instead, a member at the edge of the explored region goes to a quality
-    actor half the time, whose gradient pulls it back to the reward's dead end, and a diversity
-    actor often starts from a quality-trained policy that heads there (README, "Which member
-    gets which role").
+    - ``"random"``: ``chosen`` as the selection shuffled it;
+    - ``"by_novelty"``: the DIVERSITY positions get the most novel members, the QUALITY positions
+      members drawn at random from all of the chosen, so a member may train in both roles;
+    - ``"by_score"``: each role's positions get the members best at it, quality or novelty; a
+      member best at both trains in both, and a member best at neither is then left out.
+
+    Dealt at random, a member at the edge of the explored region goes to a quality actor half
+    the time, whose gradient takes it back to the reward's dead end, and a diversity actor often
+    starts from a quality-trained policy that heads there (README, "Which member gets which
+    role"). Ties go to the first in ``chosen``'s order.
 
     Args:
+        how: one of ``ROLE_ASSIGNMENTS``.
         chosen: ``(n,)`` archive rows.
         scores: ``(n, 2)`` their (quality, novelty).
         roles: ``(n,)`` the role of each position.
+        rng: draws the quality actors' members for ``"by_novelty"``.
     """
-    dealt = np.empty_like(chosen)
-    for role, column in ((QUALITY, 0), (DIVERSITY, 1)):
-        slots = np.flatnonzero(roles == role)
-        best_first = np.argsort(-scores[:, column], kind="stable")
-        dealt[slots] = chosen[best_first[: len(slots)]]
-    return dealt
+    if how == "random":
+        return chosen
 
+    def best(column: int, count: int) -> np.ndarray:
+        return chosen[np.argsort(-scores[:, column], kind="stable")[:count]]
 
-def _deal_by_novelty(
-    chosen: np.ndarray, novelty: np.ndarray, roles: np.ndarray, rng: np.random.Generator
-) -> np.ndarray:
-    """The DIVERSITY positions get the most novel chosen members; the QUALITY positions chosen
-    members drawn at random from all of them, so a member may train in both roles."""
     dealt = np.empty_like(chosen)
-    diversity = np.flatnonzero(roles == DIVERSITY)
-    quality = np.flatnonzero(roles == QUALITY)
-    dealt[diversity] = chosen[np.argsort(-novelty, kind="stable")[: len(diversity)]]
-    dealt[quality] = chosen[rng.permutation(len(chosen))[: len(quality)]]
+    quality, diversity = roles == QUALITY, roles == DIVERSITY
+    dealt[diversity] = best(1, int(diversity.sum()))
+    if how == "by_score":
+        dealt[quality] = best(0, int(quality.sum()))
+    else:
+        dealt[quality] = chosen[rng.permutation(len(chosen))[: int(quality.sum())]]
     return dealt
 
 
@@ -299,12 +306,10 @@ class ArchiveKeeper:
         started = time.perf_counter()
         scores = self._scores()
         chosen = select_generation(scores, n, self.rng)
-        # select_generation shuffles: dealt by position, each role gets random members.
         roles = _roles_for(self.cfg)
-        if self.cfg.qdrl.role_assignment == "by_score" and len(np.unique(roles)) > 1:
-            chosen = _deal_by_score(chosen, scores[chosen], roles)
-        elif self.cfg.qdrl.role_assignment == "by_novelty" and len(np.unique(roles)) > 1:
-            chosen = _deal_by_novelty(chosen, scores[chosen, 1], roles, self.rng)
+        if len(np.unique(roles)) > 1:  # one role: the dealing changes nothing
+            how = self.cfg.qdrl.role_assignment
+            chosen = _deal_roles(how, chosen, scores[chosen], roles, self.rng)
         out = self.archive.params(chosen), self.archive.ids[chosen].copy()
         self._busy_s += time.perf_counter() - started
         return out

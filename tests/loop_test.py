@@ -7,7 +7,7 @@ import pytest
 
 from qdray.archive import novelty
 from qdray.config import load_config
-from qdray.loop import QDRL, _deal_by_novelty, _deal_by_score, _unique_rows, train
+from qdray.loop import QDRL, _deal_roles, _unique_rows, train
 from qdray.td3 import DIVERSITY, QUALITY, BatchedActors
 
 SMOKE = Path(__file__).resolve().parents[1] / "experiments" / "point_maze" / "smoke.toml"
@@ -120,15 +120,23 @@ def test_roles_go_to_the_selected_members_by_score_or_at_random(assignment):
         assert not any(shared)
 
 
-def test_deal_by_score_gives_a_member_best_at_both_roles_both():
+def test_deal_roles_by_hand():
     chosen = np.array([10, 11, 12, 13])
     scores = np.array([[-5.0, 0.1], [-1.0, 0.9], [-3.0, 0.5], [-2.0, 0.2]])  # 11 is best at both
     roles = np.array([QUALITY, DIVERSITY, QUALITY, DIVERSITY])
-    dealt = _deal_by_score(chosen, scores, roles)
-    np.testing.assert_array_equal(dealt, [11, 11, 13, 12])
-    dealt = _deal_by_novelty(chosen, scores[:, 1], roles, np.random.default_rng(0))
-    np.testing.assert_array_equal(dealt[roles == DIVERSITY], [11, 12])
-    assert set(dealt[roles == QUALITY]) <= set(chosen)
+    rng = np.random.default_rng(0)
+    np.testing.assert_array_equal(
+        _deal_roles("by_score", chosen, scores, roles, rng), [11, 11, 13, 12]
+    )
+    np.testing.assert_array_equal(_deal_roles("random", chosen, scores, roles, rng), chosen)
+    quality_members = set()
+    for _ in range(30):
+        dealt = _deal_roles("by_novelty", chosen, scores, roles, rng)
+        np.testing.assert_array_equal(dealt[roles == DIVERSITY], [11, 12])
+        quality = dealt[roles == QUALITY]
+        assert len(set(quality)) == 2  # two distinct members, drawn from all four
+        quality_members |= set(quality.tolist())
+    assert quality_members == {10, 11, 12, 13}
 
 
 def test_no_selection_variants_carry_the_generation_on():
