@@ -64,6 +64,7 @@ def test_overrides_apply_in_order_and_parse_toml_values():
         (["td3=3"], "td3: expected a table"),
         (["td3.lr"], "expected key=value"),
         (["rollout.archive_episode=best"], "rollout.archive_episode: 'best' is not allowed"),
+        (["qdrl.role_assignment=first"], "qdrl.role_assignment: 'first' is not allowed"),
         (["runtime.device=tpu"], "runtime.device: 'auto', 'cpu' or 'cuda[:N]', got 'tpu'"),
     ],
 )
