@@ -496,17 +496,21 @@ def _metric(runs: pd.DataFrame, key: str) -> pd.Series:
     return runs[key] if key in runs else pd.Series(np.nan, index=runs.index)
 
 
+def _distinct(runs: pd.DataFrame, column: str) -> list[str]:
+    """The distinct values of a column of :func:`load_runs`, sorted (none if it is missing)."""
+    return sorted(runs.get(column, pd.Series(dtype=object)).dropna().unique())
+
+
 def _archive_episodes(runs: pd.DataFrame) -> str:
     """Which episodes gave the runs' archives their returns, for a table's notes."""
-    kinds = sorted(runs.get("archive_episode", pd.Series(dtype=object)).dropna().unique())
+    kinds = _distinct(runs, "archive_episode")
     return " and ".join(f"{k} episodes" for k in kinds) if kinds else "episodes of unknown kind"
 
 
 def _role_assignments(runs: pd.DataFrame) -> str | None:
     """How the QD-TD3 runs dealt their roles, for a table's notes (None: no QD-TD3 run)."""
     mine = runs[runs["variant"] == "qd-td3"] if "variant" in runs else runs.iloc[:0]
-    kinds = sorted(mine.get("role_assignment", pd.Series(dtype=object)).dropna().unique())
-    return " and ".join(kinds) if kinds else None
+    return " and ".join(_distinct(mine, "role_assignment")) or None
 
 
 def table1(
