@@ -135,12 +135,15 @@ SEEDS ?= 0 1 2 3 4
 VARIANTS ?= qd-td3 d-td3-pareto d-td3 q-td3-pareto q-td3
 JOBS ?= 2
 OUT ?= outputs/point_maze
+# More flags for every run, e.g. RUN_ARGS="--preset qdray --max-env-steps 300000".
+RUN_ARGS ?=
 # Runs already summarised in $(OUT) are skipped, so an interrupted sweep picks up where it stopped.
+# Each run is in-process (--local), JOBS at a time.
 point-maze-seeds: install  ## every variant x SEEDS at the default budget, JOBS at a time; table in $(OUT)/results.md
 	@mkdir -p $(OUT)
 	@for s in $(SEEDS); do for v in $(VARIANTS); do echo "$$v $$s"; done; done | \
 	  xargs -P $(JOBS) -n 2 sh -c 'test -f $(OUT)/$$0-seed$$1.json || \
-	    $(BIN)/qdray run experiments/point_maze/$$0.toml --seed $$1 --quiet \
+	    $(BIN)/qdray run experiments/point_maze/$$0.toml --seed $$1 --quiet --local $(RUN_ARGS) \
 	      --summary $(OUT)/$$0-seed$$1.json --out $(OUT)/$$0-seed$$1'
 	$(BIN)/python analysis/point_maze_seeds.py $(OUT) | tee $(OUT)/results.md
 

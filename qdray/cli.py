@@ -13,7 +13,14 @@ from typing import Any
 
 import numpy as np
 
-from qdray.config import ConfigError, ExperimentConfig, describe_keys, load_config
+from qdray.config import (
+    PRESETS,
+    ConfigError,
+    ExperimentConfig,
+    describe_keys,
+    load_config,
+    toml_value,
+)
 from qdray.tracking import TrackingError
 
 
@@ -319,6 +326,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         args.config,
         args.set,
         seed=args.seed,
+        preset=args.preset,
         qdrl__max_env_steps=args.max_env_steps,
         runtime__workers=args.workers,
         runtime__backend="local" if args.local else None,
@@ -407,6 +415,17 @@ def _cmd_keys(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_presets(args: argparse.Namespace) -> int:
+    for name, keys in PRESETS.items():
+        if not keys:
+            print(f"{name}: the defaults (`qdray keys`), everything as the paper defines it")
+            continue
+        print(f"{name}: the paper's defaults except")
+        for key, (value, why) in keys.items():
+            print(f"  {key + ' = ' + toml_value(value):40s} {why}")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "learner":
         from qdray.bench import bench_learner
@@ -446,6 +465,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("config", help="TOML config, e.g. experiments/point_maze/qd-td3.toml")
     run.add_argument("--seed", type=int, help="root seed (overrides the file's)")
     run.add_argument("--max-env-steps", type=int, help="env-step budget (qdrl.max_env_steps)")
+    run.add_argument(
+        "--preset",
+        help="'paper' or 'qdray' (the config's preset; `qdray presets` lists what each sets)",
+    )
     run.add_argument(
         "--set",
         action="append",
@@ -493,6 +516,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     keys = sub.add_parser("keys", help="list every config key with its default and help")
     keys.set_defaults(func=_cmd_keys)
+    presets = sub.add_parser("presets", help="list the presets and the keys each one sets")
+    presets.set_defaults(func=_cmd_presets)
 
     bench = sub.add_parser(
         "bench",

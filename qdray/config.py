@@ -20,7 +20,7 @@ from typing import Any
 import tomllib
 
 from qdray.archive import ArchiveConfig
-from qdray.td3 import TD3Config
+from qdray.td3 import BATCH_MODES, TD3Config
 
 
 class ConfigError(ValueError):
@@ -51,7 +51,10 @@ VARIANTS: dict[str, Variant] = {
 
 SELECTION_QUALITY = ("discounted", "undiscounted", "final")
 ARCHIVE_EPISODES = ("noisy", "noiseless")
-ROLE_ASSIGNMENTS = ("by_score", "by_novelty", "random")
+# The rules that split the selection into two disjoint halves, as the paper does, first; then
+# qdray's extensions, which may give a member both roles (loop._deal_roles).
+PARTITION_RULES = ("random", "novelty_half")
+ROLE_ASSIGNMENTS = (*PARTITION_RULES, "by_novelty", "by_score")
 POINT_MAZE_REWARDS = ("distance", "squared")
 
 
@@ -91,12 +94,13 @@ class QDRLConfig:
         default="discounted",
     )
     role_assignment: str = _help(
-        "which selected members train in which role when a generation has both (QD-TD3): "
-        "'by_novelty', the diversity actors get the most novel, the quality actors any of the "
-        "selected at random (a member may train in both roles); 'by_score', each role gets "
-        "the members best at it; 'random', the selected shuffled and dealt (the paper leaves "
-        "it open; measured in the README)",
-        default="by_novelty",
+        "which selected members train in which role when a generation has both (QD-TD3). The "
+        "paper's halves are disjoint, and these rules keep them so: 'random' (the selection "
+        "shuffled and dealt), 'novelty_half' (the most novel half to diversity, the rest to "
+        "quality). qdray's extensions, where a member may train in both roles and another in "
+        "none: 'by_novelty' (diversity gets the most novel, quality any of the selected at "
+        "random; the qdray preset), 'by_score' (each role the members best at it)",
+        default="random",
     )
 
 
@@ -104,13 +108,13 @@ class QDRLConfig:
 class RolloutConfig:
     action_noise: float = _help(
         "std of the Gaussian noise added to the policy's [-1, 1] output in evaluation episodes "
-        "(the paper leaves it open; chosen by measurement, see README)",
-        default=0.5,
+        "(TD3's exploration, 0.1; the paper adds none of its own; the qdray preset: 0.5)",
+        default=0.1,
     )
     noise_correlation: float = _help(
         "correlation in time of that noise, an AR(1) (Ornstein-Uhlenbeck) coefficient in [0, 1): "
-        "0 draws it afresh every step; its std stays action_noise",
-        default=0.9,
+        "0 draws it afresh every step (TD3); its std stays action_noise (the qdray preset: 0.9)",
+        default=0.0,
     )
     archive_episode: str = _help(
         "which episode gives the archive its return and outcome: 'noisy' (the episode that "
@@ -189,8 +193,37 @@ class RuntimeConfig:
     )
 
 
+# Presets: named layers of values between the defaults and a config file. The defaults are the
+# paper's (Algorithm 2, Table 3, TD3's own exploration), so "paper" changes nothing; "qdray" holds
+# qdray's own choices where the paper is silent, each with its reason (`qdray presets` prints
+# them). A file's own keys and --set overrides win over its preset.
+PRESETS: dict[str, dict[str, tuple[Any, str]]] = {
+    "paper": {},
+    "qdray": {
+        "rollout.action_noise": (
+            0.5,
+            "wider exploration than TD3's 0.1: a POINT-MAZE step moves the point at most 0.1",
+        ),
+        "rollout.noise_correlation": (
+            0.9,
+            "time-correlated noise travels along a corridor instead of dithering in place",
+        ),
+        "qdrl.role_assignment": (
+            "by_novelty",
+            "the most novel members keep exploring; the quality half may start anywhere",
+        ),
+    },
+}
+
+
 @dataclass
 class ExperimentConfig:
+    preset: str = _help(
+        "'paper' (the defaults: everything as the paper defines it) or 'qdray' (qdray's own "
+        "choices where the paper is silent: `qdray presets` lists them); the file's own keys "
+        "and --set win over it",
+        default="paper",
+    )
     seed: int = _help("root seed; every component gets its own child seed", default=0)
     env: EnvConfig = field(default_factory=EnvConfig)
     qdrl: QDRLConfig = field(default_factory=QDRLConfig)
@@ -295,6 +328,8 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     _check_choice("qdrl.selection_quality", cfg.qdrl.selection_quality, SELECTION_QUALITY)
     _check_choice("rollout.archive_episode", cfg.rollout.archive_episode, ARCHIVE_EPISODES)
     _check_choice("qdrl.role_assignment", cfg.qdrl.role_assignment, ROLE_ASSIGNMENTS)
+    _check_choice("preset", cfg.preset, PRESETS)
+    _check_choice("td3.batch_mode", cfg.td3.batch_mode, BATCH_MODES)
     _check_positive("qdrl.n_actors", cfg.qdrl.n_actors)
     _check_positive("runtime.cpus", cfg.runtime.cpus, strict=False)
     device = cfg.runtime.device
@@ -370,9 +405,34 @@ def _set_nested(data: dict[str, Any], path: list[str], value: Any) -> None:
     node[path[-1]] = value
 
 
+def preset_values(name: str) -> dict[str, Any]:
+    """The dotted keys a preset sets and their values."""
+    _check_choice("preset", name, PRESETS)
+    return {key: value for key, (value, _) in PRESETS[name].items()}
+
+
+def _with_preset(data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` (a file with its overrides) over the values of the preset it names."""
+    name = data.get("preset", "paper")
+    if not isinstance(name, str):
+        raise ConfigError(f"preset: expected a string, got {name!r}")
+    layered: dict[str, Any] = {}
+    for key, value in preset_values(name).items():
+        _set_nested(layered, key.split("."), value)
+
+    def merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+        out = dict(base)
+        for k, v in top.items():
+            both = isinstance(v, dict) and isinstance(out.get(k), dict)
+            out[k] = merge(out[k], v) if both else v
+        return out
+
+    return merge(layered, data)
+
+
 def load_config_text(text: str) -> ExperimentConfig:
     """A config from TOML text (a checkpoint's copy of its run's config)."""
-    return validate(_build(ExperimentConfig, tomllib.loads(text)))
+    return validate(_build(ExperimentConfig, _with_preset(tomllib.loads(text))))
 
 
 def load_config(
@@ -403,7 +463,7 @@ def load_config(
     for name, value in top_level.items():
         if value is not None:
             _set_nested(data, name.split("__"), value)
-    return validate(_build(ExperimentConfig, data))
+    return validate(_build(ExperimentConfig, _with_preset(data)))
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:

@@ -135,9 +135,17 @@ class Learner:
         self, params: np.ndarray, roles: np.ndarray, n_steps: int, archive_outcomes: np.ndarray
     ) -> tuple[np.ndarray, dict[str, float]]:
         """``n_steps`` population gradient steps; the novelty rewards of all of them in one k-NN
-        query against the archive's outcomes, frozen for the phase."""
+        query against the archive's outcomes, frozen for the phase.
+
+        With ``td3.batch_mode = "per_actor"`` (Algorithm 2) each step draws one batch per actor,
+        ``(n_steps, n, B)`` indices in one draw; with ``"shared"`` one batch per step."""
         started = time.perf_counter()
-        idx = self.buffer.sample_indices(self.rng, n_steps, self.cfg.td3.batch_size)
+        b = self.cfg.td3.batch_size
+        if self.cfg.td3.batch_mode == "per_actor":
+            n = len(roles)
+            idx = self.buffer.sample_indices(self.rng, n_steps, n * b).reshape(n_steps, n, b)
+        else:
+            idx = self.buffer.sample_indices(self.rng, n_steps, b)
         batch = self.buffer.get(idx)
         rewards_d = self._novelty_of_outcomes(batch.outcomes, archive_outcomes)
         self.learner.set_generation(params, roles)
@@ -249,11 +257,20 @@ def _deal_roles(
     rng: np.random.Generator,
 ) -> np.ndarray:
     """The selected members in the order that gives position ``j`` the member training in role
-    ``roles[j]`` (``qdrl.role_assignment``):
+    ``roles[j]`` (``qdrl.role_assignment``).
+
+    The paper trains one half of the selection for quality and the other half for diversity, so
+    the rules that are partitions (``PARTITION_RULES``: every selected member trains in exactly
+    one role) are the paper's; which member goes to which half it leaves open:
 
     - ``"random"``: ``chosen`` as the selection shuffled it;
+    - ``"novelty_half"``: the DIVERSITY positions get the most novel members, the QUALITY
+      positions the rest, in ``chosen``'s order.
+
+    qdray's extensions, not partitions (a member may train in both roles, another in none):
+
     - ``"by_novelty"``: the DIVERSITY positions get the most novel members, the QUALITY positions
-      members drawn at random from all of the chosen, so a member may train in both roles;
+      members drawn at random from all of the chosen;
     - ``"by_score"``: each role's positions get the members best at it, quality or novelty; a
       member best at both trains in both, and a member best at neither is then left out.
 
@@ -278,7 +295,10 @@ def _deal_roles(
     dealt = np.empty_like(chosen)
     quality, diversity = roles == QUALITY, roles == DIVERSITY
     dealt[diversity] = best(1, int(diversity.sum()))
-    if how == "by_score":
+    if how == "novelty_half":
+        rest = np.argsort(-scores[:, 1], kind="stable")[int(diversity.sum()) :]
+        dealt[quality] = chosen[np.sort(rest)]
+    elif how == "by_score":
         dealt[quality] = best(0, int(quality.sum()))
     else:
         dealt[quality] = chosen[rng.permutation(len(chosen))[: int(quality.sum())]]

@@ -14,11 +14,19 @@ storage format: ``x @ W + b`` per layer, ReLU between layers, tanh at the output
 
 Choices the paper leaves open (all as in TD3 / Stable-Baselines3 unless said otherwise):
 
+- Batches (``TD3Config.batch_mode``). ``"per_actor"`` (the default, Algorithm 2): every gradient
+  step each actor has its own batch, drawn "inside its thread"; a shared critic's loss is the mean
+  over its kind's actors of each actor's TD3 critic loss on that actor's batch, which is the
+  average of the threads' critic gradients ("averaged between parallel thread ... critic
+  gradients"), so a critic learns from ``n_k × B`` transitions a step. ``"shared"`` (qdray's
+  knob, cheaper): one batch a step for every actor and both critics; a critic then regresses its
+  one prediction at each ``(s, a)`` on its ``n_k`` actors' targets.
 - A shared critic regresses on the mean over its kind's actors of the squared TD errors (eq. 1's
   ``2/N`` times a sum over ``N/2`` actors) and the mean over the batch, twins summed (eq. 3).
 - Each actor's loss is its own TD3 loss; the population's losses are summed, so every actor gets
   exactly the gradient it would get alone (Adam works per element, so stacking changes nothing).
-- The actor step uses the same batch as the critic step, and the critics just updated.
+- The actor step uses the same batch as the critic step (its own, with per-actor batches), and
+  the critics just updated.
 - The policy delay counts the critic steps of the current generation (so every generation's
   actors get their first update at step ``policy_delay``); ``target_update_interval`` counts the
   critic steps over the learner's life. With Table 3's interval of 1 the critic targets move every
@@ -39,6 +47,7 @@ from torch import Tensor
 QUALITY = 0
 DIVERSITY = 1
 KIND_NAMES = {QUALITY: "quality", DIVERSITY: "diversity"}
+BATCH_MODES = ("per_actor", "shared")
 
 
 @dataclass
@@ -76,6 +85,15 @@ class TD3Config:
     )
     use_target_actor: bool = field(
         default=True, metadata={"help": "target actions by target actors (TD3), else the actors"}
+    )
+    batch_mode: str = field(
+        default="per_actor",
+        metadata={
+            "help": "'per_actor' (Algorithm 2): every gradient step each actor draws its own batch "
+            "and each critic learns from its actors' batches together (N/2 x batch_size "
+            "transitions a step in QD-TD3); 'shared' (qdray's knob): one batch a step for all "
+            "actors and both critics, cheaper, N/2 times less critic data"
+        },
     )
 
 
@@ -177,7 +195,7 @@ def critic_forward(layers: list[Tensor], obs: Tensor, actions: Tensor) -> Tensor
     Args:
         layers: ``[W1_obs (C, o, h1), W1_act (C, a, h1), b1 (C, 1, h1), W2 (C, h1, h2), b2, ...,
             WL (C, hL, 1), bL (C, 1, 1)]``.
-        obs: ``(B, o)``.
+        obs: ``(B, o)``, the same states for every critic, or ``(C, B, o)``, one set per critic.
         actions: ``(C, m, B, a)``; ``actions[c, j]`` is the j-th action set critic ``c`` judges.
 
     Returns:
@@ -185,7 +203,7 @@ def critic_forward(layers: list[Tensor], obs: Tensor, actions: Tensor) -> Tensor
     """
     w_obs, w_act, b1 = layers[:3]
     c, m, batch, _ = actions.shape
-    h = torch.baddbmm(b1, obs.expand(c, *obs.shape), w_obs)  # (C, B, h1)
+    h = torch.baddbmm(b1, obs if obs.dim() == 3 else obs.expand(c, *obs.shape), w_obs)  # (C, B, h1)
     if m > 1:
         h = h.unsqueeze(1).expand(c, m, batch, -1).reshape(c, m * batch, -1)
     # The action part accumulates in place into the (copied) obs part: one pass over the
@@ -238,20 +256,23 @@ def critic_targets(
 
 
 def critic_loss(q_pred: Tensor, targets: Tensor) -> Tensor:
-    """Eq. 1 (twins summed, eq. 3): ``sum_j mean_{i, b} (Q_j(s_b, a_b) - y_{i, b})^2``.
+    """Eq. 1 (twins summed, eq. 3): ``sum_j mean_{i, b} (Q_j(s_ib, a_ib) - y_ib)^2``.
 
-    A critic shared by ``M`` actors regresses its single prediction at ``(s, a)`` on the ``M``
-    targets built from each actor's target action (eq. 1 sums over those actors; the mean keeps
-    the scale of one TD3 agent's loss).
+    A critic shared by ``M`` actors regresses on the ``M`` actors' targets, each built from that
+    actor's target action (eq. 1 sums over those actors; the mean keeps the scale of one TD3
+    agent's loss). With per-actor batches actor ``i``'s targets belong to its own transitions
+    ``(s_ib, a_ib)`` (``P = M`` predictions); with a shared batch every actor's targets belong to
+    the same ``(s_b, a_b)`` and the one prediction there is broadcast (``P = 1``).
 
     Args:
-        q_pred: ``(..., T, B)``, the ``T`` twins' predictions at the batch's ``(s, a)``.
+        q_pred: ``(..., T, P, B)``, the ``T`` twins' predictions at the batches' ``(s, a)``,
+            ``P`` = 1 (one shared batch) or ``M`` (one batch per actor).
         targets: ``(..., M, B)``, one row of targets per actor of the critic's kind.
 
     Returns:
         ``(...)``, one loss per critic kind.
     """
-    err = q_pred.unsqueeze(-2) - targets.unsqueeze(-3)  # (..., T, M, B)
+    err = q_pred - targets.unsqueeze(-3)  # (..., T, M, B)
     return err.square().mean(dim=(-2, -1)).sum(dim=-1)
 
 
@@ -541,13 +562,17 @@ class PopulationLearner:
     ) -> dict[str, float]:
         """``G`` population gradient steps, step ``g`` on batch ``g``.
 
+        The batches' shape says the batch mode: ``(G, B, ...)`` is one batch a step shared by
+        every actor and both critics; ``(G, n, B, ...)`` gives actor ``i`` (in set_generation's
+        order) its own batch ``[g, i]``, and each critic learns from its actors' batches.
+
         Args:
-            obs: ``(G, B, o)``.
-            actions: ``(G, B, a)``.
-            rewards: ``(G, B)`` environment rewards (the quality critic's reward).
-            novelty: ``(G, B)`` novelty scores of the outcomes (the diversity critic's reward).
-            next_obs: ``(G, B, o)``.
-            terminated: ``(G, B)`` bool.
+            obs: ``(G, B, o)`` or ``(G, n, B, o)``.
+            actions: ``(G, [n,] B, a)``.
+            rewards: ``(G, [n,] B)`` environment rewards (the quality critic's reward).
+            novelty: ``(G, [n,] B)`` novelty scores of the outcomes (the diversity critic's reward).
+            next_obs: ``(G, [n,] B, o)``.
+            terminated: ``(G, [n,] B)`` bool.
 
         Returns:
             Means over the phase: ``critic_loss/<kind>``, ``q_mean/<kind>`` (mean of both twins
@@ -555,16 +580,24 @@ class PopulationLearner:
             and the actor steps; NaN if the phase had none) for each active kind.
         """
         self._require_generation()
-        if rewards.ndim != 2 or rewards.shape[0] == 0:
-            raise ValueError(f"rewards: expected shape (G, B) with G >= 1, got {rewards.shape}")
-        g_steps, batch = rewards.shape
+        per_actor = rewards.ndim == 3
+        if rewards.ndim not in (2, 3) or rewards.shape[0] == 0:
+            raise ValueError(
+                f"rewards: expected shape (G, B) or (G, n, B) with G >= 1, got {rewards.shape}"
+            )
+        if per_actor and rewards.shape[1] != self.n_actors:
+            raise ValueError(
+                f"rewards: per-actor batches need one per actor, shape (G, {self.n_actors}, B), "
+                f"got {rewards.shape}"
+            )
+        lead = rewards.shape
         o, a = self.obs_dim, self.action_dim
         expected = {
-            "obs": (obs, (g_steps, batch, o)),
-            "actions": (actions, (g_steps, batch, a)),
-            "novelty": (novelty, (g_steps, batch)),
-            "next_obs": (next_obs, (g_steps, batch, o)),
-            "terminated": (terminated, (g_steps, batch)),
+            "obs": (obs, (*lead, o)),
+            "actions": (actions, (*lead, a)),
+            "novelty": (novelty, lead),
+            "next_obs": (next_obs, (*lead, o)),
+            "terminated": (terminated, lead),
         }
         for name, (array, shape) in expected.items():
             if array.shape != shape:
@@ -573,17 +606,29 @@ class PopulationLearner:
                 )
 
         def as_tensor(x: np.ndarray, dtype=np.float32) -> Tensor:
+            if per_actor:  # row j of the stacks is input actor _order[j]: its batch goes there
+                x = x[:, self._order]
             t = torch.from_numpy(np.ascontiguousarray(x, dtype=dtype))
             return t.to(self.device, non_blocking=True) if self.device.type != "cpu" else t
 
         obs_t, actions_t, next_obs_t = as_tensor(obs), as_tensor(actions), as_tensor(next_obs)
-        by_kind = {QUALITY: rewards, DIVERSITY: novelty}
-        # (G, K, 1, B): each critic's own reward, broadcast over its kind's actors.
-        reward_t = as_tensor(np.stack([by_kind[k] for k in self.kinds], axis=1))[:, :, None]
         terminated_t = as_tensor(terminated, bool)
+        if per_actor:
+            # (G, K, n_k, B): the reward of each actor's own role on its own batch.
+            n_k, batch = self.actors_per_kind, lead[2]
+            rows = [rewards if k == QUALITY else novelty for k in self.kinds]
+            reward = np.stack(
+                [r[:, self._order][:, s * n_k : (s + 1) * n_k] for s, r in enumerate(rows)], axis=1
+            )
+            reward_t = torch.from_numpy(np.ascontiguousarray(reward, dtype=np.float32))
+            reward_t = reward_t.to(self.device).view(lead[0], len(self.kinds), n_k, batch)
+        else:
+            by_kind = {QUALITY: rewards, DIVERSITY: novelty}
+            # (G, K, 1, B): each critic's own reward, broadcast over its kind's actors.
+            reward_t = as_tensor(np.stack([by_kind[k] for k in self.kinds], axis=1))[:, :, None]
 
         critic_losses, q_means, actor_losses = [], [], []
-        for g in range(g_steps):
+        for g in range(lead[0]):
             loss, q_mean = self._critic_step(
                 obs_t[g], actions_t[g], reward_t[g], next_obs_t[g], terminated_t[g]
             )
@@ -606,42 +651,67 @@ class PopulationLearner:
             for s, k in enumerate(self.kinds)
         }
 
+    def _per_critic(self, x: Tensor) -> Tensor:
+        """Per-actor rows ``(n, B, d)`` -> ``(2K, n_k B, d)``: each kind's twins both get the rows
+        of that kind's actors (the stacks are grouped by role)."""
+        n_kinds = len(self.kinds)
+        rows = x.reshape(n_kinds, 1, -1, x.shape[-1])
+        return rows.expand(n_kinds, 2, rows.shape[2], x.shape[-1]).reshape(
+            2 * n_kinds, rows.shape[2], x.shape[-1]
+        )
+
     def _critic_step(
         self, obs: Tensor, actions: Tensor, reward: Tensor, next_obs: Tensor, terminated: Tensor
     ) -> tuple[Tensor, Tensor]:
         """One critic update of every active kind (eq. 1 with TD3's twins and smoothing).
 
         Args:
-            obs: ``(B, o)``; actions: ``(B, a)``; reward: ``(K, 1, B)``; next_obs: ``(B, o)``;
-            terminated: ``(B,)`` bool.
+            obs: ``(B, o)`` shared, or ``(n, B, o)`` per actor (role-grouped rows); actions:
+            ``([n,] B, a)``; reward: ``(K, 1, B)`` shared or ``(K, n_k, B)`` per actor;
+            next_obs: ``([n,] B, o)``; terminated: ``([n,] B)`` bool.
 
         Returns:
             Detached ``(K,)`` critic losses and ``(K,)`` mean Q at ``(s, a)``.
         """
         cfg, n_kinds, n_k = self.config, len(self.kinds), self.actors_per_kind
-        batch = obs.shape[0]
+        per_actor = obs.dim() == 3
+        batch = obs.shape[-2]
         with torch.no_grad():
             target_actors = self._actor_target if cfg.use_target_actor else self._actors
-            next_actions = actor_forward(target_actors, next_obs)
+            next_actions = actor_forward(target_actors, next_obs)  # (n, B, a)
             if cfg.target_noise > 0:
                 noise = torch.randn(
                     next_actions.shape, generator=self._generator, device=self.device
                 )
                 noise.mul_(cfg.target_noise).clamp_(-cfg.target_noise_clip, cfg.target_noise_clip)
                 next_actions.add_(noise).clamp_(-1.0, 1.0)
-            # Kind k's twins both judge the target actions of kind k's actors only.
-            per_critic = (
-                next_actions.view(n_kinds, 1, n_k, batch, -1)
-                .expand(n_kinds, 2, n_k, batch, self.action_dim)
-                .reshape(2 * n_kinds, n_k, batch, self.action_dim)
-            )
-            q_next = critic_forward(self._critic_target, next_obs, per_critic)
+            if per_actor:
+                # Kind k's twins judge each of kind k's actors at that actor's own s'.
+                q_next = critic_forward(
+                    self._critic_target,
+                    self._per_critic(next_obs),
+                    self._per_critic(next_actions).unsqueeze(1),
+                )
+                terminated = terminated.view(n_kinds, n_k, batch)
+            else:
+                # Kind k's twins both judge the target actions of kind k's actors only.
+                per_critic = (
+                    next_actions.view(n_kinds, 1, n_k, batch, -1)
+                    .expand(n_kinds, 2, n_k, batch, self.action_dim)
+                    .reshape(2 * n_kinds, n_k, batch, self.action_dim)
+                )
+                q_next = critic_forward(self._critic_target, next_obs, per_critic)
             q_next = q_next.view(n_kinds, 2, n_k, batch)
             targets = critic_targets(reward, terminated, q_next[:, 0], q_next[:, 1], cfg.gamma)
 
-        # The critic sees (s, a) once; its prediction is broadcast against the n_k targets.
-        batch_actions = actions.expand(2 * n_kinds, 1, batch, self.action_dim)
-        q_pred = critic_forward(self._critic, obs, batch_actions).view(n_kinds, 2, batch)
+        if per_actor:
+            q_pred = critic_forward(
+                self._critic, self._per_critic(obs), self._per_critic(actions).unsqueeze(1)
+            ).view(n_kinds, 2, n_k, batch)
+        else:
+            # The critic sees (s, a) once; its prediction is broadcast against the n_k targets.
+            batch_actions = actions.expand(2 * n_kinds, 1, batch, self.action_dim)
+            q_pred = critic_forward(self._critic, obs, batch_actions).view(n_kinds, 2, 1, batch)
         losses = critic_loss(q_pred, targets)
         self._critic_opt.zero_grad(set_to_none=True)
         losses.sum().backward()
@@ -651,24 +721,32 @@ class PopulationLearner:
         self._generation_steps += 1
         if self._total_steps % cfg.target_update_interval == 0:
             _soft_update(self._critic_target, self._critic, cfg.tau)
-        return losses.detach(), q_pred.detach().mean(dim=(1, 2))
+        return losses.detach(), q_pred.detach().mean(dim=(1, 2, 3))
 
     def _actor_step(self, obs: Tensor) -> Tensor:
         """One policy step of every actor against Q1 of its role (eq. 2, 5), then target updates.
 
         Args:
-            obs: ``(B, o)``.
+            obs: ``(B, o)`` shared, or ``(n, B, o)``, each actor's own batch (role-grouped).
 
         Returns:
             Detached ``(K,)`` mean actor loss per kind.
         """
         n_kinds, n_k = len(self.kinds), self.actors_per_kind
-        batch = obs.shape[0]
+        batch = obs.shape[-2]
         policy_actions = actor_forward(self._actors, obs)  # (n, B, a), role-grouped
-        q = critic_forward(
-            self._critic_q1, obs, policy_actions.view(n_kinds, n_k, batch, self.action_dim)
-        )
-        losses = actor_loss(q)  # (K, n_k)
+        if obs.dim() == 3:
+            # Kind k's Q1 judges each of its actors' actions at that actor's own states.
+            q = critic_forward(
+                self._critic_q1,
+                obs.reshape(n_kinds, n_k * batch, self.obs_dim),
+                policy_actions.reshape(n_kinds, 1, n_k * batch, self.action_dim),
+            )
+        else:
+            q = critic_forward(
+                self._critic_q1, obs, policy_actions.view(n_kinds, n_k, batch, self.action_dim)
+            )
+        losses = actor_loss(q.view(n_kinds, n_k, batch))  # (K, n_k)
         self._actor_opt.zero_grad(set_to_none=True)
         # Summed, not averaged, over actors: each actor gets exactly its own TD3 gradient.
         losses.sum().backward()

@@ -31,17 +31,21 @@ def _gen(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 
 
-def _phase(g: int, seed: int = 0, batch: int = BATCH) -> tuple[np.ndarray, ...]:
-    """Random (obs, actions, rewards, novelty, next_obs, terminated), ``g`` steps."""
+def _phase(
+    g: int, seed: int = 0, batch: int = BATCH, actors: int | None = None
+) -> tuple[np.ndarray, ...]:
+    """Random (obs, actions, rewards, novelty, next_obs, terminated), ``g`` steps: one shared
+    batch a step, or with ``actors`` one batch per actor, ``(g, actors, batch, ...)``."""
     rng = np.random.default_rng(seed)
-    terminated = rng.random((g, batch)) < 0.3
-    terminated[:, 0] = True  # every step masks at least one bootstrap
+    lead = (g, batch) if actors is None else (g, actors, batch)
+    terminated = rng.random(lead) < 0.3
+    terminated[..., 0] = True  # every batch masks at least one bootstrap
     return (
-        rng.normal(size=(g, batch, OBS)).astype(np.float32),
-        rng.uniform(-1, 1, (g, batch, ACT)).astype(np.float32),
-        rng.normal(size=(g, batch)).astype(np.float32),
-        rng.random((g, batch)).astype(np.float32),
-        rng.normal(size=(g, batch, OBS)).astype(np.float32),
+        rng.normal(size=(*lead, OBS)).astype(np.float32),
+        rng.uniform(-1, 1, (*lead, ACT)).astype(np.float32),
+        rng.normal(size=lead).astype(np.float32),
+        rng.random(lead).astype(np.float32),
+        rng.normal(size=(*lead, OBS)).astype(np.float32),
         terminated,
     )
 
@@ -65,16 +69,26 @@ def test_critic_targets_by_hand():
 
 
 def test_critic_loss_by_hand():
-    q_pred = torch.tensor([[1.0, 2.0], [0.0, 1.0]])  # (twins, B)
+    # One shared batch: each twin's one prediction per sample, against both actors' targets.
+    q_pred = torch.tensor([[[1.0, 2.0]], [[0.0, 1.0]]])  # (twins, 1, B)
     targets = torch.tensor([[1.0, 1.0], [2.0, 3.0]])  # (actors, B)
     # Twin 1: errors (0, 1) and (-1, -1) -> mean of squares (0 + 1 + 1 + 1) / 4 = 0.75.
     # Twin 2: errors (-1, 0) and (-2, -2) -> (1 + 0 + 4 + 4) / 4 = 2.25. Sum: 3.0.
     assert critic_loss(q_pred, targets).item() == pytest.approx(3.0)
     # Batched over kinds: a second kind with zero error adds a 0 entry.
     stacked = critic_loss(
-        torch.stack([q_pred, torch.ones(2, 2)]), torch.stack([targets, torch.ones(2, 2)])
+        torch.stack([q_pred, torch.ones(2, 1, 2)]), torch.stack([targets, torch.ones(2, 2)])
     )
     assert torch.allclose(stacked, torch.tensor([3.0, 0.0]))
+
+
+def test_critic_loss_by_hand_per_actor_batches():
+    # Two actors, each with its own batch of 2: each twin predicts at each actor's own (s, a).
+    q_pred = torch.tensor([[[1.0, 2.0], [3.0, 0.0]], [[0.0, 0.0], [1.0, 1.0]]])  # (twins, M, B)
+    targets = torch.tensor([[1.0, 1.0], [2.0, 3.0]])  # (actors, B)
+    # Twin 1: actor 0 errors (0, 1), actor 1 errors (1, -3) -> (0 + 1 + 1 + 9) / 4 = 2.75.
+    # Twin 2: actor 0 errors (-1, -1), actor 1 errors (-1, -2) -> (1 + 1 + 1 + 4) / 4 = 1.75.
+    assert critic_loss(q_pred, targets).item() == pytest.approx(4.5)
 
 
 def test_actor_loss_by_hand():
@@ -167,38 +181,52 @@ def _soft(target: nn.Module, net: nn.Module, tau: float) -> None:
             t.mul_(1 - tau).add_(tau * p)
 
 
-def _reference_step(actors, actor_targets, critics, critic_targets_, roles, kinds, batch, cfg):
-    """Plain TD3 with shared critics: loops over kinds, twins and actors (target noise 0)."""
-    s, a, r, nov, s2, done = (torch.as_tensor(x) for x in batch)
-    rewards = {QUALITY: r, DIVERSITY: nov}
-    sa = torch.cat([s, a], 1)
+def _reference_step(actors, actor_targets, critics, critic_targets_, roles, kinds, batches, cfg):
+    """Plain TD3 with shared critics: loops over kinds, twins and actors (target noise 0).
+    ``batches[i]`` is actor i's batch (the same one for all with a shared batch); a critic's
+    loss is the mean over its actors of each one's TD3 loss on its own batch. Returns the
+    critic loss of each kind (twins summed)."""
+    batches = [tuple(torch.as_tensor(x) for x in b) for b in batches]
+    losses = []
     for slot, kind in enumerate(kinds):
         members = [i for i in range(len(actors)) if roles[i] == kind]
         with torch.no_grad():
             ys = []
             for i in members:
+                _, _, r, nov, s2, done = batches[i]
                 sa2 = torch.cat([s2, actor_targets[i](s2)], 1)
                 q_next = torch.minimum(
                     critic_targets_[2 * slot](sa2), critic_targets_[2 * slot + 1](sa2)
                 ).squeeze(1)
-                ys.append(rewards[kind] + cfg.gamma * (~done).float() * q_next)
+                reward = r if kind == QUALITY else nov
+                ys.append(reward + cfg.gamma * (~done).float() * q_next)
+        kind_loss = 0.0
         for twin in (2 * slot, 2 * slot + 1):
-            q = critics[twin](sa).squeeze(1)
-            loss = torch.stack([((q - y) ** 2).mean() for y in ys]).mean()
+            terms = []
+            for i, y in zip(members, ys, strict=True):
+                s, a = batches[i][:2]
+                q = critics[twin](torch.cat([s, a], 1)).squeeze(1)
+                terms.append(((q - y) ** 2).mean())
+            loss = torch.stack(terms).mean()
+            kind_loss += loss.item()
             critics[twin].opt.zero_grad()
             loss.backward()
             critics[twin].opt.step()
             _soft(critic_targets_[twin], critics[twin], cfg.tau)
+        losses.append(kind_loss)
     for i, actor in enumerate(actors):
+        s = batches[i][0]
         q1 = critics[2 * kinds.index(roles[i])]
         loss = -q1(torch.cat([s, actor(s)], 1)).mean()
         actor.opt.zero_grad()
         loss.backward()
         actor.opt.step()
         _soft(actor_targets[i], actor, cfg.tau)
+    return losses
 
 
-def test_vectorised_learner_matches_per_actor_reference():
+@pytest.mark.parametrize("batch_mode", ["per_actor", "shared"])
+def test_vectorised_learner_matches_per_actor_reference(batch_mode):
     cfg = dict(target_noise=0.0, policy_delay=1, lr=1e-2)
     learner = _learner(seed=3, **cfg)
     params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(4))
@@ -212,10 +240,11 @@ def test_vectorised_learner_matches_per_actor_reference():
     for net in actors + critics:
         net.opt = torch.optim.Adam(net.parameters(), lr=1e-2)
 
-    phase = _phase(2, seed=5)
+    per_actor = batch_mode == "per_actor"
+    phase = _phase(2, seed=5, actors=4 if per_actor else None)
     learner.update(*phase)
     for g in range(2):
-        step = tuple(x[g] for x in phase)
+        step = [tuple(x[g, i] if per_actor else x[g] for x in phase) for i in range(4)]
         _reference_step(
             actors,
             actor_targets,
@@ -249,6 +278,38 @@ def test_vectorised_learner_matches_per_actor_reference():
                 torch.testing.assert_close(p_got, p_ref, atol=1e-5, rtol=0)
     # Step 1 moved everything by ~lr: the comparison above is not trivially satisfied.
     assert np.abs(learner.actor_params() - params).max() > 5e-3
+
+
+def test_critic_loss_on_two_actors_with_their_own_batches_by_hand():
+    """One quality critic, two actors, a batch of 2 each: the reported critic loss is the mean
+    over the two actors of each one's TD3 loss on its own transitions (computed here by hand
+    from the initial networks), not the loss of either batch alone."""
+    learner = _learner(seed=1, kinds=(QUALITY,), n=2, target_noise=0.0, policy_delay=1)
+    params = init_actor_params(2, OBS, ACT, HIDDEN, _gen(2))
+    learner.set_generation(params, np.full(2, QUALITY))
+    critics = _reference_critics(learner.state_dict())  # twins Q1, Q2; the targets equal them
+    phase = _phase(1, seed=9, batch=2, actors=2)
+    s, a, r, _, s2, done = (torch.as_tensor(x[0]) for x in phase)  # (actor, B, ...)
+
+    def loss_of(i: int) -> float:  # actor i's TD3 critic loss on its own batch, twins summed
+        with torch.no_grad():
+            sa2 = torch.cat([s2[i], _reference_actor(params[i])(s2[i])], 1)
+            q_next = torch.minimum(critics[0](sa2), critics[1](sa2)).squeeze(1)
+            y = r[i] + 0.99 * (~done[i]).float() * q_next
+            sa = torch.cat([s[i], a[i]], 1)
+            return sum(((c(sa).squeeze(1) - y) ** 2).mean().item() for c in critics)
+
+    out = learner.update(*phase)
+    expected = (loss_of(0) + loss_of(1)) / 2
+    assert out["critic_loss/quality"] == pytest.approx(expected, rel=1e-5)
+    assert abs(loss_of(0) - loss_of(1)) > 1e-3 * expected  # two batches that differ
+
+
+def test_per_actor_batches_must_have_one_batch_per_actor():
+    learner = _learner()
+    learner.set_generation(init_actor_params(4, OBS, ACT, HIDDEN, _gen(0)), np.arange(4) % 2)
+    with pytest.raises(ValueError, match="one per actor"):
+        learner.update(*_phase(1, actors=3))
 
 
 def test_policy_delay():
@@ -348,7 +409,8 @@ def test_without_target_actor_equals_a_target_actor_that_tracks_fully():
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
-def test_learner_on_a_gpu_matches_the_cpu():
+@pytest.mark.parametrize("actors", [4, None], ids=["per_actor", "shared"])
+def test_learner_on_a_gpu_matches_the_cpu(actors):
     params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(0))
     roles = np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY])
     # Without target noise both devices draw nothing, so they compute the same update.
@@ -359,7 +421,8 @@ def test_learner_on_a_gpu_matches_the_cpu():
     for device in ("cpu", "cuda"):
         learner = PopulationLearner(config, OBS, ACT, 4, (QUALITY, DIVERSITY), 3, device=device)
         learner.set_generation(params, roles)
-        outs.append((learner.update(*_phase(3)), learner.actor_params(), learner.state_dict()))
+        phase = _phase(3, actors=actors)
+        outs.append((learner.update(*phase), learner.actor_params(), learner.state_dict()))
     (loss_cpu, actors_cpu, state_cpu), (loss_gpu, actors_gpu, state_gpu) = outs
     np.testing.assert_allclose(actors_gpu, actors_cpu, rtol=1e-4, atol=1e-5)
     for key in loss_cpu:
