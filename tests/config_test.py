@@ -5,11 +5,14 @@ from pathlib import Path
 import pytest
 
 from qdray.config import (
+    PARTITION_RULES,
+    PRESETS,
     ConfigError,
     ExperimentConfig,
     describe_keys,
     flatten,
     load_config,
+    load_config_text,
     parse_override,
     to_dict,
     to_toml,
@@ -31,6 +34,47 @@ def test_variant_files_hold_table_3(variant):
     assert cfg.replay.capacity == 1_000_000
     assert (cfg.archive.max_size, cfg.archive.threshold, cfg.archive.k) == (10_000, 1e-4, 10)
     assert cfg.qdrl.gradient_steps_ratio == 1.0
+
+
+ANT = EXPERIMENTS.parent / "ant_maze"
+ALL_FILES = [EXPERIMENTS / f"{v}.toml" for v in VARIANTS] + [
+    ANT / f for f in ("qd-td3.toml", "q-td3.toml", "quick.toml")
+]
+
+
+@pytest.mark.parametrize("path", ALL_FILES, ids=lambda p: f"{p.parent.name}/{p.stem}")
+def test_variant_files_run_the_paper_preset_as_the_paper_defines_it(path):
+    cfg = load_config(path)
+    assert cfg.preset == "paper"
+    assert cfg.td3.batch_mode == "per_actor"  # Algorithm 2: a batch inside each thread
+    assert cfg.qdrl.role_assignment in PARTITION_RULES  # two disjoint halves
+    # TD3's exploration on the one episode each actor plays, which feeds buffer and archive.
+    r = cfg.rollout
+    assert (r.action_noise, r.noise_correlation, r.archive_episode) == (0.1, 0.0, "noisy")
+
+
+@pytest.mark.parametrize("path", ALL_FILES, ids=lambda p: f"{p.parent.name}/{p.stem}")
+def test_presets_differ_only_in_the_keys_they_document(path):
+    paper = flatten(to_dict(load_config(path)))
+    assert paper == flatten(to_dict(load_config(path, ["preset=paper"])))
+    qdray = flatten(to_dict(load_config(path, ["preset=qdray"])))
+    differ = {k for k in paper if paper[k] != qdray[k]}
+    assert differ == {"preset", *PRESETS["qdray"]}
+    assert all(qdray[k] == value for k, (value, _) in PRESETS["qdray"].items())
+    assert all(why for _, why in PRESETS["qdray"].values())  # each key says why
+
+
+def test_a_files_keys_and_overrides_win_over_its_preset(tmp_path):
+    path = tmp_path / "mine.toml"
+    path.write_text('preset = "qdray"\n[rollout]\naction_noise = 0.3\n')
+    cfg = load_config(path, ["qdrl.role_assignment=novelty_half"])
+    assert cfg.rollout.action_noise == 0.3  # the file's own key
+    assert cfg.qdrl.role_assignment == "novelty_half"  # the override
+    assert cfg.rollout.noise_correlation == PRESETS["qdray"]["rollout.noise_correlation"][0]
+    # A checkpoint's copy of the config reads back to the same config.
+    assert load_config_text(to_toml(cfg)) == cfg
+    with pytest.raises(ConfigError, match="preset: 'fast' is not allowed"):
+        load_config(path, ["preset=fast"])
 
 
 def test_overrides_apply_in_order_and_parse_toml_values():
@@ -65,6 +109,7 @@ def test_overrides_apply_in_order_and_parse_toml_values():
         (["td3.lr"], "expected key=value"),
         (["rollout.archive_episode=best"], "rollout.archive_episode: 'best' is not allowed"),
         (["qdrl.role_assignment=first"], "qdrl.role_assignment: 'first' is not allowed"),
+        (["td3.batch_mode=each"], "td3.batch_mode: 'each' is not allowed"),
         (["runtime.device=tpu"], "runtime.device: 'auto', 'cpu' or 'cuda[:N]', got 'tpu'"),
     ],
 )

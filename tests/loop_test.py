@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from qdray.archive import novelty
-from qdray.config import load_config
+from qdray.config import PARTITION_RULES, ROLE_ASSIGNMENTS, load_config
 from qdray.loop import QDRL, _deal_roles, _unique_rows, train
 from qdray.td3 import DIVERSITY, QUALITY, BatchedActors
 
@@ -87,7 +87,51 @@ def _best_at_their_role(parents, roles, quality_of, novelty_of) -> bool:
     return True
 
 
-@pytest.mark.parametrize("assignment", ["by_score", "by_novelty", "random"])
+@pytest.mark.parametrize("assignment", ROLE_ASSIGNMENTS)
+def test_partition_rules_give_every_selected_member_exactly_one_role(assignment):
+    """A rule in PARTITION_RULES deals the N selected positions to N/2 quality and N/2
+    diversity actors, each selected position to exactly one actor; by_novelty and by_score,
+    qdray's extensions, are the only rules allowed to repeat a member (and they do)."""
+    algo, _ = run("qdrl.variant=qd-td3", "qdrl.n_actors=6", steps=4_000)
+    keeper, rng = algo.parts.archive, np.random.default_rng(1)
+    scores = keeper._scores()
+    roles = np.array([QUALITY, DIVERSITY] * 3)
+    repeated = []
+    for _ in range(20):
+        chosen = rng.choice(len(scores), size=6, replace=False)  # distinct, as a selection is
+        dealt = _deal_roles(assignment, chosen, scores[chosen], roles, rng)
+        assert dealt.shape == (6,) and set(dealt.tolist()) <= set(chosen.tolist())
+        repeated.append(len(set(dealt.tolist())) < 6)
+        if assignment in PARTITION_RULES:
+            assert sorted(dealt.tolist()) == sorted(chosen.tolist())
+    assert any(repeated) == (assignment not in PARTITION_RULES)
+
+
+def test_novelty_half_gives_the_most_novel_half_to_diversity_and_the_rest_to_quality():
+    chosen = np.array([10, 11, 12, 13])
+    scores = np.array([[-5.0, 0.1], [-1.0, 0.9], [-3.0, 0.5], [-2.0, 0.2]])
+    roles = np.array([QUALITY, DIVERSITY, QUALITY, DIVERSITY])
+    dealt = _deal_roles("novelty_half", chosen, scores, roles, np.random.default_rng(0))
+    np.testing.assert_array_equal(dealt, [10, 11, 13, 12])
+
+
+def test_per_actor_batches_give_every_actor_its_own_indices():
+    """Each gradient step, each of the N actors gets its own batch: N index sets of batch_size
+    drawn from the buffer, none two alike; with td3.batch_mode = "shared", one set a step."""
+    for mode, shape in (("per_actor", (4, 64)), ("shared", (64,))):
+        algo, _ = run(f"td3.batch_mode={mode}", steps=1_600)
+        learner, seen = algo.parts.learner, []
+        get = learner.buffer.get
+        learner.buffer.get = lambda idx: seen.append(idx) or get(idx)
+        algo.update(algo.select())
+        (idx,) = seen
+        assert idx.shape[1:] == shape and idx.shape[0] == int(algo.last_eval_steps * 0.25)
+        if mode == "per_actor":
+            for step in idx:
+                assert len({tuple(row) for row in step.tolist()}) == 4
+
+
+@pytest.mark.parametrize("assignment", ["by_score", "by_novelty", "random", "novelty_half"])
 def test_roles_go_to_the_selected_members_by_score_or_at_random(assignment):
     algo, _ = run("qdrl.variant=qd-td3", f"qdrl.role_assignment={assignment}", steps=4_000)
     ids = algo.archive.ids.tolist()
@@ -109,6 +153,9 @@ def test_roles_go_to_the_selected_members_by_score_or_at_random(assignment):
         shared.append(bool(set(diversity) & set(quality)))
     if assignment == "by_score":
         assert all(dealt_by_score)
+    elif assignment == "novelty_half":
+        assert all(most_novel_to_diversity)
+        assert not any(shared)
     elif assignment == "by_novelty":
         # The diversity actors hold the most novel; the quality actors, drawn at random from
         # all the selected, sometimes hold the same members and then not the best in quality.
