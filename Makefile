@@ -78,9 +78,13 @@ submit-sweep: install  ## a sweep through `ray job submit` to RAY_JOBS (SWEEP=, 
 ANALYSIS := $(BIN)/python -m qdray.analysis run-notebooks
 SWEEP_CMD = $(BIN)/qdray sweep $(1) $(if $(RAY_ADDRESS),--address $(RAY_ADDRESS)) $(SWEEP_ARGS)
 
-reproduce-point-maze: install  ## Table 1 + Figures 3/5: the five variants x 5 seeds at 150,000 steps (1 h 16 min on 2 cores)
-	$(call SWEEP_CMD,experiments/point_maze/table1.toml)
-	$(ANALYSIS) table1_point_maze figures --sweep table1-point-maze
+# TABLE1 picks the sweep file: table1 (the paper's algorithm, tuning seeds 0-4), table1-confirmation
+# (seeds 100-104), table1-qdray-tuning and table1-qdray (qdray's preset on 0-4 and 100-104).
+TABLE1 ?= table1
+TABLE1_SWEEP = $(shell sed -n 's/^name = "\(.*\)"/\1/p' experiments/point_maze/$(TABLE1).toml)
+reproduce-point-maze: install  ## Table 1 + Figures 3/5: the five variants x 5 seeds at 300,000 steps (TABLE1= picks the sweep)
+	$(call SWEEP_CMD,experiments/point_maze/$(TABLE1).toml)
+	$(ANALYSIS) table1_point_maze figures --sweep $(TABLE1_SWEEP)
 
 reproduce-point-maze-quick: install  ## the same path in about a minute (3,000 steps a run; numbers mean nothing)
 	$(call SWEEP_CMD,experiments/point_maze/table1-quick.toml)

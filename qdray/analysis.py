@@ -184,7 +184,9 @@ def load_runs(
     ``qdray_version``, ``git_commit``, ``member`` (a sweep member's key), ``setting`` (see
     :func:`member_setting`), ``tracking_uri``, the params ``archive_episode`` (which episode gave
     the archive its returns: ``noisy`` or ``noiseless``) and ``role_assignment`` (how QD-TD3's
-    roles were dealt; ``random`` for runs older than the knob), and one column per metric holding
+    roles were dealt; ``random`` for runs older than the knob), ``batch_mode`` (``per_actor`` or
+    ``shared``; ``shared`` for runs older than the knob), ``preset`` (``paper``, ``qdray``; none
+    for runs older than presets), and one column per metric holding
     its last value (``summary/best_return``, ``archive/best_return``, ``score/best``, ...).
 
     Args:
@@ -231,6 +233,9 @@ def load_runs(
         row["archive_episode"] = run.data.params.get("rollout.archive_episode")
         # Runs from before the knob dealt QD-TD3's roles at random.
         row["role_assignment"] = run.data.params.get("qdrl.role_assignment", "random")
+        # Runs from before per-actor batches shared one batch a step; before presets, none.
+        row["batch_mode"] = run.data.params.get("td3.batch_mode", "shared")
+        row["preset"] = run.data.params.get("preset")
         row.update(run.data.metrics)
         rows.append(row)
     if not rows:
@@ -594,6 +599,9 @@ def table1(
     roles = _role_assignments(picked)
     if roles:
         notes.append(f"QD-TD3's roles dealt: {roles} (qdrl.role_assignment).")
+    presets = " and ".join(_distinct(picked, "preset")) or "none (runs older than presets)"
+    modes = " and ".join(_distinct(picked, "batch_mode"))
+    notes.append(f"Preset: {presets}; batches: {modes} (td3.batch_mode).")
     notes.insert(
         0,
         f"{ENV_LABELS.get(env, env)}, {source}. Episode return: the last {metric} (the best "

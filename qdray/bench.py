@@ -66,9 +66,14 @@ def _init_params(shape: Shape) -> np.ndarray:
     return init_actor_params(shape.n_actors, shape.obs_dim, shape.action_dim, shape.hidden, gen)
 
 
-def _ours_ms_per_step(shape: Shape, steps: int, warmup: int, device: str = "cpu") -> float:
+def _ours_ms_per_step(
+    shape: Shape, steps: int, warmup: int, device: str = "cpu", batch_mode: str = "per_actor"
+) -> float:
     cfg = TD3Config(
-        actor_hidden=shape.hidden, critic_hidden=shape.hidden, batch_size=shape.batch_size
+        actor_hidden=shape.hidden,
+        critic_hidden=shape.hidden,
+        batch_size=shape.batch_size,
+        batch_mode=batch_mode,
     )
     learner = PopulationLearner(
         cfg,
@@ -84,13 +89,15 @@ def _ours_ms_per_step(shape: Shape, steps: int, warmup: int, device: str = "cpu"
     learner.set_generation(params, roles)
     rng = np.random.default_rng(0)
     g, b = _STEPS_PER_CALL, shape.batch_size
+    # One batch per actor and step (Algorithm 2), or one a step shared by all.
+    lead = (g, shape.n_actors, b) if batch_mode == "per_actor" else (g, b)
     batch = (
-        rng.normal(size=(g, b, shape.obs_dim)).astype(np.float32),
-        rng.uniform(-1, 1, (g, b, shape.action_dim)).astype(np.float32),
-        rng.normal(size=(g, b)).astype(np.float32),
-        rng.random((g, b)).astype(np.float32),
-        rng.normal(size=(g, b, shape.obs_dim)).astype(np.float32),
-        rng.random((g, b)) < 0.01,
+        rng.normal(size=(*lead, shape.obs_dim)).astype(np.float32),
+        rng.uniform(-1, 1, (*lead, shape.action_dim)).astype(np.float32),
+        rng.normal(size=lead).astype(np.float32),
+        rng.random(lead).astype(np.float32),
+        rng.normal(size=(*lead, shape.obs_dim)).astype(np.float32),
+        rng.random(lead) < 0.01,
     )
     calls, warmup_calls = max(1, steps // g), max(1, warmup // g)
     return 1e3 * _median_seconds(lambda: learner.update(*batch), calls, warmup_calls) / g
@@ -169,19 +176,26 @@ def bench_learner(
         warmup: untimed gradient steps before the clock starts.
         baseline: also time SB3's TD3 (if stable_baselines3 is installed).
 
+    Both batch modes are timed: ``per_actor`` (Algorithm 2, the default: each actor its own
+    batch, like N independent SB3 agents each sampling its own) and ``shared`` (one batch a
+    step for the whole population, the knob).
+
     Returns:
-        ``{"point_maze": {...}, "ant_maze": {...}}`` with ``ms_per_step``, the shape, and, with
-        the baseline, ``sb3_ms_per_step`` (one SB3 agent), ``sb3_population_ms_per_step``
-        (N × that: the N actors' TD3 steps one after the other) and ``speedup``
-        (= sb3_population / ours).
+        ``{"point_maze": {...}, "ant_maze": {...}}`` with ``ms_per_step`` (per-actor batches),
+        ``ms_per_step_shared``, the shape, and, with the baseline, ``sb3_ms_per_step`` (one SB3
+        agent), ``sb3_population_ms_per_step`` (N × that: the N actors' TD3 steps one after
+        the other), ``speedup`` (= sb3_population / ours, per-actor batches) and
+        ``speedup_shared``.
     """
 
     def run() -> dict:
         results = {}
         for name, shape in SHAPES.items():
-            ours = _ours_ms_per_step(shape, steps, warmup, device)
+            ours = _ours_ms_per_step(shape, steps, warmup, device, "per_actor")
+            shared = _ours_ms_per_step(shape, steps, warmup, device, "shared")
             row = {
                 "ms_per_step": ours,
+                "ms_per_step_shared": shared,
                 "device": device,
                 "n_actors": shape.n_actors,
                 "obs_dim": shape.obs_dim,
@@ -194,6 +208,7 @@ def bench_learner(
                 row["sb3_ms_per_step"] = sb3
                 row["sb3_population_ms_per_step"] = shape.n_actors * sb3
                 row["speedup"] = shape.n_actors * sb3 / ours
+                row["speedup_shared"] = shape.n_actors * sb3 / shared
             results[name] = row
         return results
 

@@ -73,8 +73,9 @@ def _make_run(
     summary = {"env_steps": env_steps, "wall_s": 1.5, "best_return": (final or -100.0) + 1.0}
     metrics += [Metric(f"summary/{k}", float(v), 0, 0) for k, v in summary.items()]
     params = [Param("rollout.archive_episode", "noisy")]
-    if variant == "qd-td3" and seed != 2:  # seed 2 stands for a run older than the knob
+    if variant == "qd-td3" and seed != 2:  # seed 2 stands for a run older than the knobs
         params.append(Param("qdrl.role_assignment", "by_novelty"))
+        params += [Param("td3.batch_mode", "per_actor"), Param("preset", "paper")]
     client.log_batch(rid, metrics=metrics, params=params)
     folder = tmp / rid
     folder.mkdir()
@@ -234,6 +235,7 @@ def test_table1_rows_numbers_and_paper_columns(point_runs):
     assert "final archive, noisy episodes)" in t.notes[0]
     assert "Env steps a run: 500." in t.notes
     assert "QD-TD3's roles dealt: by_novelty and random (qdrl.role_assignment)." in t.notes
+    assert "Preset: paper; batches: per_actor and shared (td3.batch_mode)." in t.notes
 
 
 def test_table1_a_variant_without_runs_is_a_dash_row_with_a_note(point_runs):
