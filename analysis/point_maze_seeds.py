@@ -1,6 +1,8 @@
 """Per-seed results of the POINT-MAZE variants, from the ``--summary`` files of `make point-maze-seeds`.
 
 Usage: python analysis/point_maze_seeds.py outputs/point_maze > results.md
+       python analysis/point_maze_seeds.py --regions outputs/point_maze   (where the archives and
+       replay buffers lie: corridors, goal, piled on walls)
 """
 
 from __future__ import annotations
@@ -46,5 +48,39 @@ def table(runs: dict[str, list[dict]]) -> str:
     return "\n".join(lines)
 
 
+def regions(directory: Path) -> str:
+    """Where each run's final archive (``archive.csv`` of its ``--out`` folder) and replay buffer
+    (its final checkpoint) lie: the shares of :func:`qdray.envs.point_maze.region_shares`."""
+    import pandas as pd
+
+    from qdray.checkpoint import load_checkpoint
+    from qdray.envs.point_maze import region_shares
+
+    names = ["bottom", "middle left", "middle right", "top", "goal", "on walls/edges"]
+    lines = [
+        "| run | where | members / transitions | " + " | ".join(names) + " |",
+        "|---|---|---|" + "---|" * len(names),
+    ]
+    for path in sorted(directory.glob("*.json")):
+        summary = json.loads(path.read_text())
+        archive = pd.read_csv(path.with_suffix("") / "archive.csv")
+        sources = [("archive", archive[["outcome_0", "outcome_1"]].to_numpy())]
+        checkpoint = summary.get("checkpoint")
+        if checkpoint and Path(checkpoint).is_file():
+            buffer = load_checkpoint(checkpoint)["state"]["learner"]["buffer"]
+            sources.append(("replay buffer", buffer["outcomes"]))
+        for where, points in sources:
+            shares = region_shares(points)
+            lines.append(
+                f"| {path.stem} | {where} | {len(points):,} | "
+                + " | ".join(f"{100 * v:.1f}%" for v in shares.values())
+                + " |"
+            )
+    return "\n".join(lines)
+
+
 if __name__ == "__main__":
-    print(table(load(Path(sys.argv[1]))))
+    if len(sys.argv) == 3 and sys.argv[1] == "--regions":
+        print(regions(Path(sys.argv[2])))
+    else:
+        print(table(load(Path(sys.argv[1]))))

@@ -128,6 +128,48 @@ def in_goal(pos: np.ndarray) -> np.ndarray:
     return np.all(np.abs(np.asarray(pos, dtype=np.float64) - GOAL) <= GOAL_HALF_SIZE, axis=1)
 
 
+REGIONS = (
+    "bottom corridor",
+    "middle corridor, left half",
+    "middle corridor, right half",
+    "top corridor",
+    "goal",
+)
+
+
+def region_shares(pos: np.ndarray, edge: float = 0.011) -> dict[str, float]:
+    """Where positions lie, for the diagnosis of a run (which corridors its archive or replay
+    buffer covers, and how much of it is piled against walls): the share of positions in each
+    of ``REGIONS`` (the walls' thin bands count with the corridor below them; the goal square
+    is counted on its own, not in the top corridor), and ``"on a wall or the arena's edge"``:
+    the share within ``edge`` of a wall's face or of the arena's border.
+
+    Args:
+        pos: ``(n, 2)`` positions, n >= 1.
+    """
+    pos = np.asarray(pos, dtype=np.float64)
+    if pos.ndim != 2 or pos.shape[1] < 2 or len(pos) == 0:
+        raise ValueError(f"pos: expected shape (n, 2) with n >= 1, got {pos.shape}")
+    x, y = pos[:, 0], pos[:, 1]
+    goal = in_goal(pos[:, :2])
+    bottom = y < LOWER_WALL_TOP
+    top = (y > UPPER_WALL_TOP) & ~goal
+    middle = ~bottom & ~top & ~goal
+    shares = dict(
+        zip(
+            REGIONS,
+            (float(m.mean()) for m in (bottom, middle & (x < 0), middle & (x >= 0), top, goal)),
+            strict=True,
+        )
+    )
+    faces = np.array([LOWER_WALL_BOTTOM, LOWER_WALL_TOP, UPPER_WALL_BOTTOM, UPPER_WALL_TOP])
+    near_face = np.abs(y[:, None] - faces) <= edge
+    spans = np.array([x >= LOWER_WALL_X_MIN] * 2 + [x <= UPPER_WALL_X_MAX] * 2).T
+    on_border = (np.abs(x) >= ARENA_HIGH - edge) | (np.abs(y) >= ARENA_HIGH - edge)
+    shares["on a wall or the arena's edge"] = float(((near_face & spans).any(1) | on_border).mean())
+    return shares
+
+
 def sample_start(rng: np.random.Generator, n: int) -> np.ndarray:
     """Draws start positions, x ~ U(-0.1, 0.1) and y ~ U(-1, -0.7).
 

@@ -209,3 +209,31 @@ def test_registry_and_make_vec():
     assert isinstance(vec, PointMazeVec) and vec.num_envs == 3 and vec.reward_type == "squared"
     with pytest.raises(ValueError, match="qdray/PointMaze-v0"):
         envs.make_vec("qdray/Nope-v0", 3)
+
+
+def test_region_shares_by_hand():
+    pos = np.array(
+        [
+            [0.0, -0.9],  # bottom corridor
+            [0.3, -0.5],  # bottom corridor, against the lower wall's underside
+            [-0.7, 0.0],  # middle, left half
+            [0.7, 0.0],  # middle, right half
+            [-0.5, 0.2],  # middle, left half: the dead end under the upper wall
+            [0.0, 0.6],  # top corridor
+            [-0.5, 0.8],  # the goal
+            [1.0, 0.0],  # middle, right half, on the arena's edge
+        ]
+    )
+    shares = point_maze.region_shares(pos)
+    assert shares == {
+        "bottom corridor": 2 / 8,
+        "middle corridor, left half": 2 / 8,
+        "middle corridor, right half": 2 / 8,
+        "top corridor": 1 / 8,
+        "goal": 1 / 8,
+        "on a wall or the arena's edge": 3 / 8,
+    }
+    # In a gap there is no wall: (-0.7, -0.5) lies under the lower wall's gap.
+    assert point_maze.region_shares(np.array([[-0.7, -0.5]]))["on a wall or the arena's edge"] == 0
+    with pytest.raises(ValueError, match="n >= 1"):
+        point_maze.region_shares(np.zeros((0, 2)))
