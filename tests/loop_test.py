@@ -122,7 +122,7 @@ def test_per_actor_batches_give_every_actor_its_own_indices():
         algo, _ = run(f"td3.batch_mode={mode}", steps=1_600)
         learner, seen = algo.parts.learner, []
         get = learner.buffer.get
-        learner.buffer.get = lambda idx: seen.append(idx) or get(idx)
+        learner.buffer.get = lambda idx, seen=seen, get=get: seen.append(idx) or get(idx)
         algo.update(algo.select())
         (idx,) = seen
         assert idx.shape[1:] == shape and idx.shape[0] == int(algo.last_eval_steps * 0.25)
