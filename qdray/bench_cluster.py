@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from typing import Any
 
 PAPER_ENV_STEPS = 600_000_000
@@ -87,7 +88,11 @@ def bench_workers(
 
 
 def bench_iteration(
-    workers: int = 2, iterations: int = 2, n_actors: int = 20, seed: int = 0
+    workers: int = 2,
+    iterations: int = 2,
+    n_actors: int = 20,
+    seed: int = 0,
+    overrides: Sequence[str] = (),
 ) -> dict[str, Any]:
     """A few iterations of ANT-MAZE QD-TD3 on Ray (Table 3's settings, full episodes), each split
     into the phases the run itself reports (``time/*``).
@@ -98,14 +103,17 @@ def bench_iteration(
         ``iteration_s``; with ``env_steps_per_iteration``, ``gradient_steps_per_iteration`` and
         what they give per unit: ``update_ms_per_gradient_step`` and
         ``rollout_core_s_per_env_step`` (the rollout time times the workers: the CPU time an env
-        step costs).
+        step costs). ``overrides`` are ``key=value`` config overrides (e.g.
+        ``td3.batch_mode=shared``), applied after the benchmark's own.
     """
     import ray
 
     from qdray.distributed import RayParts, init_ray
     from qdray.loop import QDRL, RunSeeds, train
 
-    cfg = _ant_config([f"seed={seed}", f"qdrl.n_actors={n_actors}", f"runtime.workers={workers}"])
+    cfg = _ant_config(
+        [f"seed={seed}", f"qdrl.n_actors={n_actors}", f"runtime.workers={workers}", *overrides]
+    )
     steps_per_iteration = n_actors * 3000
     cfg.qdrl.max_env_steps = steps_per_iteration * (iterations + 1)
     connected = init_ray()

@@ -447,7 +447,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from qdray.bench_cluster import bench_iteration, project_budget
 
         result = bench_iteration(
-            workers=args.workers, iterations=args.iterations, n_actors=args.actors
+            workers=args.workers,
+            iterations=args.iterations,
+            n_actors=args.actors,
+            overrides=args.set,
         )
         gpus = [None] if args.gpu_ms_per_step is None else [None, args.gpu_ms_per_step]
         result["projections"] = [
@@ -550,6 +553,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         help="a GPU's time per population gradient step, for the projection with a GPU",
+    )
+    bench.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="`iteration`: override a config key, e.g. --set td3.batch_mode=shared",
     )
     bench.set_defaults(func=_cmd_bench)
     return parser
