@@ -3,6 +3,8 @@
 Usage: python analysis/point_maze_seeds.py outputs/point_maze > results.md
        python analysis/point_maze_seeds.py --regions outputs/point_maze   (where the archives and
        replay buffers lie: corridors, goal, piled on walls)
+       python analysis/point_maze_seeds.py --critic CHECKPOINT   (the critics along the middle
+       corridor against the novelty there)
 """
 
 from __future__ import annotations
@@ -79,8 +81,47 @@ def regions(directory: Path) -> str:
     return "\n".join(lines)
 
 
+def critic_profile(checkpoint: str | Path, y: float = -0.15) -> str:
+    """What a QD-TD3 run's critics say along the middle corridor (at height ``y``), from its
+    checkpoint: for x from -0.9 to 0.9, the novelty of the position against the final archive
+    (the diversity reward there), and the first twin of each critic at that state for a full
+    step right, left and up. A diversity critic that is flat where the novelty is high has not
+    learnt that region, and its actors get no gradient there."""
+    import torch
+
+    from qdray.archive import novelty
+    from qdray.checkpoint import load_checkpoint
+    from qdray.config import load_config_text
+    from qdray.td3 import KIND_NAMES, critic_forward
+
+    saved = load_checkpoint(checkpoint)
+    cfg, state = load_config_text(saved["config"]), saved["state"]
+    learner = state["learner"]["learner"]
+    critic = [torch.as_tensor(t) for t in learner["critic"]]
+    kinds = list(learner["kinds"])
+    xs = np.round(np.linspace(-0.9, 0.9, 10), 2)
+    obs = torch.tensor([[x, y] for x in xs], dtype=torch.float32)
+    moves = {"right": (1.0, 0.0), "left": (-1.0, 0.0), "up": (0.0, 1.0)}
+    actions = torch.tensor(list(moves.values()), dtype=torch.float32)  # (m, a)
+    c = critic[0].shape[0]
+    per = actions[:, None, :].expand(len(moves), len(xs), 2).expand(c, -1, -1, -1)
+    with torch.no_grad():
+        q = critic_forward(critic, obs, per.contiguous())  # (C, m, B)
+    outcomes = state["archive"]["archive"]["outcomes"]
+    nov = novelty(obs.numpy().astype(np.float64), outcomes, cfg.archive.k)
+    head = ["novelty"] + [f"Q_{KIND_NAMES[k][0].upper()} {m}" for k in kinds for m in moves]
+    lines = ["| x | " + " | ".join(head) + " |", "|---" * (len(head) + 1) + "|"]
+    for i, x in enumerate(xs):
+        cells = [f"{nov[i]:.4f}"]
+        cells += [f"{q[2 * s, j, i].item():.2f}" for s in range(len(kinds)) for j in range(3)]
+        lines.append(f"| {x:+.2f} | " + " | ".join(cells) + " |")
+    return f"y = {y}, {len(outcomes):,} archive members\n\n" + "\n".join(lines)
+
+
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "--regions":
         print(regions(Path(sys.argv[2])))
+    elif len(sys.argv) == 3 and sys.argv[1] == "--critic":
+        print(critic_profile(sys.argv[2]))
     else:
         print(table(load(Path(sys.argv[1]))))
