@@ -95,12 +95,13 @@ class QDRLConfig:
     )
     role_assignment: str = _help(
         "which selected members train in which role when a generation has both (QD-TD3). The "
-        "paper's halves are disjoint, and these rules keep them so: 'random' (the selection "
-        "shuffled and dealt), 'novelty_half' (the most novel half to diversity, the rest to "
-        "quality). qdray's extensions, where a member may train in both roles and another in "
-        "none: 'by_novelty' (diversity gets the most novel, quality any of the selected at "
-        "random; the qdray preset), 'by_score' (each role the members best at it)",
-        default="random",
+        "paper's halves are disjoint, and these rules keep them so: 'novelty_half' (the most "
+        "novel half to diversity, the rest to quality; chosen by measurement, see README), "
+        "'random' (the selection shuffled and dealt). qdray's extensions, where a member may "
+        "train in both roles and another in none: 'by_novelty' (diversity gets the most novel, "
+        "quality any of the selected at random; the qdray preset), 'by_score' (each role the "
+        "members best at it)",
+        default="novelty_half",
     )
 
 
