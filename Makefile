@@ -8,7 +8,7 @@ BIN := $(VENV)/bin
 CONFIG ?= experiments/point_maze/qd-td3.toml
 SEED ?= 0
 
-.PHONY: help install run smoke test lint format bench point-maze-seeds ray-start ray-stop submit \
+.PHONY: help install run smoke test test-fast lint format bench point-maze-seeds ray-start ray-stop submit \
   submit-sweep reproduce-point-maze reproduce-point-maze-quick reproduce-ant-maze \
   reproduce-ant-maze-quick tables mlflow-ui clean
 
@@ -33,6 +33,10 @@ smoke: install  ## a QD-TD3 run of a few seconds
 test: install  ## the test suite (no test collected counts as a failure)
 	@$(BIN)/pytest -q $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; exit $$rc
+
+test-fast: install  ## the tests without the slow ones (those that start Ray or run sweeps end to end)
+	@$(BIN)/pytest -q -m "not slow" $(PYTEST_ARGS); rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "make test-fast: pytest collected no tests" >&2; exit 1; fi; exit $$rc
 
 lint: install  ## ruff check and format check
 	$(BIN)/ruff check qdray tests

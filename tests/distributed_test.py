@@ -11,6 +11,9 @@ from qdray.distributed import RayParts
 from qdray.distributed.runtime import parameter_server_gpus, plan_resources
 from qdray.loop import QDRL, RunSeeds, train
 
+# Starts a Ray cluster or runs experiments end to end: `make test-fast` skips it.
+pytestmark = pytest.mark.slow
+
 SMOKE = Path(__file__).resolve().parents[1] / "experiments" / "point_maze" / "smoke.toml"
 
 

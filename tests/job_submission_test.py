@@ -13,6 +13,9 @@ from pathlib import Path
 
 import pytest
 
+# Starts a Ray cluster or runs experiments end to end: `make test-fast` skips it.
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 GCS_PORT, DASHBOARD_PORT = "6391", "8276"

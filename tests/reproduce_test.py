@@ -24,6 +24,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
+# Starts a Ray cluster or runs experiments end to end: `make test-fast` skips it.
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 TABLE1_SWEEP = ROOT / "experiments" / "point_maze" / "table1-quick.toml"

@@ -14,6 +14,9 @@ import pytest
 from qdray.config import ConfigError
 from qdray.sweep import load_sweep
 
+# Starts a Ray cluster or runs experiments end to end: `make test-fast` skips it.
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "experiments" / "point_maze" / "smoke.toml"
 BIN = Path(sys.executable).parent
