@@ -35,7 +35,7 @@ _STEPS_PER_CALL = 2  # one critic step without and one with the delayed actor st
 
 @dataclass(frozen=True)
 class Shape:
-    """A benchmark problem: population and network sizes (DESIGN.md, Table 3)."""
+    """A benchmark problem: population and network sizes (the paper's Table 3)."""
 
     n_actors: int
     obs_dim: int

@@ -1,6 +1,7 @@
 """POINT-MAZE: the paper's toy maze, a point pushed through two walls' gaps to a goal square.
 
-Every number follows specs/point_maze.md. The dynamics are pure numpy functions over a leading
+Every number follows the maze as the QD literature's public implementations define it (QD-PG's
+gym PointMaze, QDax's pointmaze up to 0.4). The dynamics are pure numpy functions over a leading
 batch dimension (`move`, `step_reward`, `in_goal`, `sample_start`); `PointMazeEnv` wraps them as a
 single gymnasium environment and `PointMazeVec` as a batch of episodes for rollouts.
 """
@@ -106,7 +107,7 @@ def step_reward(pos: np.ndarray, squared: bool = False) -> np.ndarray:
     Args:
         pos: positions, `(n, 2)`.
         squared: use minus the squared distance (the paper's text) instead of the distance (which
-            fits the paper's Table 1; see specs/point_maze.md).
+            fits the paper's Table 1: 200 steps stuck 0.6 from the goal give about -120).
 
     Returns:
         Rewards, `(n,)` float64.
