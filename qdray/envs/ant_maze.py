@@ -1,8 +1,9 @@
 """ANT-MAZE: the ME-ES ant maze, the classic gym ant walking from (-25, -25) to a goal at (35, -25).
 
-Every number follows the ME-ES ant maze's public definition. The model is gymnasium's own ``ant.xml`` (loaded from the
-installed gymnasium package) edited with MuJoCo's ``MjSpec`` API (`build_model`). `AntMazeEnv`
-is one episode as a gymnasium environment, `AntMazeVec` a batch of episodes for rollouts; both
+Every number follows the ME-ES ant maze's public definition. The model is gymnasium's own
+``ant.xml`` (loaded from the installed gymnasium package) edited with MuJoCo's ``MjSpec`` API
+(`build_model`). `AntMazeEnv` is one episode as a gymnasium environment, `AntMazeVec` a batch of
+episodes for rollouts; both
 share one reset procedure and one observation function, so they agree step for step.
 """
 
