@@ -3,8 +3,8 @@
 Every number follows the ME-ES ant maze's public definition. The model is gymnasium's own
 ``ant.xml`` (loaded from the installed gymnasium package) edited with MuJoCo's ``MjSpec`` API
 (`build_model`). `AntMazeEnv` is one episode as a gymnasium environment, `AntMazeVec` a batch of
-episodes for rollouts; both
-share one reset procedure and one observation function, so they agree step for step.
+episodes for rollouts; both share one reset procedure and one observation function, so they agree
+step for step.
 """
 
 from __future__ import annotations
