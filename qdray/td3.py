@@ -614,14 +614,13 @@ class PopulationLearner:
         obs_t, actions_t, next_obs_t = as_tensor(obs), as_tensor(actions), as_tensor(next_obs)
         terminated_t = as_tensor(terminated, bool)
         if per_actor:
-            # (G, K, n_k, B): the reward of each actor's own role on its own batch.
-            n_k, batch = self.actors_per_kind, lead[2]
-            rows = [rewards if k == QUALITY else novelty for k in self.kinds]
-            reward = np.stack(
-                [r[:, self._order][:, s * n_k : (s + 1) * n_k] for s, r in enumerate(rows)], axis=1
-            )
-            reward_t = torch.from_numpy(np.ascontiguousarray(reward, dtype=np.float32))
-            reward_t = reward_t.to(self.device).view(lead[0], len(self.kinds), n_k, batch)
+            # (G, K, n_k, B): the reward of each actor's own role on its own batch. Row j of the
+            # stacks follows kind kinds[j // n_k], and holds input actor _order[j].
+            n_k = self.actors_per_kind
+            quality_actor = np.empty(self.n_actors, bool)
+            quality_actor[self._order] = np.repeat(np.array(self.kinds) == QUALITY, n_k)
+            reward = np.where(quality_actor[None, :, None], rewards, novelty)
+            reward_t = as_tensor(reward).view(lead[0], len(self.kinds), n_k, lead[2])
         else:
             by_kind = {QUALITY: rewards, DIVERSITY: novelty}
             # (G, K, 1, B): each critic's own reward, broadcast over its kind's actors.
