@@ -310,3 +310,66 @@ class Archive:
         self._iterations[:size] = state["iterations"]
         self._ids[:size] = state["ids"]
         self._next_id = int(state["next_id"])
+
+
+class VisitedCells:
+    """Outcomes seen in the evaluation episodes, one per cell of a grid: a reference set for the
+    novelty reward of visited states (qdray's ``qdrl.novelty_reference = "visited"``).
+
+    The paper scores a transition's outcome against the archive's final outcomes. Against this
+    set instead, a state's novelty is how far it lies from everywhere the population has been, so
+    the heavily trodden start corridor earns little and the frontier of the explored region
+    earns most (QD-PG, the paper's successor, keeps a comparable archive of visited states). The
+    first outcome seen in each cell of side ``cell`` represents it; the set only grows.
+
+    Args:
+        cell: side of a grid cell, in outcome units (> 0).
+        outcome_dim: outcome size.
+    """
+
+    def __init__(self, cell: float, outcome_dim: int) -> None:
+        if not cell > 0:
+            raise ValueError(f"cell must be > 0, got {cell}")
+        self.cell = float(cell)
+        self._keys = np.zeros((0, outcome_dim), np.int64)  # one row per visited cell
+        self._points = np.zeros((0, outcome_dim), np.float32)
+
+    def __len__(self) -> int:
+        return len(self._points)
+
+    @property
+    def points(self) -> np.ndarray:
+        """``(m, d)`` one outcome per visited cell (a read-only view)."""
+        view = self._points.view()
+        view.flags.writeable = False
+        return view
+
+    def add(self, outcomes: np.ndarray) -> int:
+        """Adds the outcomes whose cells are new (the first of each); returns how many."""
+        outcomes = np.asarray(outcomes, dtype=np.float32)
+        if outcomes.ndim != 2 or outcomes.shape[1] != self._keys.shape[1]:
+            raise ValueError(
+                f"outcomes must have shape (t, {self._keys.shape[1]}), got {outcomes.shape}"
+            )
+        keys = np.floor(outcomes / self.cell).astype(np.int64)
+        keys, first = np.unique(keys, axis=0, return_index=True)
+        if len(self._keys):
+            merged = np.concatenate([self._keys, keys])
+            _, index, counts = np.unique(merged, axis=0, return_index=True, return_counts=True)
+            fresh = index[(counts == 1) & (index >= len(self._keys))] - len(self._keys)
+            keys, first = keys[fresh], first[fresh]
+        if len(keys) == 0:
+            return 0
+        order = np.argsort(first, kind="stable")  # keep the points in the order they came
+        self._points = np.concatenate([self._points, outcomes[first[order]]])
+        self._keys = np.concatenate([self._keys, keys[order]])
+        return len(keys)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"cell": self.cell, "keys": self._keys.copy(), "points": self._points.copy()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if float(state["cell"]) != self.cell:
+            raise ValueError(f"state has cells of {state['cell']}, this set {self.cell}")
+        self._keys = np.asarray(state["keys"], np.int64).copy()
+        self._points = np.asarray(state["points"], np.float32).copy()

@@ -56,6 +56,7 @@ ARCHIVE_EPISODES = ("noisy", "noiseless")
 PARTITION_RULES = ("random", "novelty_half")
 ROLE_ASSIGNMENTS = (*PARTITION_RULES, "by_novelty", "by_score")
 POINT_MAZE_REWARDS = ("distance", "squared")
+NOVELTY_REFERENCES = ("archive", "visited")
 
 
 @dataclass
@@ -102,6 +103,21 @@ class QDRLConfig:
         "quality any of the selected at random; the qdray preset), 'by_score' (each role the "
         "members best at it)",
         default="novelty_half",
+    )
+    novelty_reference: str = _help(
+        "what a transition's novelty reward is measured against: 'archive' (the archive's final "
+        "outcomes, as the paper does) or 'visited' (one outcome per visited cell of side "
+        "qdrl.visited_cell, from every evaluation episode's steps; qdray's, see README)",
+        default="archive",
+    )
+    visited_cell: float = _help(
+        "side of a cell of the 'visited' novelty reference, in outcome units (POINT-MAZE's arena "
+        "is 2 wide)",
+        default=0.02,
+    )
+    novelty_scale: float = _help(
+        "factor on the novelty reward the diversity critic learns (1: the paper's novelty score)",
+        default=1.0,
     )
 
 
@@ -330,6 +346,9 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     _check_choice("rollout.archive_episode", cfg.rollout.archive_episode, ARCHIVE_EPISODES)
     _check_choice("qdrl.role_assignment", cfg.qdrl.role_assignment, ROLE_ASSIGNMENTS)
     _check_choice("preset", cfg.preset, PRESETS)
+    _check_choice("qdrl.novelty_reference", cfg.qdrl.novelty_reference, NOVELTY_REFERENCES)
+    _check_positive("qdrl.visited_cell", cfg.qdrl.visited_cell)
+    _check_positive("qdrl.novelty_scale", cfg.qdrl.novelty_scale)
     _check_choice("td3.batch_mode", cfg.td3.batch_mode, BATCH_MODES)
     _check_positive("qdrl.n_actors", cfg.qdrl.n_actors)
     _check_positive("runtime.cpus", cfg.runtime.cpus, strict=False)

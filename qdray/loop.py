@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from qdray.archive import AddStatus, Archive, novelty
+from qdray.archive import AddStatus, Archive, VisitedCells, novelty
 from qdray.config import ConfigError, ExperimentConfig
 from qdray.envs import ENVS, make_vec
 from qdray.pareto import nondominated_fronts, select_generation
@@ -130,6 +130,12 @@ class Learner:
             cfg.replay.capacity, info.obs_dim, info.action_dim, info.outcome_dim
         )
         self.rng = np.random.default_rng(seeds.replay)
+        # qdray's novelty reference of visited states; None: the archive's outcomes (the paper)
+        self.visited = (
+            VisitedCells(cfg.qdrl.visited_cell, info.outcome_dim)
+            if cfg.qdrl.novelty_reference == "visited"
+            else None
+        )
 
     def update(
         self, params: np.ndarray, roles: np.ndarray, n_steps: int, archive_outcomes: np.ndarray
@@ -147,7 +153,10 @@ class Learner:
         else:
             idx = self.buffer.sample_indices(self.rng, n_steps, b)
         batch = self.buffer.get(idx)
-        rewards_d = self._novelty_of_outcomes(batch.outcomes, archive_outcomes)
+        reference = archive_outcomes if self.visited is None else self.visited.points
+        rewards_d = self._novelty_of_outcomes(batch.outcomes, reference)
+        if self.cfg.qdrl.novelty_scale != 1.0:
+            rewards_d *= np.float32(self.cfg.qdrl.novelty_scale)
         self.learner.set_generation(params, roles)
         losses = self.learner.update(
             batch.obs, batch.actions, batch.rewards, rewards_d, batch.next_obs, batch.terminated
@@ -156,21 +165,31 @@ class Learner:
         return self.learner.actor_params(), losses
 
     def state_dict(self) -> dict:
-        return {
+        state = {
             "learner": self.learner.state_dict(),
             "buffer": self.buffer.state_dict(),
             "rng": self.rng.bit_generator.state,
         }
+        if self.visited is not None:
+            state["visited"] = self.visited.state_dict()
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         self.learner.load_state_dict(state["learner"])
         self.buffer.load_state_dict(state["buffer"])
         self.rng.bit_generator.state = state["rng"]
+        if self.visited is not None:
+            if "visited" in state:
+                self.visited.load_state_dict(state["visited"])
+            else:  # a checkpoint of a run without the set: every outcome it kept is a visit
+                self.visited.add(state["buffer"]["outcomes"])
 
     def add(self, *parts: Episodes) -> int:
         """Stores the transitions of the given rollouts; returns the buffer's size."""
         for ep in parts:
             self.buffer.add(ep.obs, ep.actions, ep.outcomes, ep.rewards, ep.next_obs, ep.terminated)
+            if self.visited is not None:
+                self.visited.add(ep.outcomes)
         return len(self.buffer)
 
     def _novelty_of_outcomes(self, outcomes: np.ndarray, reference: np.ndarray) -> np.ndarray:

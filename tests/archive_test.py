@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from qdray.archive import AddStatus, Archive, ArchiveConfig, novelty
+from qdray.archive import AddStatus, Archive, ArchiveConfig, VisitedCells, novelty
 
 
 def brute_novelty(points, reference, k):
@@ -160,3 +160,34 @@ def test_bad_shapes_fail_loudly():
         archive.add(np.zeros(4), 0.0, 0.0, np.zeros(2), 0)
     with pytest.raises(ValueError, match="outcome"):
         archive.add(np.zeros(3), 0.0, 0.0, np.zeros(3), 0)
+
+
+def test_visited_cells_keep_the_first_outcome_of_each_new_cell():
+    cells = VisitedCells(0.1, 2)
+    # (0.05, 0.05) and (0.06, 0.01) share cell (0, 0); (0.15, 0) is cell (1, 0).
+    assert cells.add(np.array([[0.05, 0.05], [0.06, 0.01], [0.15, 0.0]])) == 2
+    np.testing.assert_allclose(cells.points, [[0.05, 0.05], [0.15, 0.0]])
+    # Only (-0.01, 0), in cell (-1, 0), is new; the points keep their order of arrival.
+    assert cells.add(np.array([[0.07, 0.05], [-0.01, 0.0], [0.15, 0.0]])) == 1
+    np.testing.assert_allclose(cells.points, [[0.05, 0.05], [0.15, 0.0], [-0.01, 0.0]])
+    assert cells.add(np.array([[0.09, 0.09]])) == 0
+    assert len(cells) == 3
+    with pytest.raises(ValueError):
+        cells.points[0, 0] = 1.0
+
+
+def test_visited_cells_state_round_trip_and_bad_input():
+    cells = VisitedCells(0.5, 2)
+    cells.add(np.random.default_rng(0).uniform(-1, 1, (50, 2)))
+    copy = VisitedCells(0.5, 2)
+    copy.load_state_dict(cells.state_dict())
+    np.testing.assert_array_equal(copy.points, cells.points)
+    # The copy goes on exactly as the original: the same cells are new to both.
+    more = np.random.default_rng(1).uniform(-2, 2, (50, 2))
+    assert copy.add(more) == cells.add(more) > 0
+    with pytest.raises(ValueError, match="cells of"):
+        VisitedCells(0.25, 2).load_state_dict(cells.state_dict())
+    with pytest.raises(ValueError, match="shape"):
+        cells.add(np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="> 0"):
+        VisitedCells(0.0, 2)

@@ -131,6 +131,37 @@ def test_per_actor_batches_give_every_actor_its_own_indices():
                 assert len({tuple(row) for row in step.tolist()}) == 4
 
 
+@pytest.mark.parametrize("reference", ["archive", "visited"])
+def test_novelty_rewards_are_scored_against_the_chosen_reference(reference):
+    """The diversity critic's reward is novelty_scale x the k-NN novelty of each sampled outcome,
+    against the archive's final outcomes (the paper) or one outcome per visited cell."""
+    scale = 7.0
+    algo, _ = run(f"qdrl.novelty_reference={reference}", f"qdrl.novelty_scale={scale}", steps=1_600)
+    learner, seen = algo.parts.learner, {}
+    get, update = learner.buffer.get, learner.learner.update
+    learner.buffer.get = lambda idx: seen.setdefault("batch", get(idx))
+    learner.learner.update = lambda *args: (
+        seen.setdefault("novelty", args[3]) is None or update(*args)
+    )
+    archive_outcomes = algo.parts.archive.outcomes()
+    algo.update(algo.select())
+    outcomes = seen["batch"].outcomes.reshape(-1, 2)
+    if reference == "visited":
+        stored = get(np.arange(len(learner.buffer))).outcomes
+        cells = np.unique(np.floor(stored / 0.02).astype(np.int64), axis=0)
+        points = learner.visited.points
+        # One point per visited cell, each inside its own cell: every stored outcome's cell.
+        assert len(points) == len(cells) > len(archive_outcomes)
+        np.testing.assert_array_equal(
+            np.unique(np.floor(points / 0.02).astype(np.int64), axis=0), cells
+        )
+        expected = novelty(outcomes, points, 10)
+    else:
+        assert learner.visited is None
+        expected = novelty(outcomes, archive_outcomes, 10)
+    np.testing.assert_allclose(seen["novelty"].reshape(-1), scale * expected, rtol=1e-5, atol=1e-7)
+
+
 @pytest.mark.parametrize("assignment", ["by_score", "by_novelty", "random", "novelty_half"])
 def test_roles_go_to_the_selected_members_by_score_or_at_random(assignment):
     algo, _ = run("qdrl.variant=qd-td3", f"qdrl.role_assignment={assignment}", steps=4_000)
