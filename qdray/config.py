@@ -56,7 +56,7 @@ ARCHIVE_EPISODES = ("noisy", "noiseless")
 PARTITION_RULES = ("random", "novelty_half")
 ROLE_ASSIGNMENTS = (*PARTITION_RULES, "by_novelty", "by_score")
 POINT_MAZE_REWARDS = ("distance", "squared")
-NOVELTY_REFERENCES = ("archive", "visited")
+NOVELTY_REFERENCES = ("archive", "visited", "buffer")
 
 
 @dataclass
@@ -107,8 +107,15 @@ class QDRLConfig:
     novelty_reference: str = _help(
         "what a transition's novelty reward is measured against: 'archive' (the archive's final "
         "outcomes, as the paper does) or 'visited' (one outcome per visited cell of side "
-        "qdrl.visited_cell, from every evaluation episode's steps; qdray's, see README)",
+        "qdrl.visited_cell, from every evaluation episode's steps) or 'buffer' (a uniform sample "
+        "of qdrl.reference_size outcomes of the replay buffer, drawn afresh each update phase, so "
+        "that a place visited often is less novel); both qdray's, see README",
         default="archive",
+    )
+    reference_size: int = _help(
+        "outcomes of the replay buffer in the 'buffer' novelty reference (all, when it holds "
+        "fewer)",
+        default=10_000,
     )
     visited_cell: float = _help(
         "side of a cell of the 'visited' novelty reference, in outcome units (POINT-MAZE's arena "
@@ -229,6 +236,17 @@ PRESETS: dict[str, dict[str, tuple[Any, str]]] = {
             "by_novelty",
             "the most novel members keep exploring; the quality half may start anywhere",
         ),
+        "qdrl.novelty_reference": (
+            "buffer",
+            "novelty against a sample of the states the population visited, not the archive's "
+            "final outcomes: the start corridor stops paying, and a place stops paying once it "
+            "has been visited often",
+        ),
+        "qdrl.novelty_scale": (
+            2500.0,
+            "1 / 0.02^2: the diversity reward in units of a 0.02 spacing, about 1 a step, the "
+            "size of POINT-MAZE's environment reward",
+        ),
     },
 }
 
@@ -348,6 +366,7 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     _check_choice("preset", cfg.preset, PRESETS)
     _check_choice("qdrl.novelty_reference", cfg.qdrl.novelty_reference, NOVELTY_REFERENCES)
     _check_positive("qdrl.visited_cell", cfg.qdrl.visited_cell)
+    _check_positive("qdrl.reference_size", cfg.qdrl.reference_size)
     _check_positive("qdrl.novelty_scale", cfg.qdrl.novelty_scale)
     _check_choice("td3.batch_mode", cfg.td3.batch_mode, BATCH_MODES)
     _check_positive("qdrl.n_actors", cfg.qdrl.n_actors)

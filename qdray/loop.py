@@ -153,7 +153,7 @@ class Learner:
         else:
             idx = self.buffer.sample_indices(self.rng, n_steps, b)
         batch = self.buffer.get(idx)
-        reference = archive_outcomes if self.visited is None else self.visited.points
+        reference = self._novelty_reference(archive_outcomes)
         rewards_d = self._novelty_of_outcomes(batch.outcomes, reference)
         if self.cfg.qdrl.novelty_scale != 1.0:
             rewards_d *= np.float32(self.cfg.qdrl.novelty_scale)
@@ -163,6 +163,19 @@ class Learner:
         )
         losses["time/update_s"] = time.perf_counter() - started
         return self.learner.actor_params(), losses
+
+    def _novelty_reference(self, archive_outcomes: np.ndarray) -> np.ndarray:
+        """What this phase's novelty rewards are measured against (``qdrl.novelty_reference``)."""
+        how = self.cfg.qdrl.novelty_reference
+        if how == "visited":
+            return self.visited.points
+        if how == "buffer":
+            size, wanted = len(self.buffer), self.cfg.qdrl.reference_size
+            rows = (
+                self.rng.choice(size, wanted, replace=False) if size > wanted else np.arange(size)
+            )
+            return self.buffer.get(np.sort(rows)).outcomes
+        return archive_outcomes
 
     def state_dict(self) -> dict:
         state = {

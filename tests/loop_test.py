@@ -131,23 +131,36 @@ def test_per_actor_batches_give_every_actor_its_own_indices():
                 assert len({tuple(row) for row in step.tolist()}) == 4
 
 
-@pytest.mark.parametrize("reference", ["archive", "visited"])
+@pytest.mark.parametrize("reference", ["archive", "visited", "buffer"])
 def test_novelty_rewards_are_scored_against_the_chosen_reference(reference):
     """The diversity critic's reward is novelty_scale x the k-NN novelty of each sampled outcome,
-    against the archive's final outcomes (the paper) or one outcome per visited cell."""
-    scale = 7.0
-    algo, _ = run(f"qdrl.novelty_reference={reference}", f"qdrl.novelty_scale={scale}", steps=1_600)
-    learner, seen = algo.parts.learner, {}
-    get, update = learner.buffer.get, learner.learner.update
-    learner.buffer.get = lambda idx: seen.setdefault("batch", get(idx))
-    learner.learner.update = lambda *args: (
-        seen.setdefault("novelty", args[3]) is None or update(*args)
+    against the archive's final outcomes (the paper), one outcome per visited cell, or a sample
+    of the replay buffer's outcomes drawn without replacement."""
+    scale, size = 7.0, 500
+    algo, _ = run(
+        f"qdrl.novelty_reference={reference}",
+        f"qdrl.novelty_scale={scale}",
+        f"qdrl.reference_size={size}",
+        steps=1_600,
     )
+    learner, seen = algo.parts.learner, {}
+    get, update, score = learner.buffer.get, learner.learner.update, learner._novelty_of_outcomes
+
+    def record(name, function, value_of):
+        def wrapped(*args):
+            seen.setdefault(name, value_of(args))
+            return function(*args)
+
+        return wrapped
+
+    learner.buffer.get = record("batch", get, lambda args: get(args[0]))
+    learner.learner.update = record("novelty", update, lambda args: args[3])
+    learner._novelty_of_outcomes = record("reference", score, lambda args: args[1])
     archive_outcomes = algo.parts.archive.outcomes()
     algo.update(algo.select())
     outcomes = seen["batch"].outcomes.reshape(-1, 2)
+    stored = get(np.arange(len(learner.buffer))).outcomes
     if reference == "visited":
-        stored = get(np.arange(len(learner.buffer))).outcomes
         cells = np.unique(np.floor(stored / 0.02).astype(np.int64), axis=0)
         points = learner.visited.points
         # One point per visited cell, each inside its own cell: every stored outcome's cell.
@@ -155,10 +168,19 @@ def test_novelty_rewards_are_scored_against_the_chosen_reference(reference):
         np.testing.assert_array_equal(
             np.unique(np.floor(points / 0.02).astype(np.int64), axis=0), cells
         )
-        expected = novelty(outcomes, points, 10)
+    elif reference == "buffer":
+        points = seen["reference"]
+        assert len(stored) > size and points.shape == (size, 2) and learner.visited is None
+        # Each of them a stored outcome, and no row drawn twice more often than it is stored.
+        rows, counts = np.unique(points, axis=0, return_counts=True)
+        stored_rows, stored_counts = np.unique(stored, axis=0, return_counts=True)
+        where = {tuple(r): c for r, c in zip(stored_rows.tolist(), stored_counts, strict=True)}
+        assert all(c <= where[tuple(r)] for r, c in zip(rows.tolist(), counts, strict=True))
     else:
         assert learner.visited is None
-        expected = novelty(outcomes, archive_outcomes, 10)
+        points = archive_outcomes
+    np.testing.assert_array_equal(seen["reference"], points)
+    expected = novelty(outcomes, points, 10)
     np.testing.assert_allclose(seen["novelty"].reshape(-1), scale * expected, rtol=1e-5, atol=1e-7)
 
 
