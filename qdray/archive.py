@@ -320,7 +320,9 @@ class VisitedCells:
     set instead, a state's novelty is how far it lies from everywhere the population has been, so
     the heavily trodden start corridor earns little and the frontier of the explored region
     earns most (QD-PG, the paper's successor, keeps a comparable archive of visited states). The
-    first outcome seen in each cell of side ``cell`` represents it; the set only grows.
+    first outcome seen in each cell of side ``cell`` represents it; the set only grows. A cell
+    counts once however often it is visited, so a policy parked in a cell of its own is paid for
+    every step there (the replay-buffer reference, ``"buffer"``, counts every visit).
 
     Args:
         cell: side of a grid cell, in outcome units (> 0).

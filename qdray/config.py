@@ -106,10 +106,11 @@ class QDRLConfig:
     )
     novelty_reference: str = _help(
         "what a transition's novelty reward is measured against: 'archive' (the archive's final "
-        "outcomes, as the paper does) or 'visited' (one outcome per visited cell of side "
-        "qdrl.visited_cell, from every evaluation episode's steps) or 'buffer' (a uniform sample "
-        "of qdrl.reference_size outcomes of the replay buffer, drawn afresh each update phase, so "
-        "that a place visited often is less novel); both qdray's, see README",
+        "outcomes, as the paper does); qdray's own: 'buffer' (a uniform sample of "
+        "qdrl.reference_size outcomes of the replay buffer, drawn afresh each update phase, so "
+        "that a place visited often is less novel; the qdray preset) or 'visited' (one outcome "
+        "per visited cell of side qdrl.visited_cell, from every evaluation episode's steps, "
+        "each cell counted once however often it is visited); see README",
         default="archive",
     )
     reference_size: int = _help(
