@@ -368,10 +368,11 @@ class VisitedCells:
         return len(keys)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"cell": self.cell, "keys": self._keys.copy(), "points": self._points.copy()}
+        """The points (a copy) and the cell side; the cells' keys follow from the points."""
+        return {"cell": self.cell, "points": self._points.copy()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if float(state["cell"]) != self.cell:
             raise ValueError(f"state has cells of {state['cell']}, this set {self.cell}")
-        self._keys = np.asarray(state["keys"], np.int64).copy()
         self._points = np.asarray(state["points"], np.float32).copy()
+        self._keys = np.floor(self._points / self.cell).astype(np.int64)

@@ -174,7 +174,7 @@ class Learner:
             rows = (
                 self.rng.choice(size, wanted, replace=False) if size > wanted else np.arange(size)
             )
-            return self.buffer.get(np.sort(rows)).outcomes
+            return self.buffer.outcomes(np.sort(rows))
         return archive_outcomes
 
     def state_dict(self) -> dict:

@@ -130,6 +130,10 @@ class ReplayBuffer:
         indices = np.asarray(indices, dtype=np.int64)
         return Batch(**{name: data[: self._size][indices] for name, data in self._data.items()})
 
+    def outcomes(self, indices: np.ndarray) -> np.ndarray:
+        """The outcomes at `indices` alone (a copy), without gathering the other fields."""
+        return self._data["outcomes"][: self._size][np.asarray(indices, dtype=np.int64)]
+
     def state_dict(self) -> dict[str, Any]:
         """The stored rows (copies) and the write position."""
         state: dict[str, Any] = {
