@@ -61,7 +61,7 @@ def bench_workers(
             parts = RayParts(cfg, RunSeeds(cfg.seed))
             try:
                 algo = QDRL(cfg, parts)
-                ray.get([parts.call(w, "state_dict") for w in parts.evaluators])  # all started
+                ray.get(parts.state_dict()["evaluators"])  # all started
                 times[workers] = []
                 for _ in range(repeats):
                     started = time.perf_counter()

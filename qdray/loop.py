@@ -4,8 +4,8 @@
 report. The parts are plain classes: :class:`Learner` (replay buffer and population learner),
 :class:`Evaluator` (environments and rollouts) and :class:`ArchiveKeeper` (archive and
 selection). :class:`QDRL`, the driver, gives each step of the loop one method and reaches the
-parts through ``parts.call``: :class:`LocalParts` runs them in this process, the Ray runtime
-(``qdray.distributed.RayParts``) in Ray actors.
+parts through the typed :class:`Parts` interface: :class:`LocalParts` runs them in this process,
+the Ray runtime (``qdray.distributed.RayParts``) in Ray actors.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -444,16 +445,110 @@ def slice_bounds(n_actors: int, n_evaluators: int) -> np.ndarray:
     return np.linspace(0, n_actors, n_evaluators + 1).astype(int)
 
 
+class Parts(Protocol):
+    """Where the loop's three parts run, one method per thing the driver asks of them.
+
+    :class:`LocalParts` runs them in this process and returns the results themselves; the Ray
+    runtime (``qdray.distributed.RayParts``) runs them in Ray actors and returns object refs,
+    which the driver passes on to the next call unopened and fetches with :meth:`get` only where
+    it needs the numbers. So a return value here is "a value, or a Ray object ref of it".
+    """
+
+    n_evaluators: int
+
+    def select(self, n: int) -> tuple[Any, Any]:
+        """N actors from the archive's Pareto fronts: their parameters ``(n, P)`` and rows."""
+
+    def archive_outcomes(self) -> Any:
+        """The archive's final outcomes ``(n, D)``, the paper's novelty reference."""
+
+    def update(
+        self, params: Any, roles: np.ndarray, n_steps: int, outcomes: Any
+    ) -> tuple[Any, Any]:
+        """``n_steps`` population gradient steps from ``params``: new parameters and losses."""
+
+    def evaluate(self, worker: int, params: Any, start: int, stop: int) -> tuple[Any, Any, Any]:
+        """Evaluator ``worker`` plays actors ``start:stop``: transitions, scored episodes, stats."""
+
+    def add_transitions(self, transitions: list) -> Any:
+        """Into the replay buffer; returns its size."""
+
+    def add_to_archive(self, params: Any, iteration: int, scored: list) -> Any:
+        """The evaluated generation into the archive; returns each actor's ``AddStatus``."""
+
+    def archive_stats(self) -> Any:
+        """The archive's metrics (``archive/*``, its time)."""
+
+    def archive_table(self) -> Any:
+        """The members as columns, without their parameters."""
+
+    def archive_snapshot(self) -> Any:
+        """The archive itself, parameters included."""
+
+    def member_params(self, index: int) -> Any:
+        """One member's parameters."""
+
+    def state_dict(self) -> dict[str, Any]:
+        """``{"learner", "archive", "evaluators": [...]}``: the parts' states."""
+
+    def load_state_dict(self, state: dict[str, Any]) -> Any:
+        """Sets the parts' states from :meth:`state_dict`'s (fetched) output."""
+
+    def get(self, value: Any) -> Any:
+        """The value of a result (or a list of them): fetched if it is a ref, else itself."""
+
+
 class LocalParts:
-    """Runs the parts' methods in this process: ``call`` returns the result itself."""
+    """The parts in this process (:class:`Parts`): every method returns the result itself."""
 
     def __init__(self, cfg: ExperimentConfig, seeds: RunSeeds):
         self.learner = Learner(cfg, seeds)
         self.archive = ArchiveKeeper(cfg, seeds)
         self.evaluators = [Evaluator(cfg, cfg.qdrl.n_actors, seeds.rollout(1)[0])]
+        self.n_evaluators = 1
 
-    def call(self, part, method: str, *args, num_returns: int = 1):
-        return getattr(part, method)(*args)
+    def select(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.archive.select(n)
+
+    def archive_outcomes(self) -> np.ndarray:
+        return self.archive.outcomes()
+
+    def update(self, params, roles, n_steps, outcomes) -> tuple[np.ndarray, dict[str, float]]:
+        return self.learner.update(params, roles, n_steps, outcomes)
+
+    def evaluate(self, worker, params, start, stop) -> tuple[Episodes, Episodes, EpisodeStats]:
+        return self.evaluators[worker].evaluate(params, start, stop)
+
+    def add_transitions(self, transitions: list) -> int:
+        return self.learner.add(*transitions)
+
+    def add_to_archive(self, params, iteration, scored: list) -> list[AddStatus]:
+        return self.archive.add(params, iteration, *scored)
+
+    def archive_stats(self) -> dict[str, float]:
+        return self.archive.stats()
+
+    def archive_table(self) -> dict[str, np.ndarray]:
+        return self.archive.table()
+
+    def archive_snapshot(self) -> Archive:
+        return self.archive.snapshot()
+
+    def member_params(self, index: int) -> np.ndarray:
+        return self.archive.member_params(index)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "learner": self.learner.state_dict(),
+            "archive": self.archive.state_dict(),
+            "evaluators": [w.state_dict() for w in self.evaluators],
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.learner.load_state_dict(state["learner"])
+        self.archive.load_state_dict(state["archive"])
+        for w, s in zip(self.evaluators, state["evaluators"], strict=True):
+            w.load_state_dict(s)
 
     def get(self, value):
         return value
@@ -462,20 +557,20 @@ class LocalParts:
 class QDRL:
     """The driver of QD-RL: the five steps over the three parts (learner, evaluators, archive).
 
-    The parts live in this process by default; the Ray runtime passes ``parts`` whose ``call``
-    runs a method in a Ray actor and returns an object ref, so data flows between actors as
-    refs, and the driver fetches only the few numbers it reports.
+    The parts live in this process by default; the Ray runtime passes ``parts`` whose methods
+    run in Ray actors and return object refs, so data flows between actors as refs, and the
+    driver fetches only the few numbers it reports (:class:`Parts`).
 
     Args:
         cfg: a validated experiment config.
         parts: where the parts run; default: this process.
     """
 
-    def __init__(self, cfg: ExperimentConfig, parts=None):
+    def __init__(self, cfg: ExperimentConfig, parts: Parts | None = None):
         self.cfg = cfg
         self.env_info = ENVS[cfg.env.id]
         seeds = RunSeeds(cfg.seed)
-        self.parts = parts or LocalParts(cfg, seeds)
+        self.parts: Parts = parts or LocalParts(cfg, seeds)
         self.roles = _roles_for(cfg)
         info = self.env_info
         init = init_actor_params(
@@ -499,11 +594,11 @@ class QDRL:
     @property
     def archive(self) -> Archive:
         """The archive itself, parameters included (a Ray run fetches it from its actor)."""
-        return self.parts.get(self.parts.call(self.parts.archive, "snapshot"))
+        return self.parts.get(self.parts.archive_snapshot())
 
     def archive_table(self) -> dict[str, np.ndarray]:
         """The archive's members as columns, without their parameters (cheap to fetch)."""
-        return self.parts.get(self.parts.call(self.parts.archive, "table"))
+        return self.parts.get(self.parts.archive_table())
 
     # --- the five steps ---------------------------------------------------------------------
 
@@ -512,8 +607,7 @@ class QDRL:
         variants without selection, the generation that was just evaluated."""
         if not self.cfg.variant.pareto:
             return self.generation
-        p = self.parts
-        params, parents = p.call(p.archive, "select", self.cfg.qdrl.n_actors, num_returns=2)
+        params, parents = self.parts.select(self.cfg.qdrl.n_actors)
         return Generation(params, self.roles.copy(), parents)
 
     def update(self, generation: Generation) -> tuple[Generation, dict[str, float]]:
@@ -522,26 +616,18 @@ class QDRL:
         if n_steps == 0:
             return generation, {}
         p = self.parts
-        outcomes = p.call(p.archive, "outcomes")
-        params, losses = p.call(
-            p.learner,
-            "update",
-            generation.params,
-            generation.roles,
-            n_steps,
-            outcomes,
-            num_returns=2,
-        )
+        outcomes = p.archive_outcomes()
+        params, losses = p.update(generation.params, generation.roles, n_steps, outcomes)
         self.gradient_steps += n_steps
         return Generation(params, generation.roles, generation.parents), losses
 
     def evaluate(self, generation: Generation) -> tuple[list, list, list]:
         """Step 3: every actor plays one episode, each evaluator a consecutive slice."""
         p = self.parts
-        bounds = slice_bounds(self.cfg.qdrl.n_actors, len(p.evaluators))
+        bounds = slice_bounds(self.cfg.qdrl.n_actors, p.n_evaluators)
         results = [
-            p.call(w, "evaluate", generation.params, int(a), int(b), num_returns=3)
-            for w, a, b in zip(p.evaluators, bounds[:-1], bounds[1:], strict=True)
+            p.evaluate(w, generation.params, int(bounds[w]), int(bounds[w + 1]))
+            for w in range(p.n_evaluators)
         ]
         transitions, scored, stats = (list(x) for x in zip(*results, strict=True))
         return transitions, scored, stats
@@ -550,8 +636,8 @@ class QDRL:
         """Step 4: transitions into the replay buffer; (params, return, outcome) to the archive.
         Returns the archive's verdicts and the episodes' stats."""
         p = self.parts
-        p.call(p.learner, "add", *transitions)
-        statuses = p.call(p.archive, "add", generation.params, self.iteration, *scored)
+        p.add_transitions(transitions)
+        statuses = p.add_to_archive(generation.params, self.iteration, scored)
         stats = EpisodeStats.concatenate(p.get(stats))
         self.generation = generation
         self.last_eval_steps = stats.env_steps
@@ -577,7 +663,7 @@ class QDRL:
         p = self.parts
         statuses = np.asarray(p.get(statuses))
         losses = dict(p.get(losses))
-        archive = p.get(p.call(p.archive, "stats"))
+        archive = p.get(p.archive_stats())
         times = {
             "time/update_s": losses.pop("time/update_s", 0.0),
             "time/rollout_s": stats.rollout_s,
@@ -635,8 +721,7 @@ class QDRL:
         """Everything the run needs to go on: counters, the generation, and the state of every
         part (archive, replay buffer, critics and their optimiser, RNG states)."""
         p = self.parts
-        states = p.get([p.call(p.learner, "state_dict"), p.call(p.archive, "state_dict")])
-        workers = p.get([p.call(w, "state_dict") for w in p.evaluators])
+        parts = p.state_dict()
         return {
             "counters": {k: getattr(self, k) for k in self._COUNTERS},
             "generation": {
@@ -644,31 +729,23 @@ class QDRL:
                 "roles": self.generation.roles,
                 "parents": np.asarray(p.get(self.generation.parents)),
             },
-            "learner": states[0],
-            "archive": states[1],
-            "evaluators": workers,
+            "learner": p.get(parts["learner"]),
+            "archive": p.get(parts["archive"]),
+            "evaluators": p.get(parts["evaluators"]),
         }
 
     def load_state_dict(self, state: dict) -> None:
         p = self.parts
-        if len(state["evaluators"]) != len(p.evaluators):
+        if len(state["evaluators"]) != p.n_evaluators:
             raise ValueError(
                 f"the checkpoint has {len(state['evaluators'])} policy workers, this run "
-                f"{len(p.evaluators)}: resume with the same runtime.workers"
+                f"{p.n_evaluators}: resume with the same runtime.workers"
             )
         for k, v in state["counters"].items():
             setattr(self, k, v)
         g = state["generation"]
         self.generation = Generation(g["params"], g["roles"], g["parents"])
-        calls = [
-            p.call(p.learner, "load_state_dict", state["learner"]),
-            p.call(p.archive, "load_state_dict", state["archive"]),
-        ]
-        calls += [
-            p.call(w, "load_state_dict", s)
-            for w, s in zip(p.evaluators, state["evaluators"], strict=True)
-        ]
-        p.get(calls)
+        p.get(p.load_state_dict(state))
 
     def generation_params(self) -> np.ndarray:
         """The current generation's parameters, fetched if they live in an actor."""

@@ -259,8 +259,8 @@ def _run_member(trial_config: dict, members: dict, tracking: str, checkpoint_roo
     """A Tune function trainable: one member's run, resumed when it has a checkpoint."""
     from ray import tune
 
-    from qdray.cli import RunOptions, load_resume, run_experiment
     from qdray.config import load_config_text
+    from qdray.experiment import RunOptions, load_resume, run_experiment
 
     spec = members[trial_config["member"]]
     os.environ["MLFLOW_TRACKING_URI"] = tracking

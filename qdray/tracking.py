@@ -188,7 +188,11 @@ class Tracker:
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / name
             path.write_text(text)
-            self.client.log_artifact(self.run_id, str(path))
+            self.log_artifact(path)
+
+    def log_artifact(self, path: str | Path, artifact_path: str | None = None) -> None:
+        """Logs the file ``path`` into the run (under ``artifact_path``, a folder of the run)."""
+        self.client.log_artifact(self.run_id, str(path), artifact_path)
 
     def finish(self, summary: dict[str, Any] | None, status: str = "FINISHED") -> None:
         """Flushes, logs the summary (metrics ``summary/*`` and ``summary.json``), ends the run."""

@@ -77,7 +77,8 @@ def parameter_server_gpus(device: str, cluster_gpus: float) -> float:
 
 
 class RayParts:
-    """The parts of the loop as Ray actors; ``call`` returns object refs.
+    """The parts of the loop as Ray actors (:class:`qdray.loop.Parts`); its methods return object
+    refs.
 
     Args:
         cfg: the experiment config (``runtime.workers`` workers).
@@ -102,10 +103,57 @@ class RayParts:
             ).remote(cfg, int(b - a), seed)
             for a, b, seed in zip(bounds[:-1], bounds[1:], seeds.rollout(n_workers), strict=True)
         ]
+        self.n_evaluators = n_workers
         self.resources = {**cpus, "parameter_server_gpus": gpus}
 
-    def call(self, handle, method: str, *args, num_returns: int = 1):
-        return getattr(handle, method).options(num_returns=num_returns).remote(*args)
+    # The Parts interface (qdray.loop.Parts): each method runs in its actor and returns refs.
+
+    def select(self, n: int) -> tuple[ray.ObjectRef, ray.ObjectRef]:
+        return self.archive.select.options(num_returns=2).remote(n)
+
+    def archive_outcomes(self) -> ray.ObjectRef:
+        return self.archive.outcomes.remote()
+
+    def update(self, params, roles, n_steps, outcomes) -> tuple[ray.ObjectRef, ray.ObjectRef]:
+        return self.learner.update.options(num_returns=2).remote(params, roles, n_steps, outcomes)
+
+    def evaluate(self, worker, params, start, stop) -> tuple[ray.ObjectRef, ...]:
+        return self.evaluators[worker].evaluate.options(num_returns=3).remote(params, start, stop)
+
+    def add_transitions(self, transitions: list) -> ray.ObjectRef:
+        return self.learner.add.remote(*transitions)
+
+    def add_to_archive(self, params, iteration, scored: list) -> ray.ObjectRef:
+        return self.archive.add.remote(params, iteration, *scored)
+
+    def archive_stats(self) -> ray.ObjectRef:
+        return self.archive.stats.remote()
+
+    def archive_table(self) -> ray.ObjectRef:
+        return self.archive.table.remote()
+
+    def archive_snapshot(self) -> ray.ObjectRef:
+        return self.archive.snapshot.remote()
+
+    def member_params(self, index: int) -> ray.ObjectRef:
+        return self.archive.member_params.remote(index)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "learner": self.learner.state_dict.remote(),
+            "archive": self.archive.state_dict.remote(),
+            "evaluators": [w.state_dict.remote() for w in self.evaluators],
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> list[ray.ObjectRef]:
+        return [
+            self.learner.load_state_dict.remote(state["learner"]),
+            self.archive.load_state_dict.remote(state["archive"]),
+            *(
+                w.load_state_dict.remote(s)
+                for w, s in zip(self.evaluators, state["evaluators"], strict=True)
+            ),
+        ]
 
     def get(self, value):
         if isinstance(value, ray.ObjectRef):

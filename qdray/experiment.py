@@ -1,0 +1,341 @@
+"""Running one experiment: the MLflow run, progress lines, checkpoints, the run's outputs
+(archive table, coverage maps, the episode picture) and its summary, around the algorithm of
+:func:`qdray.loop.train`; and resuming a run from its checkpoint.
+
+The command line (:mod:`qdray.cli`), sweeps (:mod:`qdray.sweep`), notebooks and Python users all
+run experiments through :func:`run_experiment`::
+
+    from qdray.config import load_config
+    from qdray.experiment import RunOptions, run_experiment
+
+    cfg = load_config("experiments/point_maze/qd-td3.toml", ["runtime.backend=local"], seed=3)
+    summary = run_experiment(cfg, RunOptions(quiet=True))
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from qdray.config import ConfigError, ExperimentConfig
+
+
+def format_duration(seconds: float) -> str:
+    seconds = int(max(seconds, 0))
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s" if m else f"{s}s"
+
+
+class Progress:
+    """One line per iteration, at most one a second (always the first and the last)."""
+
+    def __init__(self, total_steps: int, stream=None, every_s: float = 1.0):
+        self.total = total_steps
+        self.stream = stream
+        self.every_s = every_s
+        self.t0 = time.perf_counter()
+        self.last = -float("inf")
+
+    def __call__(self, report, force: bool = False) -> None:
+        now = time.perf_counter()
+        if not force and now - self.last < self.every_s and report.env_steps < self.total:
+            return
+        self.last = now
+        elapsed = now - self.t0
+        speed = report.env_steps / elapsed if elapsed > 0 else 0.0
+        left = (self.total - report.env_steps) / speed if speed > 0 else float("nan")
+        m = report.metrics
+        # The paper's score (minus the final distance to the goal) where the env has a goal.
+        score = f"| score {m['score/best_so_far']:7.2f} " if "score/best_so_far" in m else ""
+        print(
+            f"it {report.iteration:5d} | steps {report.env_steps:>9,}/{self.total:,} "
+            f"({100 * report.env_steps / self.total:5.1f}%) | best {m['return/best_so_far']:8.2f} "
+            f"{score}| archive {int(m['archive/size']):5d} | {speed:7.0f} steps/s | "
+            f"left {format_duration(left) if left == left else '?'}",
+            file=self.stream or sys.stderr,
+            flush=True,
+        )
+
+
+def table_outcomes(table: dict) -> np.ndarray:
+    """``(n, outcome_dim)``: the outcome columns of an archive table (``algo.archive_table()``)."""
+    return np.stack([v for k, v in table.items() if k.startswith("outcome_")], axis=1)
+
+
+def write_outputs(algo, table: dict, directory: Path) -> list[Path]:
+    """The final archive as a table (outcome, returns, novelty, iteration added) and its
+    coverage map, written into ``directory``.
+
+    Args:
+        algo: the run.
+        table: ``algo.archive_table()``.
+        directory: where to write ``archive.csv`` and ``coverage.png``.
+    """
+    import pandas as pd
+
+    from qdray.plots import plot_coverage
+
+    directory.mkdir(parents=True, exist_ok=True)
+    csv = directory / "archive.csv"
+    pd.DataFrame(table).to_csv(csv, index=False)
+    outcomes = table_outcomes(table)
+    png = plot_coverage(
+        algo.env_info,
+        outcomes,
+        table["iteration"],
+        directory / "coverage.png",
+        title=f"{algo.cfg.qdrl.variant} seed {algo.cfg.seed}: {len(outcomes)} members, "
+        f"{algo.env_steps:,} steps",
+    )
+    return [csv, png]
+
+
+def log_coverage(tracker, algo, name: str) -> None:
+    """Logs the archive's coverage map now as the artifact ``name`` (a path in the run)."""
+    import tempfile
+
+    from qdray.plots import plot_coverage
+
+    table = algo.archive_table()
+    outcomes = table_outcomes(table)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / Path(name).name
+        plot_coverage(
+            algo.env_info,
+            outcomes,
+            table["iteration"],
+            path,
+            title=f"{algo.cfg.qdrl.variant} seed {algo.cfg.seed}: iteration {algo.iteration}, "
+            f"{algo.env_steps:,} steps",
+        )
+        tracker.log_artifact(path, str(Path(name).parent))
+
+
+def log_episode(tracker, algo, table: dict) -> None:
+    """Logs ``episode.gif``: the episode of the archive member whose final outcome is nearest the
+    goal, rendered offscreen; a machine without offscreen OpenGL gets one line and no picture."""
+    import tempfile
+
+    from qdray.render import RenderError, render_in_subprocess
+
+    outcomes = table_outcomes(table)
+    best = int(np.argmax(algo.scores(outcomes)))
+    params = algo.parts.get(algo.parts.member_params(best))
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            gif = render_in_subprocess(
+                params,
+                algo.cfg.td3.actor_hidden,
+                Path(tmp) / "episode.gif",
+                seed=algo.cfg.seed,
+                frames=30,
+                max_episode_steps=algo.cfg.env.max_episode_steps or None,
+                title=f"{algo.cfg.qdrl.variant} member {int(table['id'][best])}",
+            )
+        except RenderError as err:
+            print(f"qdray: no episode picture: {err}", file=sys.stderr)
+            return
+        tracker.log_artifact(gif)
+
+
+@dataclass
+class RunOptions:
+    """How a run is watched and recorded (the algorithm's settings are in the config)."""
+
+    summary_path: Path | None = None  # also write the summary as JSON here
+    quiet: bool = False  # no progress lines
+    output_dir: Path | None = None  # also write archive.csv and coverage.png here
+    stop_at_goal: bool = False  # end at the first episode that reaches the goal
+    address: str | None = None  # Ray cluster to join (else RAY_ADDRESS, else embedded)
+    tags: dict[str, str] | None = None  # more MLflow tags of the run (a sweep's)
+    on_report: Any = None  # also called with every iteration's report
+
+
+def run_experiment(
+    cfg: ExperimentConfig,
+    options: RunOptions | None = None,
+    resume: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Runs one experiment (or, with ``resume``, a checkpoint's run onwards) and returns its
+    summary. The MLflow run, progress lines, checkpoints and outputs are handled here; the
+    algorithm is :func:`qdray.loop.train`."""
+    import torch
+
+    from qdray.tracking import Tracker
+
+    options = options or RunOptions()
+
+    torch.set_num_threads(cfg.runtime.torch_threads)
+    tracker = Tracker(cfg, tags=options.tags) if cfg.tracking.enabled else None
+    if tracker and resume and resume.get("mlflow_run_id"):
+        run_id = tracker.resume(resume["mlflow_run_id"])
+    else:
+        run_id = tracker.start() if tracker else None
+    run_name = run_id or f"{cfg.qdrl.variant}-seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    checkpoint_dir = (
+        Path(resume["checkpoint_dir"]) if resume else Path(cfg.checkpoint.dir).resolve() / run_name
+    )
+    if tracker and not resume:
+        tracker.set_tag("checkpoint_dir", str(checkpoint_dir))
+
+    with _parts_for(cfg, options.address) as parts:
+        return _train_and_record(cfg, options, parts, tracker, checkpoint_dir, resume)
+
+
+@contextlib.contextmanager
+def _parts_for(cfg: ExperimentConfig, address: str | None):
+    """The run's Ray actors (None for the local backend), released when the run ends; an
+    embedded Ray started here is shut down too."""
+    if cfg.runtime.backend != "ray":
+        yield None
+        return
+    import ray
+
+    from qdray.distributed import RayParts, init_ray
+    from qdray.loop import RunSeeds
+
+    connected = init_ray(address)
+    parts = RayParts(cfg, RunSeeds(cfg.seed))
+    try:
+        yield parts
+    finally:
+        parts.shutdown()
+        if connected:
+            ray.shutdown()
+
+
+def _train_and_record(
+    cfg: ExperimentConfig,
+    options: RunOptions,
+    parts,
+    tracker,
+    checkpoint_dir: Path,
+    resume: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """Trains, with progress lines, MLflow metrics, checkpoints, outputs and the summary."""
+    from qdray.checkpoint import save_checkpoint
+    from qdray.config import to_toml
+    from qdray.loop import QDRL, train
+
+    run_id = tracker.run_id if tracker else None
+    progress = None if options.quiet else Progress(cfg.qdrl.max_env_steps)
+    t0 = time.perf_counter()
+    wall_before = resume["wall_s"] if resume else 0.0
+    algo = QDRL(cfg, parts)
+    if resume:
+        algo.load_state_dict(resume["state"])
+
+    def checkpoint() -> Path:
+        return save_checkpoint(
+            checkpoint_dir,
+            {
+                "config": to_toml(cfg),
+                "mlflow_run_id": run_id,
+                "wall_s": wall_before + time.perf_counter() - t0,
+                "state": algo.state_dict(),
+            },
+        )
+
+    def on_iteration(report) -> bool:
+        if tracker:
+            tracker.log_iteration(report.env_steps, report.metrics, report.iteration)
+        if progress:
+            progress(report)
+        if options.on_report:
+            options.on_report(report)
+        maps = cfg.tracking.coverage_every
+        if tracker and maps and report.iteration % maps == 0 and report.iteration > 0:
+            log_coverage(tracker, algo, f"coverage/iteration_{report.iteration:06d}.png")
+        every = cfg.checkpoint.every
+        if every and report.iteration % every == 0 and report.iteration > 0:
+            checkpoint()
+        return options.stop_at_goal and algo.goal_reached_at is not None
+
+    try:
+        train(algo, cfg.qdrl.max_env_steps, on_iteration)
+    except BaseException as err:
+        if tracker:
+            tracker.finish(
+                None, status="KILLED" if isinstance(err, KeyboardInterrupt) else "FAILED"
+            )
+        if (checkpoint_dir / "checkpoint.pt").exists():
+            print(
+                f"qdray: the run stopped; its last checkpoint is in {checkpoint_dir}: "
+                f"qdray resume {checkpoint_dir}",
+                file=sys.stderr,
+            )
+        raise
+    final = checkpoint()
+    table = algo.archive_table()
+    summary = {
+        "env_steps": algo.env_steps,
+        "best_return": algo.best_return,
+        "goal_reached_at": algo.goal_reached_at,
+        "best_score": algo.best_score if algo.last_scores is not None else None,
+        "steps_to_threshold": algo.threshold_reached_at,
+        "wall_s": round(wall_before + time.perf_counter() - t0, 3),
+        "mlflow_run_id": run_id,
+        "iterations": algo.iteration,
+        "gradient_steps": algo.gradient_steps,
+        "archive_size": len(table["id"]),
+        "variant": cfg.qdrl.variant,
+        "seed": cfg.seed,
+        "checkpoint": str(final),
+    }
+    if options.output_dir is not None or tracker:
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            files = write_outputs(algo, table, options.output_dir or Path(tmp))
+            if tracker:
+                for f in files:
+                    tracker.log_artifact(f)
+    if tracker and cfg.tracking.log_episode and cfg.env.id == "qdray/AntMaze-v0":
+        log_episode(tracker, algo, table)
+    if tracker and cfg.tracking.log_checkpoint:
+        tracker.log_artifact(final, "checkpoint")
+    if tracker:
+        tracker.finish(summary)
+    if options.summary_path is not None:
+        options.summary_path.parent.mkdir(parents=True, exist_ok=True)
+        options.summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def load_resume(run: str) -> tuple[ExperimentConfig, dict[str, Any]]:
+    """The config and the saved state of a run to resume: ``run`` is its checkpoint folder or
+    its MLflow run id (whose tag ``checkpoint_dir`` names the folder)."""
+    from qdray.checkpoint import find_checkpoint, load_checkpoint
+    from qdray.config import load_config_text
+
+    where = Path(run)
+    if not where.exists():  # an MLflow run id: its checkpoint folder is a tag of the run
+        from mlflow.exceptions import MlflowException
+        from mlflow.tracking import MlflowClient
+
+        from qdray.tracking import TrackingError, tracking_uri
+
+        uri = tracking_uri()
+        try:
+            tags = MlflowClient(tracking_uri=uri).get_run(run).data.tags
+        except MlflowException as err:
+            if err.error_code in ("RESOURCE_DOES_NOT_EXIST", "INVALID_PARAMETER_VALUE"):
+                raise ConfigError(
+                    f"{run}: neither a checkpoint folder nor an MLflow run id in {uri}"
+                ) from None
+            raise TrackingError(f"MLflow tracking store {uri}: {err}") from None
+        where = Path(tags.get("checkpoint_dir", ""))
+    try:
+        path = find_checkpoint(where)
+    except FileNotFoundError as err:
+        raise ConfigError(str(err)) from None
+    saved = load_checkpoint(path)
+    return load_config_text(saved["config"]), {**saved, "checkpoint_dir": str(path.parent)}
