@@ -38,12 +38,14 @@ test-fast: install  ## the tests without the slow ones (those that start Ray or 
 	@$(BIN)/pytest -q -m "not slow" $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test-fast: pytest collected no tests" >&2; exit 1; fi; exit $$rc
 
-lint: install  ## ruff check and format check
-	$(BIN)/ruff check qdray tests
-	$(BIN)/ruff format --check qdray tests
+LINTED = qdray tests analysis
+
+lint: install  ## ruff check and format check (the package, the tests, the notebooks' scripts)
+	$(BIN)/ruff check $(LINTED)
+	$(BIN)/ruff format --check $(LINTED)
 
 format: install  ## ruff format
-	$(BIN)/ruff format qdray tests
+	$(BIN)/ruff format $(LINTED)
 
 bench: install  ## the learner benchmark against Stable-Baselines3 (installs the bench extra)
 	$(BIN)/pip install -q -e ".[bench]"

@@ -25,9 +25,9 @@
 #
 # Parameters, from the environment: `QDRAY_SWEEP` (a sweep id) or else `QDRAY_EXPERIMENT`
 # (comma-separated names; default `qdray-point-maze,qdray-ant-maze`, the ones that exist);
-# `MLFLOW_TRACKING_URI` (default the repository's `mlflow.db`); `QDRAY_ANALYSIS_OUT` (default
-# `analysis/output/`). Writes `figure3.png` and `figure5_<env>.png` (e.g.
-# `figure5_point_maze.png`).
+# `MLFLOW_TRACKING_URI` (default the `mlflow.db` of the working folder or the nearest folder
+# above it, as `qdray run` writes it); `QDRAY_ANALYSIS_OUT` (default `analysis/output/`). Writes
+# `figure3.png` and `figure5_<env>.png` (e.g. `figure5_point_maze.png`).
 
 # %%
 from IPython.display import Image, display

@@ -1,4 +1,5 @@
-"""Per-seed results of the POINT-MAZE variants, from the ``--summary`` files of `make point-maze-seeds`.
+"""Per-seed results of the POINT-MAZE variants, from the ``--summary`` files of
+`make point-maze-seeds`.
 
 Usage: python analysis/point_maze_seeds.py outputs/point_maze > results.md
        python analysis/point_maze_seeds.py --regions outputs/point_maze   (where the archives and
@@ -15,9 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
-VARIANTS = ["qd-td3", "d-td3-pareto", "d-td3", "q-td3-pareto", "q-td3"]
-PAPER = {"qd-td3": "-29 ± 1", "d-td3-pareto": "-35 ± 3", "d-td3": "-111 ± 59",
-         "q-td3-pareto": "-128 ± 0", "q-td3": "-128 ± 0"}
+from qdray.analysis.paper import PAPER_TABLE1
+from qdray.config import VARIANTS
+
+
+def paper(variant: str) -> str:
+    """The paper's Table 1 entry of ``variant``: ``-29 ± 1``."""
+    mean, std = PAPER_TABLE1[variant][3:]
+    return f"{mean:.0f} ± {std:.0f}"
 
 
 def load(directory: Path) -> dict[str, list[dict]]:
@@ -30,8 +36,8 @@ def load(directory: Path) -> dict[str, list[dict]]:
 
 def table(runs: dict[str, list[dict]]) -> str:
     lines = [
-        "| variant | seeds | goal reached | env steps to the goal, per seed | best return, mean ± std "
-        "| paper (Table 1) | wall s per run, per seed |",
+        "| variant | seeds | goal reached | env steps to the goal, per seed "
+        "| best return, mean ± std | paper (Table 1) | wall s per run, per seed |",
         "|---|---|---|---|---|---|---|",
     ]
     for variant in VARIANTS:
@@ -43,7 +49,7 @@ def table(runs: dict[str, list[dict]]) -> str:
         lines.append(
             f"| {variant} | {len(rs)} | {sum(x is not None for x in reached)}/{len(rs)} | "
             + ", ".join(f"{x:,}" if x is not None else "never" for x in reached)
-            + f" | {best.mean():.1f} ± {best.std():.1f} | {PAPER[variant]} | "
+            + f" | {best.mean():.1f} ± {best.std():.1f} | {paper(variant)} | "
             + ", ".join(f"{r['wall_s']:.0f}" for r in rs)
             + " |"
         )

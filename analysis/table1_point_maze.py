@@ -23,7 +23,8 @@
 # return among the policies of the final archive); `qdray.analysis.table1` explains the choice.
 #
 # Parameters, from the environment: `QDRAY_SWEEP` (a sweep id) or else `QDRAY_EXPERIMENT`
-# (default `qdray-point-maze`); `MLFLOW_TRACKING_URI` (default the repository's `mlflow.db`);
+# (default `qdray-point-maze`); `MLFLOW_TRACKING_URI` (default the
+# `mlflow.db` of the working folder or the nearest one above it, as `qdray run` writes it);
 # `QDRAY_ANALYSIS_OUT` (default `analysis/output/`). Writes `table1.md` and `table1.csv`.
 
 # %%

@@ -24,7 +24,8 @@
 # and the evolutionary methods it quotes from the ME-ES paper) are listed as quoted.
 #
 # Parameters, from the environment: `QDRAY_SWEEP` (a sweep id) or else `QDRAY_EXPERIMENT`
-# (default `qdray-ant-maze`); `MLFLOW_TRACKING_URI` (default the repository's `mlflow.db`);
+# (default `qdray-ant-maze`); `MLFLOW_TRACKING_URI` (default the
+# `mlflow.db` of the working folder or the nearest one above it, as `qdray run` writes it);
 # `QDRAY_ANALYSIS_OUT` (default `analysis/output/`). Writes `table2.md` and `table2.csv`.
 
 # %%

@@ -157,6 +157,7 @@ class RunOptions:
     address: str | None = None  # Ray cluster to join (else RAY_ADDRESS, else embedded)
     tags: dict[str, str] | None = None  # more MLflow tags of the run (a sweep's)
     on_report: Any = None  # also called with every iteration's report
+    tracking_uri: str | None = None  # the MLflow store (default: qdray.tracking.tracking_uri())
 
 
 def run_experiment(
@@ -174,7 +175,9 @@ def run_experiment(
     options = options or RunOptions()
 
     torch.set_num_threads(cfg.runtime.torch_threads)
-    tracker = Tracker(cfg, tags=options.tags) if cfg.tracking.enabled else None
+    tracker = (
+        Tracker(cfg, tags=options.tags, uri=options.tracking_uri) if cfg.tracking.enabled else None
+    )
     if tracker and resume and resume.get("mlflow_run_id"):
         run_id = tracker.resume(resume["mlflow_run_id"])
     else:
@@ -310,9 +313,12 @@ def _train_and_record(
     return summary
 
 
-def load_resume(run: str) -> tuple[ExperimentConfig, dict[str, Any]]:
+def load_resume(
+    run: str, tracking_uri: str | None = None
+) -> tuple[ExperimentConfig, dict[str, Any]]:
     """The config and the saved state of a run to resume: ``run`` is its checkpoint folder or
-    its MLflow run id (whose tag ``checkpoint_dir`` names the folder)."""
+    its MLflow run id (whose tag ``checkpoint_dir`` names the folder) in the store
+    ``tracking_uri`` (default: :func:`qdray.tracking.tracking_uri`)."""
     from qdray.checkpoint import find_checkpoint, load_checkpoint
     from qdray.config import load_config_text
 
@@ -321,9 +327,10 @@ def load_resume(run: str) -> tuple[ExperimentConfig, dict[str, Any]]:
         from mlflow.exceptions import MlflowException
         from mlflow.tracking import MlflowClient
 
-        from qdray.tracking import TrackingError, tracking_uri
+        from qdray.tracking import TrackingError
+        from qdray.tracking import tracking_uri as default_uri
 
-        uri = tracking_uri()
+        uri = tracking_uri or default_uri()
         try:
             tags = MlflowClient(tracking_uri=uri).get_run(run).data.tags
         except MlflowException as err:

@@ -34,7 +34,6 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import os
 import re
 import sys
 import time
@@ -45,6 +44,7 @@ from typing import Any
 import tomllib
 
 from qdray.config import ConfigError, ExperimentConfig, load_config, to_toml, toml_value
+from qdray.tracking import MEMBER_TAG, ROLE_TAG, SWEEP_TAG
 
 SWEEP_KEYS = {
     "name",
@@ -61,9 +61,6 @@ MEMBER_BACKENDS = ("local", "ray")
 # (parameter server, archive, policy workers) share the rest.
 MEMBER_DRIVER_CPUS = 0.25
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-ROLE_TAG = "qdray.role"
-MEMBER_TAG = "qdray.member"
-SWEEP_TAG = "sweep_id"
 REPORT_EVERY_S = 10.0
 
 
@@ -263,12 +260,11 @@ def _run_member(trial_config: dict, members: dict, tracking: str, checkpoint_roo
     from qdray.experiment import RunOptions, load_resume, run_experiment
 
     spec = members[trial_config["member"]]
-    os.environ["MLFLOW_TRACKING_URI"] = tracking
     cfg = load_config_text(spec["config"])
     cfg.checkpoint.dir = checkpoint_root
     resume = None
     if spec["resume_run"]:
-        cfg, resume = load_resume(spec["resume_run"])
+        cfg, resume = load_resume(spec["resume_run"], tracking_uri=tracking)
         cfg.qdrl.max_env_steps = spec["max_env_steps"]
     last = [0.0]
 
@@ -286,7 +282,7 @@ def _run_member(trial_config: dict, members: dict, tracking: str, checkpoint_roo
                 }
             )
 
-    options = RunOptions(quiet=True, tags=spec["tags"], on_report=report)
+    options = RunOptions(quiet=True, tags=spec["tags"], on_report=report, tracking_uri=tracking)
     summary = run_experiment(cfg, options, resume)
     tune.report(
         {

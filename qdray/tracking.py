@@ -20,6 +20,12 @@ from typing import Any
 from qdray import __version__
 from qdray.config import ExperimentConfig, flatten, to_dict, to_toml
 
+#: Tags of a sweep's runs: the sweep's name, the run's role in it ("sweep" for the parent run,
+#: "member"), and a member's key (its config, seed and settings).
+SWEEP_TAG = "sweep_id"
+ROLE_TAG = "qdray.role"
+MEMBER_TAG = "qdray.member"
+
 
 class TrackingError(RuntimeError):
     """The tracking store cannot be used."""
@@ -118,10 +124,12 @@ class Tracker:
     """One MLflow run. ``log_iteration`` buffers; the buffer is flushed every few seconds and at
     the end, so the store is not touched on every iteration."""
 
-    def __init__(self, cfg: ExperimentConfig, tags: dict[str, str] | None = None):
+    def __init__(
+        self, cfg: ExperimentConfig, tags: dict[str, str] | None = None, uri: str | None = None
+    ):
         self.cfg = cfg
         self.extra_tags = tags or {}
-        self.uri = tracking_uri()
+        self.uri = uri or tracking_uri()
         self.run_id: str | None = None
         self._pending: list[Any] = []
         self._last_flush = time.monotonic()

@@ -1,0 +1,104 @@
+"""The paper's tables and figures from qdray's MLflow runs; the library of the notebooks in
+``analysis/``.
+
+Runs are read from an MLflow store (:func:`load_runs`): the runs of one or more experiments, or
+the member runs of one sweep, as a pandas DataFrame, one row a run, with its tags (``variant``,
+``env``, ``seed``, ...) and the last value of each of its metrics (``summary/best_return``,
+``archive/best_return``, ``score/best``, ...). Curves are read from the metric histories
+(:func:`metric_history`, :func:`learning_curves`).
+
+- :func:`table1`: POINT-MAZE ablations (the paper's Table 1), our episode returns next to the
+  paper's.
+- :func:`table2`: ANT-MAZE (the paper's Table 2): final score, sampled steps, steps to -10 and the
+  ratio to QD-TD3 of our runs, with the paper's rows quoted.
+- :func:`figure3`: learning curves, one panel per maze (the paper's Figure 3).
+- :func:`figure5`: coverage maps of each variant from the runs' ``archive.csv`` (Figure 5).
+- :func:`run_notebooks`: executes the notebooks headless (``python -m qdray.analysis
+  run-notebooks``).
+
+The package's modules: :mod:`~qdray.analysis.runs` (reading runs), :mod:`~qdray.analysis.curves`,
+:mod:`~qdray.analysis.tables`, :mod:`~qdray.analysis.figures`, :mod:`~qdray.analysis.paper` (the
+paper's published numbers, written nowhere else) and :mod:`~qdray.analysis.notebooks`. Every
+public name is importable from ``qdray.analysis`` itself (``from qdray import analysis as qa``).
+
+Conventions: mean ± std are over seeds, the std with ``ddof=0`` (:data:`STD_DDOF`); when an
+experiment holds several finished runs of one (env, variant, seed), only the latest counts. The
+members of a sweep over more than seeds (``qdray.member`` = ``qd-td3,seed=0,lr=0.001``) are told
+apart by their setting (``lr=0.001``, :func:`member_setting`): each setting is a row of its own.
+Metric histories are cached per (store, run, metric): runs are expected to be finished.
+"""
+
+from qdray.analysis.curves import first_step_at, learning_curves, mean_curve
+from qdray.analysis.figures import FIGURE3_METRICS, env_slug, figure3, figure5
+from qdray.analysis.notebooks import NOTEBOOKS, run_notebooks
+from qdray.analysis.paper import LABELS, PAPER_SEEDS, PAPER_TABLE1, PAPER_TABLE2
+from qdray.analysis.runs import (
+    ANT_MAZE,
+    DASH,
+    DEFAULT_EXPERIMENTS,
+    ENV_LABELS,
+    POINT_MAZE,
+    REPO,
+    SCORE_METRIC,
+    STD_DDOF,
+    TABLE1_METRIC,
+    THRESHOLD,
+    VARIANTS,
+    AnalysisError,
+    archive_table,
+    default_tracking_uri,
+    describe_source,
+    groups,
+    label,
+    latest_per_seed,
+    load_runs,
+    member_setting,
+    metric_history,
+    output_dir,
+    representative_run,
+    source_from_env,
+)
+from qdray.analysis.tables import Table, table1, table2
+
+__all__ = [
+    "ANT_MAZE",
+    "DASH",
+    "DEFAULT_EXPERIMENTS",
+    "ENV_LABELS",
+    "FIGURE3_METRICS",
+    "LABELS",
+    "NOTEBOOKS",
+    "PAPER_SEEDS",
+    "PAPER_TABLE1",
+    "PAPER_TABLE2",
+    "POINT_MAZE",
+    "REPO",
+    "SCORE_METRIC",
+    "STD_DDOF",
+    "TABLE1_METRIC",
+    "THRESHOLD",
+    "VARIANTS",
+    "AnalysisError",
+    "Table",
+    "archive_table",
+    "default_tracking_uri",
+    "describe_source",
+    "env_slug",
+    "figure3",
+    "figure5",
+    "first_step_at",
+    "groups",
+    "label",
+    "latest_per_seed",
+    "learning_curves",
+    "load_runs",
+    "mean_curve",
+    "member_setting",
+    "metric_history",
+    "output_dir",
+    "representative_run",
+    "run_notebooks",
+    "source_from_env",
+    "table1",
+    "table2",
+]

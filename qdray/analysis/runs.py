@@ -1,0 +1,304 @@
+"""Reading qdray's runs from an MLflow store: which runs (an experiment, several, a sweep), one
+row a run with its tags, settings and last metrics, metric histories, a run's archive table."""
+
+from __future__ import annotations
+
+import functools
+import os
+import tempfile
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from qdray.analysis.paper import LABELS
+from qdray.config import VARIANTS as _VARIANT_KINDS
+from qdray.envs import ANT_MAZE_ID as ANT_MAZE
+from qdray.envs import ENVS
+from qdray.envs import POINT_MAZE_ID as POINT_MAZE
+from qdray.tracking import MEMBER_TAG, ROLE_TAG, SWEEP_TAG
+
+#: The variants in the paper's order (Table 1's rows).
+VARIANTS = tuple(_VARIANT_KINDS)
+ENV_LABELS = {POINT_MAZE: "POINT-MAZE", ANT_MAZE: "ANT-MAZE"}
+DEFAULT_EXPERIMENTS = {POINT_MAZE: "qdray-point-maze", ANT_MAZE: "qdray-ant-maze"}
+
+#: The recorded number that Table 1 reports as the final episode return (see ``table1``).
+TABLE1_METRIC = "archive/best_return"
+#: The score of ANT-MAZE's Table 2 and Figure 3b: minus the smallest final distance to the goal
+#: over the generation.
+SCORE_METRIC = "score/best"
+#: Table 2's "steps to -10" (the environment registry's score threshold).
+THRESHOLD = ENVS[ANT_MAZE].score_threshold
+#: Standard deviations over seeds are population ones (numpy's default).
+STD_DDOF = 0
+
+DASH = "–"
+REPO = Path(__file__).resolve().parents[2]
+
+
+class AnalysisError(RuntimeError):
+    """The runs asked for cannot be analysed (no such experiment, no runs)."""
+
+
+def default_tracking_uri() -> str:
+    """The store the analysis reads: ``MLFLOW_TRACKING_URI`` when set, else the ``mlflow.db`` that
+    ``qdray run`` writes in its working folder, looked for in the working folder and then its
+    parents (a notebook opened in ``analysis/`` finds the repository's). When there is none, the
+    working folder's (as a run started here would write it)."""
+    from qdray.tracking import tracking_uri
+
+    if os.environ.get("MLFLOW_TRACKING_URI"):
+        return tracking_uri()
+    here = Path.cwd().resolve()
+    for folder in (here, *here.parents):
+        if (folder / "mlflow.db").is_file():
+            return f"sqlite:///{folder / 'mlflow.db'}"
+    return tracking_uri()
+
+
+def source_from_env(default_experiment: str | Sequence[str]) -> dict:
+    """The runs a notebook analyses: ``{"sweep": QDRAY_SWEEP}`` when that is set, else
+    ``{"experiment": QDRAY_EXPERIMENT or default_experiment}``; a comma-separated
+    ``QDRAY_EXPERIMENT`` names several experiments."""
+    sweep = os.environ.get("QDRAY_SWEEP", "").strip()
+    if sweep:
+        return {"sweep": sweep}
+    names = os.environ.get("QDRAY_EXPERIMENT", "").strip()
+    if not names:
+        return {"experiment": default_experiment}
+    parts = [n.strip() for n in names.split(",") if n.strip()]
+    return {"experiment": parts[0] if len(parts) == 1 else parts}
+
+
+def output_dir() -> Path:
+    """Where the notebooks write: ``QDRAY_ANALYSIS_OUT``, else ``analysis/output/``."""
+    out = Path(os.environ.get("QDRAY_ANALYSIS_OUT") or REPO / "analysis" / "output")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def describe_source(experiment=None, sweep=None) -> str:
+    if sweep is not None:
+        return f"sweep {sweep!r}"
+    names = [experiment] if isinstance(experiment, str) else list(experiment or [])
+    return "experiment " + ", ".join(repr(n) for n in names)
+
+
+def _client(uri: str):
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(tracking_uri=uri)
+
+
+def _search(client, experiment_ids: list[str], filter_string: str = "") -> list:
+    runs, token = [], None
+    while True:
+        page = client.search_runs(
+            experiment_ids, filter_string=filter_string, max_results=1000, page_token=token
+        )
+        runs.extend(page)
+        token = page.token
+        if not token:
+            return runs
+
+
+_TAGS = {
+    "variant": "variant",
+    "env": "env",
+    "seed": "seed",
+    SWEEP_TAG: "sweep_id",
+    ROLE_TAG: "role",
+    "mlflow.parentRunId": "parent_run_id",
+    MEMBER_TAG: "member",
+    "qdray_version": "qdray_version",
+    "git_commit": "git_commit",
+}
+
+
+def load_runs(
+    experiment: str | Sequence[str] | None = None,
+    sweep: str | None = None,
+    tracking_uri: str | None = None,
+    statuses: Iterable[str] | None = ("FINISHED",),
+) -> pd.DataFrame:
+    """The runs of one or more experiments (by name), or the member runs of a sweep (tag
+    ``sweep_id``; the sweep's parent run is left out), one row a run.
+
+    Columns: ``run_id``, ``run_name``, ``experiment``, ``status``, ``start_time``, the tags
+    ``variant``, ``env``, ``seed`` (an integer), ``sweep_id``, ``role``, ``parent_run_id``,
+    ``qdray_version``, ``git_commit``, ``member`` (a sweep member's key), ``setting`` (see
+    :func:`member_setting`), ``tracking_uri``, the params ``archive_episode`` (which episode gave
+    the archive its returns: ``noisy`` or ``noiseless``) and ``role_assignment`` (how QD-TD3's
+    roles were dealt; ``random`` for runs older than the knob), ``batch_mode`` (``per_actor`` or
+    ``shared``; ``shared`` for runs older than the knob), ``preset`` (``paper``, ``qdray``; none
+    for runs older than presets), and one column per metric holding
+    its last value (``summary/best_return``, ``archive/best_return``, ``score/best``, ...).
+
+    Args:
+        experiment: an experiment name, or several; names that do not exist are skipped as long as
+            one exists.
+        sweep: a sweep id instead (searched in every experiment of the store).
+        tracking_uri: the store; default :func:`default_tracking_uri`.
+        statuses: the run statuses kept (default finished runs only); None keeps every run.
+
+    Raises:
+        AnalysisError: no experiment of that name, or no run of the wanted statuses.
+    """
+    if (experiment is None) == (sweep is None):
+        raise ValueError("load_runs: give an experiment name or a sweep id")
+    uri = tracking_uri or default_tracking_uri()
+    client = _client(uri)
+    what = describe_source(experiment, sweep)
+    experiments = {e.experiment_id: e.name for e in client.search_experiments()}
+    if sweep is not None:
+        found = _search(client, list(experiments), f"tags.{SWEEP_TAG} = '{sweep}'")
+    else:
+        names = [experiment] if isinstance(experiment, str) else list(experiment)
+        ids = [i for i, n in experiments.items() if n in names]
+        if not ids:
+            raise AnalysisError(
+                f"no MLflow experiment named {', '.join(map(repr, names))} in {uri} "
+                f"(experiments there: {', '.join(sorted(experiments.values())) or 'none'})"
+            )
+        found = _search(client, ids)
+    rows = []
+    for run in found:
+        tags = run.data.tags
+        if tags.get(ROLE_TAG) == "sweep":
+            continue
+        row = {
+            "run_id": run.info.run_id,
+            "run_name": run.info.run_name,
+            "experiment": experiments.get(run.info.experiment_id, run.info.experiment_id),
+            "status": run.info.status,
+            "start_time": pd.to_datetime(run.info.start_time, unit="ms"),
+        }
+        row.update({col: tags.get(tag) for tag, col in _TAGS.items()})
+        row["tracking_uri"] = uri
+        row["archive_episode"] = run.data.params.get("rollout.archive_episode")
+        # Runs from before the knob dealt QD-TD3's roles at random.
+        row["role_assignment"] = run.data.params.get("qdrl.role_assignment", "random")
+        # Runs from before per-actor batches shared one batch a step; before presets, none.
+        row["batch_mode"] = run.data.params.get("td3.batch_mode", "shared")
+        row["preset"] = run.data.params.get("preset")
+        row.update(run.data.metrics)
+        rows.append(row)
+    if not rows:
+        raise AnalysisError(f"no runs in {what} of {uri}")
+    runs = pd.DataFrame(rows)
+    if statuses is not None:
+        keep = set(statuses)
+        kept = runs[runs["status"].isin(keep)]
+        if kept.empty:
+            found_statuses = ", ".join(sorted(runs["status"].unique()))
+            raise AnalysisError(
+                f"no {'/'.join(sorted(keep))} runs in {what} of {uri} "
+                f"({len(runs)} runs there: {found_statuses})"
+            )
+        runs = kept
+    runs = runs.copy()
+    runs["seed"] = pd.to_numeric(runs["seed"], errors="coerce").astype("Int64")
+    runs["setting"] = [member_setting(m) for m in runs["member"]]
+    runs = runs.sort_values(["env", "variant", "seed", "start_time"], na_position="last")
+    runs = runs.reset_index(drop=True)
+    runs.attrs["source"] = what
+    runs.attrs["tracking_uri"] = uri
+    return runs
+
+
+def member_setting(member: str | None) -> str:
+    """What sets a sweep member apart besides its config and seed: its key (tag
+    ``qdray.member``, e.g. ``qd-td3,seed=0,lr=0.001``) without the config file's name, the seed and
+    the variant (``lr=0.001``); ``""`` for a run outside a sweep or a sweep over seeds only."""
+    if not isinstance(member, str):
+        return ""
+    parts = [p for p in member.split(",") if "=" in p]
+    return ",".join(p for p in parts if p.split("=", 1)[0] not in ("seed", "variant"))
+
+
+def _with_setting(runs: pd.DataFrame) -> pd.DataFrame:
+    if "setting" in runs:
+        return runs.assign(setting=runs["setting"].fillna(""))
+    return runs.assign(setting="")
+
+
+def latest_per_seed(runs: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:
+    """One run per (env, variant, setting, seed), the latest started; and a note when any were
+    dropped."""
+    runs = _with_setting(runs).sort_values("start_time")
+    key = ["env", "variant", "setting", "seed"]
+    kept = runs.drop_duplicates(key, keep="last")
+    notes = []
+    if len(kept) < len(runs):
+        notes.append(
+            f"{len(runs) - len(kept)} older run(s) of an (env, variant, setting, seed) already "
+            "present were left out; the latest run of each counts."
+        )
+    return kept.sort_values(key), notes
+
+
+def label(variant: str, setting: str = "") -> str:
+    """The paper's name of a variant, with the sweep setting when there is one."""
+    name = LABELS.get(variant, variant)
+    return f"{name} ({setting})" if setting else name
+
+
+def groups(runs: pd.DataFrame, required: Iterable[str] = ()) -> list[tuple[str, str]]:
+    """The (variant, setting) pairs of ``runs`` in the paper's order (then other variants by
+    name; settings by name, none first); each ``required`` variant is there, as ``(variant, "")``
+    when it has no runs."""
+    runs = _with_setting(runs)
+    present = set(zip(runs["variant"], runs["setting"], strict=True))
+    present = {(v, s) for v, s in present if isinstance(v, str)}
+    present |= {(v, "") for v in required if not any(p[0] == v for p in present)}
+    order = {v: i for i, v in enumerate(VARIANTS)}
+    return sorted(present, key=lambda p: (order.get(p[0], len(order)), p[0], p[1]))
+
+
+@functools.lru_cache(maxsize=4096)
+def _history(uri: str, run_id: str, key: str) -> tuple[np.ndarray, np.ndarray]:
+    metrics = _client(uri).get_metric_history(run_id, key)
+    if not metrics:
+        return np.zeros(0), np.zeros(0)
+    # A resumed run may log a step twice: the later value counts.
+    last: dict[int, tuple[int, float]] = {}
+    for m in metrics:
+        if m.step not in last or m.timestamp >= last[m.step][0]:
+            last[m.step] = (m.timestamp, m.value)
+    steps = np.array(sorted(last), dtype=float)
+    return steps, np.array([last[int(s)][1] for s in steps], dtype=float)
+
+
+def metric_history(run: pd.Series | dict, key: str) -> pd.DataFrame:
+    """The history of one metric of one run (a row of :func:`load_runs`): columns ``step``
+    (env steps) and ``value``, sorted by step."""
+    steps, values = _history(run["tracking_uri"], run["run_id"], key)
+    return pd.DataFrame({"step": steps, "value": values})
+
+
+def _metric(runs: pd.DataFrame, key: str) -> pd.Series:
+    return runs[key] if key in runs else pd.Series(np.nan, index=runs.index)
+
+
+def archive_table(run: pd.Series | dict) -> pd.DataFrame | None:
+    """The ``archive.csv`` artifact of a run (a row of :func:`load_runs`), None when it has none."""
+    client = _client(run["tracking_uri"])
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            local = client.download_artifacts(run["run_id"], "archive.csv", tmp)
+        except Exception:
+            return None
+        return pd.read_csv(local)
+
+
+def representative_run(runs: pd.DataFrame, metric: str) -> pd.Series:
+    """The run whose ``metric`` is nearest the median over the runs (the lowest seed on ties or
+    when no run has the metric): the paper shows "the most representative" seed."""
+    runs = runs.sort_values("seed")
+    values = _metric(runs, metric)
+    if values.notna().any():
+        distance = (values - values.median()).abs()
+        return runs.loc[distance.idxmin()]
+    return runs.iloc[0]

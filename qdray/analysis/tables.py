@@ -1,0 +1,348 @@
+"""The paper's tables from qdray's runs: Table 1 (POINT-MAZE ablations) and Table 2
+(ANT-MAZE), each beside the paper's numbers."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+
+from qdray.analysis.curves import first_step_at, learning_curves
+from qdray.analysis.paper import PAPER_SEEDS, PAPER_TABLE1, PAPER_TABLE2
+from qdray.analysis.runs import (
+    ANT_MAZE,
+    DASH,
+    ENV_LABELS,
+    POINT_MAZE,
+    SCORE_METRIC,
+    STD_DDOF,
+    TABLE1_METRIC,
+    THRESHOLD,
+    VARIANTS,
+    _history,
+    _metric,
+    groups,
+    label,
+    latest_per_seed,
+)
+
+
+@dataclass
+class Table:
+    """A table: ``data`` (numbers, written as CSV), ``display`` (formatted, written as Markdown)
+    and notes (written under the Markdown table)."""
+
+    name: str
+    title: str
+    data: pd.DataFrame
+    display: pd.DataFrame
+    notes: list[str] = field(default_factory=list)
+
+    def markdown(self) -> str:
+        cols = list(self.display.columns)
+        lines = [f"**{self.title}**", "", "| " + " | ".join(cols) + " |"]
+        lines.append("|" + "|".join("---" for _ in cols) + "|")
+        for row in self.display.itertuples(index=False):
+            lines.append("| " + " | ".join(str(x) for x in row) + " |")
+        if self.notes:
+            lines.append("")
+            lines.extend(f"- {n}" for n in self.notes)
+        return "\n".join(lines) + "\n"
+
+    def _repr_markdown_(self) -> str:
+        return self.markdown()
+
+    def write(self, directory: str | Path, stem: str | None = None) -> list[Path]:
+        """Writes ``<stem>.md`` and ``<stem>.csv`` into ``directory``; returns their paths."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        stem = stem or self.name
+        md, csv = directory / f"{stem}.md", directory / f"{stem}.csv"
+        md.write_text(self.markdown())
+        self.data.to_csv(csv, index=False)
+        return [md, csv]
+
+
+def _pm(mean: float, std: float, digits: int = 1) -> str:
+    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
+        return DASH
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def _steps(x: float) -> str:
+    """Steps as the paper writes them (6e8, 5.6e5); ∞ for never, – for unknown."""
+    if x is None or math.isnan(x):
+        return DASH
+    if math.isinf(x):
+        return "∞"
+    text = f"{x:.2g}"
+    if "e" not in text:
+        return f"{x:,.0f}"
+    mantissa, exponent = text.split("e")
+    return f"{mantissa}e{int(exponent)}"
+
+
+def _ratio(x: float) -> str:
+    if x is None or math.isnan(x):
+        return DASH
+    return "∞" if math.isinf(x) else f"{x:.3g}"
+
+
+def _tick(flag: bool) -> str:
+    return "✓" if flag else "X"
+
+
+def _env_runs(runs: pd.DataFrame, env: str) -> tuple[pd.DataFrame, list[str]]:
+    notes = []
+    others = sorted(set(runs["env"].dropna()) - {env})
+    if others:
+        notes.append(f"runs of other environments left out: {', '.join(others)}.")
+    picked, dropped = latest_per_seed(runs[runs["env"] == env])
+    return picked, notes + dropped
+
+
+def _mean_std(values: pd.Series) -> tuple[float, float]:
+    v = values.dropna().to_numpy(dtype=float)
+    if not len(v):
+        return math.nan, math.nan
+    return float(v.mean()), float(v.std(ddof=STD_DDOF))
+
+
+def _distinct(runs: pd.DataFrame, column: str) -> list[str]:
+    """The distinct values of a column of :func:`load_runs`, sorted (none if it is missing)."""
+    return sorted(runs.get(column, pd.Series(dtype=object)).dropna().unique())
+
+
+def _archive_episodes(runs: pd.DataFrame) -> str:
+    """Which episodes gave the runs' archives their returns, for a table's notes."""
+    kinds = _distinct(runs, "archive_episode")
+    return " and ".join(f"{k} episodes" for k in kinds) if kinds else "episodes of unknown kind"
+
+
+def _role_assignments(runs: pd.DataFrame) -> str | None:
+    """How the QD-TD3 runs dealt their roles, for a table's notes (None: no QD-TD3 run)."""
+    mine = runs[runs["variant"] == "qd-td3"] if "variant" in runs else runs.iloc[:0]
+    return " and ".join(_distinct(mine, "role_assignment")) or None
+
+
+def table1(
+    runs: pd.DataFrame, metric: str = TABLE1_METRIC, env: str = POINT_MAZE, source: str = ""
+) -> Table:
+    """The paper's Table 1 (POINT-MAZE ablations) with our final episode return.
+
+    "Final episode return" is the last value of ``archive/best_return``: the highest undiscounted
+    return among the archive's members at the end of the run. The paper's Figure 3a plots "the
+    highest return" of the population over training and Table 1 reports where it ends; in the
+    paper every episode is an actor's evaluation episode, whose return goes to the archive with
+    the actor. That is qdray's default too (``rollout.archive_episode = "noisy"``): the episode
+    that feeds the replay buffer, with its correlated action noise, gives the archive the actor's
+    return and outcome. With ``"noiseless"`` a separate noiseless episode does, and the best
+    return of the exploration episodes (``summary/best_return``) may then be no kept policy's:
+    a lucky noisy episode can get past a dead end that no policy gets past. That number is shown
+    as a second column ("any episode") for comparison with the
+    per-seed summaries. A run without ``metric`` falls back to ``summary/best_return`` (noted).
+
+    Args:
+        runs: from :func:`load_runs`.
+        metric: the recorded number used as the final episode return.
+        env: the environment of the table; runs of others are left out (noted).
+        source: what the runs are (for the notes); default the runs' ``attrs["source"]``.
+    """
+    source = source or runs.attrs.get("source", "the runs")
+    picked, notes = _env_runs(runs, env)
+    rows, shown = [], []
+    fallback = 0
+    for variant, setting in groups(picked, required=VARIANTS):
+        mine = picked[(picked["variant"] == variant) & (picked["setting"] == setting)]
+        values = _metric(mine, metric)
+        if metric != "summary/best_return":
+            backup = _metric(mine, "summary/best_return")
+            fallback += int((values.isna() & backup.notna()).sum())
+            values = values.fillna(backup)
+        mean, std = _mean_std(values)
+        any_mean, any_std = _mean_std(_metric(mine, "summary/best_return"))
+        paper = PAPER_TABLE1.get(variant, (None, None, None, math.nan, math.nan))
+        name = label(variant, setting)
+        if mine.empty:
+            notes.append(f"{name}: no runs in {source}.")
+        seeds = ", ".join(str(s) for s in mine["seed"].dropna())
+        rows.append(
+            {
+                "variant": variant,
+                "setting": setting,
+                "algorithm": name,
+                "opt_quality": paper[0],
+                "opt_diversity": paper[1],
+                "pareto_selection": paper[2],
+                "seeds": len(mine),
+                "seed_list": seeds,
+                "return_mean": mean,
+                "return_std": std,
+                "any_episode_return_mean": any_mean,
+                "any_episode_return_std": any_std,
+                "paper_return_mean": paper[3],
+                "paper_return_std": paper[4],
+            }
+        )
+        shown.append(
+            {
+                "Algorithm": name,
+                "Opt. Quality": DASH if paper[0] is None else _tick(paper[0]),
+                "Opt. Diversity": DASH if paper[1] is None else _tick(paper[1]),
+                "Pareto selection": DASH if paper[2] is None else _tick(paper[2]),
+                "Seeds": len(mine) if len(mine) else DASH,
+                "Episode return (± std)": _pm(mean, std),
+                "Any episode (± std)": _pm(any_mean, any_std),
+                "Paper (± std)": _pm(paper[3], paper[4], 0),
+            }
+        )
+    if fallback:
+        notes.append(f"{fallback} run(s) without {metric}: their summary/best_return is used.")
+    budget = _metric(picked, "summary/env_steps").dropna()
+    if len(budget):
+        low, high = budget.min(), budget.max()
+        span = f"{low:,.0f}" if low == high else f"{low:,.0f} to {high:,.0f}"
+        notes.append(f"Env steps a run: {span}.")
+    roles = _role_assignments(picked)
+    if roles:
+        notes.append(f"QD-TD3's roles dealt: {roles} (qdrl.role_assignment).")
+    presets = " and ".join(_distinct(picked, "preset")) or "none (runs older than presets)"
+    modes = " and ".join(_distinct(picked, "batch_mode"))
+    notes.append(f"Preset: {presets}; batches: {modes} (td3.batch_mode).")
+    notes.insert(
+        0,
+        f"{ENV_LABELS.get(env, env)}, {source}. Episode return: the last {metric} (the best "
+        f"undiscounted return in the final archive, {_archive_episodes(picked)}); any episode: "
+        f"summary/best_return (exploration episodes included); mean ± std over seeds "
+        f"(ddof={STD_DDOF}). Paper: Cideron et al. 2020, Table 1.",
+    )
+    return Table(
+        "table1", "Table 1: POINT-MAZE ablations", pd.DataFrame(rows), pd.DataFrame(shown), notes
+    )
+
+
+def table2(
+    runs: pd.DataFrame,
+    env: str = ANT_MAZE,
+    metric: str = SCORE_METRIC,
+    threshold: float = THRESHOLD,
+    source: str = "",
+) -> Table:
+    """The paper's Table 2 (ANT-MAZE): our rows, then the paper's rows quoted.
+
+    For our runs, per variant (QD-TD3 and Q-TD3 always, the other variants when they have runs):
+
+    - final perf.: the last ``score/best`` of each seed (minus the smallest final distance to the
+      goal among the population's episodes of the last iteration), mean ± std over seeds;
+    - sampled steps: ``summary/env_steps``, mean over seeds;
+    - steps to -10: the first env step at which the mean over seeds of the ``score/best`` curves
+      reaches ``threshold`` (the paper: "the number of steps to reach an average performance of
+      -10"); the seeds' curves are put on a common grid by :func:`learning_curves` (each seed's last
+      recorded value at each step, up to the shortest seed's end); ∞ when the mean never gets
+      there. The number of seeds whose own curve gets there is shown too;
+    - ratio to QD-TD3: steps to -10 over our QD-TD3's.
+
+    The paper's rows (source "paper") are copied from its Table 2, their ratio is the paper's (to
+    the paper's QD-TD3).
+    """
+    source = source or runs.attrs.get("source", "the runs")
+    picked, notes = _env_runs(runs, env)
+    curves = learning_curves(picked, metric) if len(picked) else pd.DataFrame()
+    ours = []
+    for variant, setting in groups(picked, required=("qd-td3", "q-td3")):
+        mine = picked[(picked["variant"] == variant) & (picked["setting"] == setting)]
+        name = label(variant, setting)
+        final_mean, final_std = _mean_std(_metric(mine, metric))
+        steps = _metric(mine, "summary/env_steps").fillna(_metric(mine, "env_steps"))
+        sampled = float(steps.mean()) if steps.notna().any() else math.nan
+        curve = (
+            curves[(curves["variant"] == variant) & (curves["setting"] == setting)]
+            if len(curves)
+            else pd.DataFrame(columns=["step", "mean"])
+        )
+        to_threshold = first_step_at(curve, threshold)
+        reaching = 0
+        for r in mine.itertuples():
+            s, v = _history(r.tracking_uri, r.run_id, metric)
+            reaching += bool(len(v) and (v >= threshold).any())
+        if mine.empty:
+            notes.append(f"{name}: no runs in {source}.")
+        elif math.isnan(final_mean):
+            notes.append(f"{name}: its runs carry no {metric} metric.")
+        ours.append(
+            {
+                "algorithm": name,
+                "variant": variant,
+                "setting": setting,
+                "source": "qdray",
+                "seeds": len(mine),
+                "final_mean": final_mean,
+                "final_std": final_std,
+                "sampled_steps": sampled,
+                "steps_to_threshold": to_threshold,
+                "seeds_reaching_threshold": reaching if len(mine) else math.nan,
+            }
+        )
+    qd_rows = [r for r in ours if r["variant"] == "qd-td3"]
+    qd = qd_rows[0]["steps_to_threshold"]
+    if len(qd_rows) > 1:
+        notes.append(f"Ratio to QD-TD3: to {qd_rows[0]['algorithm']}.")
+    for r in ours:
+        r["ratio_to_qd_td3"] = _ratio_of(r["steps_to_threshold"], qd)
+    quoted = [
+        {
+            "algorithm": name,
+            "variant": variant or "",
+            "setting": "",
+            "source": "paper",
+            "seeds": PAPER_SEEDS,
+            "final_mean": mean,
+            "final_std": std,
+            "sampled_steps": sampled,
+            "steps_to_threshold": to,
+            "seeds_reaching_threshold": math.nan,
+            "ratio_to_qd_td3": ratio,
+        }
+        for name, variant, mean, std, sampled, to, ratio in PAPER_TABLE2
+    ]
+    data = pd.DataFrame(ours + quoted)
+    shown = pd.DataFrame(
+        {
+            "Algorithm": [
+                r.algorithm + (" (paper)" if r.source == "paper" else "") for r in data.itertuples()
+            ],
+            "Source": [
+                "quoted from the paper" if s == "paper" else "qdray" for s in data["source"]
+            ],
+            "Seeds": [int(s) if s else DASH for s in data["seeds"]],
+            "Final Perf. (± std)": [
+                _pm(m, s) for m, s in zip(data.final_mean, data.final_std, strict=True)
+            ],
+            "Sampled steps": [_steps(x) for x in data["sampled_steps"]],
+            f"Steps to {threshold:g}": [_steps(x) for x in data["steps_to_threshold"]],
+            f"Seeds reaching {threshold:g}": [
+                DASH if math.isnan(k) else f"{int(k)}/{int(n)}"
+                for k, n in zip(data.seeds_reaching_threshold, data.seeds, strict=True)
+            ],
+            "Ratio to QD-TD3": [_ratio(x) for x in data["ratio_to_qd_td3"]],
+        }
+    )
+    notes.insert(
+        0,
+        f"{ENV_LABELS.get(env, env)}, {source}. Final perf.: the last {metric} (minus the smallest "
+        f"final distance to the goal in the last iteration's population), mean ± std over seeds "
+        f"(ddof={STD_DDOF}). Steps to {threshold:g}: first env step at which the mean over seeds "
+        f"of the {metric} curves reaches {threshold:g}; ∞: never. "
+        "Ratio: to our QD-TD3 for our rows. Rows marked 'quoted from the paper' are "
+        "Cideron et al. 2020, Table 2 (the evolutionary rows are the ME-ES paper's results; "
+        "their ratio is to the paper's QD-TD3).",
+    )
+    return Table("table2", "Table 2: ANT-MAZE", data, shown, notes)
+
+
+def _ratio_of(steps: float, qd_steps: float) -> float:
+    if math.isnan(steps) or math.isnan(qd_steps) or math.isinf(qd_steps) or qd_steps <= 0:
+        return math.nan
+    return math.inf if math.isinf(steps) else steps / qd_steps
