@@ -52,7 +52,7 @@ VARIANTS: dict[str, Variant] = {
 SELECTION_QUALITY = ("discounted", "undiscounted", "final")
 ARCHIVE_EPISODES = ("noisy", "noiseless")
 # The rules that split the selection into two disjoint halves, as the paper does, first; then
-# qdray's extensions, which may give a member both roles (loop._deal_roles).
+# qdray's extensions, which may give a member both roles (selection.deal_roles).
 PARTITION_RULES = ("random", "novelty_half")
 ROLE_ASSIGNMENTS = (*PARTITION_RULES, "by_novelty", "by_score")
 POINT_MAZE_REWARDS = ("distance", "squared")

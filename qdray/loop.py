@@ -21,9 +21,9 @@ import torch
 from qdray.archive import AddStatus, Archive, VisitedCells, novelty
 from qdray.config import ConfigError, ExperimentConfig
 from qdray.envs import ENVS, make_vec
-from qdray.pareto import nondominated_fronts, select_generation
 from qdray.replay import ReplayBuffer
 from qdray.rollout import Episodes, rollout
+from qdray.selection import deal_roles, nondominated_fronts, select_generation, selection_scores
 from qdray.td3 import (
     DIVERSITY,
     QUALITY,
@@ -282,62 +282,6 @@ class Evaluator:
         return transitions, scored, stats
 
 
-def _deal_roles(
-    how: str,
-    chosen: np.ndarray,
-    scores: np.ndarray,
-    roles: np.ndarray,
-    rng: np.random.Generator,
-) -> np.ndarray:
-    """The selected members in the order that gives position ``j`` the member training in role
-    ``roles[j]`` (``qdrl.role_assignment``).
-
-    The paper trains one half of the selection for quality and the other half for diversity, so
-    the rules that are partitions (``PARTITION_RULES``: every selected member trains in exactly
-    one role) are the paper's; which member goes to which half it leaves open:
-
-    - ``"random"``: ``chosen`` as the selection shuffled it;
-    - ``"novelty_half"``: the DIVERSITY positions get the most novel members, the QUALITY
-      positions the rest, in ``chosen``'s order.
-
-    qdray's extensions, not partitions (a member may train in both roles, another in none):
-
-    - ``"by_novelty"``: the DIVERSITY positions get the most novel members, the QUALITY positions
-      members drawn at random from all of the chosen;
-    - ``"by_score"``: each role's positions get the members best at it, quality or novelty; a
-      member best at both trains in both, and a member best at neither is then left out.
-
-    Dealt at random, a member at the edge of the explored region goes to a quality actor half
-    the time, whose gradient takes it back to the reward's dead end, and a diversity actor often
-    starts from a quality-trained policy that heads there (README, "Which member gets which
-    role"). Ties go to the first in ``chosen``'s order.
-
-    Args:
-        how: one of ``ROLE_ASSIGNMENTS``.
-        chosen: ``(n,)`` archive rows.
-        scores: ``(n, 2)`` their (quality, novelty).
-        roles: ``(n,)`` the role of each position.
-        rng: draws the quality actors' members for ``"by_novelty"``.
-    """
-    if how == "random":
-        return chosen
-
-    def best(column: int, count: int) -> np.ndarray:
-        return chosen[np.argsort(-scores[:, column], kind="stable")[:count]]
-
-    dealt = np.empty_like(chosen)
-    quality, diversity = roles == QUALITY, roles == DIVERSITY
-    dealt[diversity] = best(1, int(diversity.sum()))
-    if how == "novelty_half":
-        rest = np.argsort(-scores[:, 1], kind="stable")[int(diversity.sum()) :]
-        dealt[quality] = chosen[np.sort(rest)]
-    elif how == "by_score":
-        dealt[quality] = best(0, int(quality.sum()))
-    else:
-        dealt[quality] = chosen[rng.permutation(len(chosen))[: int(quality.sum())]]
-    return dealt
-
-
 class ArchiveKeeper:
     """The archive and the selection: step 1 of the loop, and the archive's half of step 4. The
     Ray runtime hosts it in the ``ArchiveActor``."""
@@ -352,7 +296,7 @@ class ArchiveKeeper:
         self._busy_s = 0.0  # time spent in select and add since the last stats()
 
     def _scores(self) -> np.ndarray:
-        return np.stack([self.archive.quality, self.archive.member_novelty()], axis=1)
+        return selection_scores(self.archive)
 
     def select(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """N members from the Pareto fronts of (quality, novelty): their params and ids."""
@@ -362,7 +306,7 @@ class ArchiveKeeper:
         roles = _roles_for(self.cfg)
         if len(np.unique(roles)) > 1:  # one role: the dealing changes nothing
             how = self.cfg.qdrl.role_assignment
-            chosen = _deal_roles(how, chosen, scores[chosen], roles, self.rng)
+            chosen = deal_roles(how, chosen, scores[chosen], roles, self.rng)
         out = self.archive.params(chosen), self.archive.ids[chosen].copy()
         self._busy_s += time.perf_counter() - started
         return out

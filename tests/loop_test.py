@@ -7,7 +7,8 @@ import pytest
 
 from qdray.archive import novelty
 from qdray.config import PARTITION_RULES, ROLE_ASSIGNMENTS, load_config
-from qdray.loop import QDRL, _deal_roles, _unique_rows, train
+from qdray.loop import QDRL, _unique_rows, train
+from qdray.selection import deal_roles
 from qdray.td3 import DIVERSITY, QUALITY, BatchedActors
 
 SMOKE = Path(__file__).resolve().parents[1] / "experiments" / "point_maze" / "smoke.toml"
@@ -99,20 +100,12 @@ def test_partition_rules_give_every_selected_member_exactly_one_role(assignment)
     repeated = []
     for _ in range(20):
         chosen = rng.choice(len(scores), size=6, replace=False)  # distinct, as a selection is
-        dealt = _deal_roles(assignment, chosen, scores[chosen], roles, rng)
+        dealt = deal_roles(assignment, chosen, scores[chosen], roles, rng)
         assert dealt.shape == (6,) and set(dealt.tolist()) <= set(chosen.tolist())
         repeated.append(len(set(dealt.tolist())) < 6)
         if assignment in PARTITION_RULES:
             assert sorted(dealt.tolist()) == sorted(chosen.tolist())
     assert any(repeated) == (assignment not in PARTITION_RULES)
-
-
-def test_novelty_half_gives_the_most_novel_half_to_diversity_and_the_rest_to_quality():
-    chosen = np.array([10, 11, 12, 13])
-    scores = np.array([[-5.0, 0.1], [-1.0, 0.9], [-3.0, 0.5], [-2.0, 0.2]])
-    roles = np.array([QUALITY, DIVERSITY, QUALITY, DIVERSITY])
-    dealt = _deal_roles("novelty_half", chosen, scores, roles, np.random.default_rng(0))
-    np.testing.assert_array_equal(dealt, [10, 11, 13, 12])
 
 
 def test_per_actor_batches_give_every_actor_its_own_indices():
@@ -218,25 +211,6 @@ def test_roles_go_to_the_selected_members_by_score_or_at_random(assignment):
     else:
         assert not all(dealt_by_score)
         assert not any(shared)
-
-
-def test_deal_roles_by_hand():
-    chosen = np.array([10, 11, 12, 13])
-    scores = np.array([[-5.0, 0.1], [-1.0, 0.9], [-3.0, 0.5], [-2.0, 0.2]])  # 11 is best at both
-    roles = np.array([QUALITY, DIVERSITY, QUALITY, DIVERSITY])
-    rng = np.random.default_rng(0)
-    np.testing.assert_array_equal(
-        _deal_roles("by_score", chosen, scores, roles, rng), [11, 11, 13, 12]
-    )
-    np.testing.assert_array_equal(_deal_roles("random", chosen, scores, roles, rng), chosen)
-    quality_members = set()
-    for _ in range(30):
-        dealt = _deal_roles("by_novelty", chosen, scores, roles, rng)
-        np.testing.assert_array_equal(dealt[roles == DIVERSITY], [11, 12])
-        quality = dealt[roles == QUALITY]
-        assert len(set(quality)) == 2  # two distinct members, drawn from all four
-        quality_members |= set(quality.tolist())
-    assert quality_members == {10, 11, 12, 13}
 
 
 def test_no_selection_variants_carry_the_generation_on():

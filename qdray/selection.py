@@ -1,12 +1,26 @@
-"""Non-dominated fronts and the selection of a generation from the archive.
+"""Selection: how each generation is picked from the archive and who trains in which role.
 
-Every score column is maximised (for QD-RL: discounted return and novelty). q dominates p when q is
-at least as good in every column and better in one; equal points therefore share a front.
+- :func:`selection_scores`: each member's two criteria, quality (its return) and novelty (the
+  mean squared distance of its final outcome to its k nearest neighbours among the other
+  members, :meth:`qdray.archive.Archive.member_novelty`);
+- :func:`nondominated_fronts` and :func:`select_generation`: N members from the Pareto fronts of
+  those scores, as Appendix B of the paper describes;
+- :func:`deal_roles`: which selected member trains for quality and which for diversity.
+
+Every score column is maximised. q dominates p when q is at least as good in every column and
+better in one; equal points therefore share a front.
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+from qdray.td3 import DIVERSITY, QUALITY
+
+if TYPE_CHECKING:
+    from qdray.archive import Archive
 
 # The general path compares this many candidates at a time, holding at most this many pairs.
 _CANDIDATES_PER_CHUNK = 256
@@ -167,3 +181,64 @@ def select_generation(scores: np.ndarray, n_select: int, rng: np.random.Generato
     repeats, rest = divmod(n_select, n)
     chosen = [np.concatenate(fronts)] * repeats + [_take_by_fronts(fronts, rest, rng)]
     return rng.permutation(np.concatenate(chosen).astype(np.int64))
+
+
+def selection_scores(archive: Archive) -> np.ndarray:
+    """``(n, 2)``: each member's (quality, novelty), the two criteria of the Pareto selection."""
+    return np.stack([archive.quality, archive.member_novelty()], axis=1)
+
+
+def deal_roles(
+    how: str,
+    chosen: np.ndarray,
+    scores: np.ndarray,
+    roles: np.ndarray,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """The selected members in the order that gives position ``j`` the member training in role
+    ``roles[j]`` (``qdrl.role_assignment``).
+
+    The paper trains one half of the selection for quality and the other half for diversity, so
+    the rules that are partitions (``PARTITION_RULES``: every selected member trains in exactly
+    one role) are the paper's; which member goes to which half it leaves open:
+
+    - ``"random"``: ``chosen`` as the selection shuffled it;
+    - ``"novelty_half"``: the DIVERSITY positions get the most novel members, the QUALITY
+      positions the rest, in ``chosen``'s order.
+
+    qdray's extensions, not partitions (a member may train in both roles, another in none):
+
+    - ``"by_novelty"``: the DIVERSITY positions get the most novel members, the QUALITY positions
+      members drawn at random from all of the chosen;
+    - ``"by_score"``: each role's positions get the members best at it, quality or novelty; a
+      member best at both trains in both, and a member best at neither is then left out.
+
+    Dealt at random, a member at the edge of the explored region goes to a quality actor half
+    the time, whose gradient takes it back to the reward's dead end, and a diversity actor often
+    starts from a quality-trained policy that heads there (README, "Which member gets which
+    role"). Ties go to the first in ``chosen``'s order.
+
+    Args:
+        how: one of ``ROLE_ASSIGNMENTS``.
+        chosen: ``(n,)`` archive rows.
+        scores: ``(n, 2)`` their (quality, novelty).
+        roles: ``(n,)`` the role of each position.
+        rng: draws the quality actors' members for ``"by_novelty"``.
+    """
+    if how == "random":
+        return chosen
+
+    def best(column: int, count: int) -> np.ndarray:
+        return chosen[np.argsort(-scores[:, column], kind="stable")[:count]]
+
+    dealt = np.empty_like(chosen)
+    quality, diversity = roles == QUALITY, roles == DIVERSITY
+    dealt[diversity] = best(1, int(diversity.sum()))
+    if how == "novelty_half":
+        rest = np.argsort(-scores[:, 1], kind="stable")[int(diversity.sum()) :]
+        dealt[quality] = chosen[np.sort(rest)]
+    elif how == "by_score":
+        dealt[quality] = best(0, int(quality.sum()))
+    else:
+        dealt[quality] = chosen[rng.permutation(len(chosen))[: int(quality.sum())]]
+    return dealt

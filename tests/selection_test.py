@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from qdray.pareto import nondominated_fronts, select_generation
+from qdray.selection import deal_roles, nondominated_fronts, select_generation
+from qdray.td3 import DIVERSITY, QUALITY
 
 
 def brute_fronts(scores):
@@ -48,11 +49,11 @@ def test_fronts_match_brute_force_with_ties(m, seed):
 
 
 def test_general_path_chunks(monkeypatch):
-    import qdray.pareto
+    import qdray.selection
 
     # Chunks of 7 candidates against fronts in chunks of 2 rows: same fronts as the brute force.
-    monkeypatch.setattr(qdray.pareto, "_CANDIDATES_PER_CHUNK", 7)
-    monkeypatch.setattr(qdray.pareto, "_PAIRS_PER_CHUNK", 14)
+    monkeypatch.setattr(qdray.selection, "_CANDIDATES_PER_CHUNK", 7)
+    monkeypatch.setattr(qdray.selection, "_PAIRS_PER_CHUNK", 14)
     scores = np.random.default_rng(9).integers(0, 4, size=(80, 3)).astype(float)
     assert as_lists(nondominated_fronts(scores)) == brute_fronts(scores)
 
@@ -114,3 +115,30 @@ def test_select_is_deterministic_and_shuffled():
     orders = [select_generation(chain, 4, np.random.default_rng(s)).tolist() for s in range(10)]
     assert all(sorted(order) == [0, 1, 2, 3] for order in orders)
     assert len({order[0] for order in orders}) > 1
+
+
+def test_novelty_half_gives_the_most_novel_half_to_diversity_and_the_rest_to_quality():
+    chosen = np.array([10, 11, 12, 13])
+    scores = np.array([[-5.0, 0.1], [-1.0, 0.9], [-3.0, 0.5], [-2.0, 0.2]])
+    roles = np.array([QUALITY, DIVERSITY, QUALITY, DIVERSITY])
+    dealt = deal_roles("novelty_half", chosen, scores, roles, np.random.default_rng(0))
+    np.testing.assert_array_equal(dealt, [10, 11, 13, 12])
+
+
+def test_deal_roles_by_hand():
+    chosen = np.array([10, 11, 12, 13])
+    scores = np.array([[-5.0, 0.1], [-1.0, 0.9], [-3.0, 0.5], [-2.0, 0.2]])  # 11 is best at both
+    roles = np.array([QUALITY, DIVERSITY, QUALITY, DIVERSITY])
+    rng = np.random.default_rng(0)
+    np.testing.assert_array_equal(
+        deal_roles("by_score", chosen, scores, roles, rng), [11, 11, 13, 12]
+    )
+    np.testing.assert_array_equal(deal_roles("random", chosen, scores, roles, rng), chosen)
+    quality_members = set()
+    for _ in range(30):
+        dealt = deal_roles("by_novelty", chosen, scores, roles, rng)
+        np.testing.assert_array_equal(dealt[roles == DIVERSITY], [11, 12])
+        quality = dealt[roles == QUALITY]
+        assert len(set(quality)) == 2  # two distinct members, drawn from all four
+        quality_members |= set(quality.tolist())
+    assert quality_members == {10, 11, 12, 13}
