@@ -109,23 +109,23 @@ def _cmd_presets(args: argparse.Namespace) -> int:
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "learner":
-        from qdray.bench import bench_learner
+        from qdray.bench.learner import bench_learner
 
         result = bench_learner(steps=args.steps, baseline=not args.no_baseline, device=args.device)
     elif args.what == "ray":
-        from qdray.bench import bench_ray
+        from qdray.bench.overhead import bench_ray
 
         result = bench_ray(max_env_steps=args.max_env_steps)
     elif args.what == "rollout":
-        from qdray.bench_rollout import bench_rollout
+        from qdray.bench.rollout import bench_rollout
 
         result = bench_rollout(n_envs=args.actors, horizon=args.horizon, repeats=args.repeats)
     elif args.what == "workers":
-        from qdray.bench_cluster import bench_workers
+        from qdray.bench.cluster import bench_workers
 
         result = bench_workers(n_actors=args.actors, horizon=args.horizon, repeats=args.repeats)
     else:
-        from qdray.bench_cluster import bench_iteration, project_budget
+        from qdray.bench.cluster import bench_iteration, project_budget
 
         result = bench_iteration(
             workers=args.workers,

@@ -2,7 +2,7 @@
 
 import pytest
 
-from qdray.bench_cluster import project_budget
+from qdray.bench.cluster import project_budget
 
 ITERATION = {
     "n_actors": 20,

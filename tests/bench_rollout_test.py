@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from qdray.bench_rollout import bench_rollout
+from qdray.bench.rollout import bench_rollout
 
 
 def test_bench_rollout_reports_rates_and_split():

@@ -79,7 +79,7 @@ def test_the_parameter_server_asks_for_a_gpu_when_there_is_one():
 
 
 def test_the_rollout_scaling_benchmark_times_both_worker_counts():
-    from qdray.bench_cluster import bench_workers
+    from qdray.bench.cluster import bench_workers
 
     result = bench_workers(n_actors=4, horizon=20, repeats=1)
     assert result["env_steps"] == 4 * 20
