@@ -5,19 +5,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SMOKE, mlflow_client
 
 from qdray.checkpoint import load_checkpoint, save_checkpoint
 from qdray.cli import main
 
-SMOKE = Path(__file__).resolve().parents[1] / "experiments" / "point_maze" / "smoke.toml"
 LOCAL = ["--local", "--set", "checkpoint.every=2"]
-
-
-@pytest.fixture
-def workdir(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    return tmp_path
 
 
 def test_resumed_run_matches_the_uninterrupted_one(workdir):
@@ -86,9 +79,7 @@ def test_resumed_run_matches_the_uninterrupted_one(workdir):
         a["archive"]["archive"]["outcomes"], b["archive"]["archive"]["outcomes"]
     )
 
-    from mlflow.tracking import MlflowClient
-
-    client = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
+    client = mlflow_client(workdir)
     steps = [m.step for m in client.get_metric_history(part["mlflow_run_id"], "archive/size")]
     assert max(steps) == resumed["env_steps"] and min(steps) < part["env_steps"]
     assert client.get_run(part["mlflow_run_id"]).info.status == "FINISHED"

@@ -4,19 +4,12 @@ import json
 from pathlib import Path
 
 import pytest
+from conftest import SMOKE, mlflow_client, no_offscreen_gl
 
 from qdray.cli import main
 
-SMOKE = Path(__file__).resolve().parents[1] / "experiments" / "point_maze" / "smoke.toml"
 
-
-@pytest.fixture
-def workdir(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    return tmp_path
-
-
+@pytest.mark.slow  # an embedded Ray
 def test_run_logs_to_mlflow_and_writes_the_summary(workdir, capsys):
     rc = main(
         [
@@ -42,9 +35,7 @@ def test_run_logs_to_mlflow_and_writes_the_summary(workdir, capsys):
     assert "done:" in out.out and summary["mlflow_run_id"] in out.out
     assert "it " in out.err  # progress lines
 
-    from mlflow.tracking import MlflowClient
-
-    client = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
+    client = mlflow_client(workdir)
     run = client.get_run(summary["mlflow_run_id"])
     assert run.info.status == "FINISHED"
     assert run.data.params["qdrl.variant"] == "qd-td3"
@@ -107,6 +98,7 @@ def test_unreachable_tracking_store_fails_before_the_run(workdir, monkeypatch, c
     assert not (workdir / "s.json").exists()
 
 
+@pytest.mark.slow  # three runs in subprocesses
 def test_runs_started_together_on_a_fresh_store_all_succeed(tmp_path):
     # MLflow creates and migrates a new sqlite store on first use; runs side by side must not
     # trip over each other doing it.
@@ -130,9 +122,8 @@ def test_runs_started_together_on_a_fresh_store_all_succeed(tmp_path):
     ]
     outputs = [p.communicate(timeout=300)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0, 0], outputs
-    from mlflow.tracking import MlflowClient
 
-    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    client = mlflow_client(tmp_path)
     exp = client.get_experiment_by_name("qdray-smoke")
     assert len(client.search_runs([exp.experiment_id])) == 3
 
@@ -145,11 +136,12 @@ def test_an_ant_maze_run_logs_a_picture_of_its_best_episode(workdir, capsys):
     )
     assert rc == 0
     summary = json.loads((workdir / "s.json").read_text())
-    from mlflow.tracking import MlflowClient
 
-    client = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
+    client = mlflow_client(workdir)
     artifacts = {a.path for a in client.list_artifacts(summary["mlflow_run_id"])}
     # Where offscreen OpenGL is missing the run says so in one line and logs no picture.
     no_gl = "qdray: no episode picture: " in capsys.readouterr().err
     assert ("episode.gif" in artifacts) != no_gl
     assert summary["steps_to_threshold"] is None and -62 < summary["best_score"] < -58
+    if no_gl:
+        no_offscreen_gl("the run logged no episode.gif")

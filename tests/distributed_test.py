@@ -1,10 +1,9 @@
 """QD-RL on Ray: one cluster for the module, the same run as in one process, resources that fit."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import ray
+from conftest import SMOKE
 
 from qdray.config import ConfigError, load_config
 from qdray.distributed import RayParts
@@ -13,8 +12,6 @@ from qdray.loop import QDRL, RunSeeds, train
 
 # Starts a Ray cluster or runs experiments end to end: `make test-fast` skips it.
 pytestmark = pytest.mark.slow
-
-SMOKE = Path(__file__).resolve().parents[1] / "experiments" / "point_maze" / "smoke.toml"
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -1,9 +1,8 @@
 """The loop: every variant runs, the same seed gives the same run, the roles and selection hold."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
+from conftest import SMOKE
 
 from qdray.archive import novelty
 from qdray.config import PARTITION_RULES, ROLE_ASSIGNMENTS, load_config
@@ -11,7 +10,6 @@ from qdray.loop import QDRL, _unique_rows, train
 from qdray.selection import deal_roles
 from qdray.td3 import DIVERSITY, QUALITY, BatchedActors
 
-SMOKE = Path(__file__).resolve().parents[1] / "experiments" / "point_maze" / "smoke.toml"
 VARIANTS = ["qd-td3", "d-td3-pareto", "d-td3", "q-td3-pareto", "q-td3"]
 
 

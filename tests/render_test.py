@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from conftest import no_offscreen_gl
 from PIL import Image
 
 from qdray.render import RenderError, render_in_subprocess
@@ -22,7 +23,7 @@ def test_an_episode_becomes_an_animated_gif(tmp_path):
         )
     except RenderError as err:
         if "no offscreen OpenGL context" in str(err):  # a machine without EGL: nothing to test
-            pytest.skip(str(err))
+            no_offscreen_gl(str(err))
         raise
     image = Image.open(gif)
     assert image.n_frames == 5 and image.size == (64, 64)

@@ -13,22 +13,19 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import struct
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import BIN, ROOT, scrubbed_environ
 
 # Starts a Ray cluster or runs experiments end to end: `make test-fast` skips it.
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
 TABLE1_SWEEP = ROOT / "experiments" / "point_maze" / "table1-quick.toml"
 TABLE2_SWEEP = ROOT / "experiments" / "ant_maze" / "table2-quick.toml"
 
@@ -49,18 +46,10 @@ SEEDS = 2  # both quick sweeps run seeds 0 and 1
 ANT_STEPS = 60_000  # table2-quick.toml's budget (quick.toml's qdrl.max_env_steps)
 MIN_PNG_BYTES = 10_000
 NUMBER_PM = re.compile(r"^-?\d+(\.\d+)? ± \d+(\.\d+)?$")
-# The variables that would point a subprocess at another store, cluster, sweep or output folder.
-SCRUB = (
-    "MLFLOW_TRACKING_URI",
-    "RAY_ADDRESS",
-    "QDRAY_SWEEP",
-    "QDRAY_EXPERIMENT",
-    "QDRAY_ANALYSIS_OUT",
-)
 
 
 def _run(args, cwd: Path, timeout: int) -> subprocess.CompletedProcess:
-    env = {k: v for k, v in os.environ.items() if k not in SCRUB}
+    env = scrubbed_environ()
     return subprocess.run(
         [str(a) for a in args],
         cwd=cwd,

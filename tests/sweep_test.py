@@ -5,21 +5,17 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+from conftest import BIN, SMOKE, mlflow_client, scrubbed_environ
 
 from qdray.config import ConfigError
 from qdray.sweep import load_sweep
 
 # Starts a Ray cluster or runs experiments end to end: `make test-fast` skips it.
 pytestmark = pytest.mark.slow
-
-ROOT = Path(__file__).resolve().parents[1]
-SMOKE = ROOT / "experiments" / "point_maze" / "smoke.toml"
-BIN = Path(sys.executable).parent
 
 
 def write(path: Path, text: str) -> Path:
@@ -107,7 +103,7 @@ def test_bad_sweep_files_are_one_line_errors(tmp_path, text, message):
 
 
 def qdray(*args, cwd, **kwargs):
-    env = {k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI", "RAY_ADDRESS")}
+    env = scrubbed_environ()
     return subprocess.run(
         [BIN / "qdray", *map(str, args)],
         cwd=cwd,
@@ -120,9 +116,8 @@ def qdray(*args, cwd, **kwargs):
 
 
 def store_runs(tmp_path):
-    from mlflow.tracking import MlflowClient
 
-    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    client = mlflow_client(tmp_path)
     exp = client.get_experiment_by_name("qdray-sweep-test")
     return client.search_runs([exp.experiment_id])
 
@@ -205,7 +200,7 @@ def test_an_interrupted_sweep_finishes_only_what_is_missing(tmp_path):
         extra="max_concurrent = 1",
         steps=40_000,
     )
-    env = {k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI", "RAY_ADDRESS")}
+    env = scrubbed_environ()
     first = subprocess.Popen(
         [BIN / "qdray", "sweep", path, "--quiet", "--set", "checkpoint.every=2"],
         cwd=tmp_path,
@@ -291,11 +286,10 @@ def test_members_larger_than_any_node_stop_the_sweep_before_anything_is_written(
 
 
 def test_a_member_stopped_before_its_first_checkpoint_starts_afresh(tmp_path):
-    from mlflow.tracking import MlflowClient
 
     path = sweep_file(tmp_path, grid="seed = [0]")
     # What a member killed in its first iterations leaves: a RUNNING run and no checkpoint.
-    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    client = mlflow_client(tmp_path)
     exp = client.create_experiment("qdray-sweep-test")
     tags = {"sweep_id": "tiny", "qdray.role": "member", "qdray.member": "smoke,seed=0"}
     stale = client.create_run(exp, tags={**tags, "checkpoint_dir": str(tmp_path / "none")})

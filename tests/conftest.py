@@ -1,0 +1,58 @@
+"""What the tests share: the repository's paths and the smoke config, a working folder that no
+store, cluster or sweep from the environment reaches into, an MLflow client of a folder's
+store, and the rule for tests that need offscreen OpenGL."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+#: The console scripts of the environment the tests run in (qdray, ray, mlflow).
+BIN = Path(sys.executable).parent
+#: A QD-TD3 run of a few seconds on POINT-MAZE.
+SMOKE = ROOT / "experiments" / "point_maze" / "smoke.toml"
+#: The variables that would point a run or a subprocess at another store, cluster, sweep or
+#: output folder than the test's own.
+SCRUB = (
+    "MLFLOW_TRACKING_URI",
+    "RAY_ADDRESS",
+    "QDRAY_SWEEP",
+    "QDRAY_EXPERIMENT",
+    "QDRAY_ANALYSIS_OUT",
+)
+#: Set to 1 where offscreen OpenGL must work (a CI machine with EGL): the tests that need it then
+#: fail instead of skipping.
+REQUIRE_OFFSCREEN_GL = "QDRAY_REQUIRE_OFFSCREEN_GL"
+
+
+def scrubbed_environ(**extra: str) -> dict[str, str]:
+    """This process's environment without :data:`SCRUB`, plus ``extra``: for subprocesses."""
+    return {**{k: v for k, v in os.environ.items() if k not in SCRUB}, **extra}
+
+
+def no_offscreen_gl(reason: str) -> None:
+    """Skips the test for want of offscreen OpenGL, or fails it where it is required."""
+    if os.environ.get(REQUIRE_OFFSCREEN_GL) == "1":
+        pytest.fail(f"offscreen OpenGL is required ({REQUIRE_OFFSCREEN_GL}=1): {reason}")
+    pytest.skip(reason)
+
+
+def mlflow_client(folder: Path):
+    """An MlflowClient of the store ``qdray run`` writes in ``folder`` (``mlflow.db``)."""
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(tracking_uri=f"sqlite:///{Path(folder) / 'mlflow.db'}")
+
+
+@pytest.fixture
+def workdir(tmp_path, monkeypatch) -> Path:
+    """A fresh working folder, made current, with :data:`SCRUB` unset: runs started in it log
+    to its own ``mlflow.db`` and start their own Ray."""
+    monkeypatch.chdir(tmp_path)
+    for name in SCRUB:
+        monkeypatch.delenv(name, raising=False)
+    return tmp_path
