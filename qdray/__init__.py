@@ -1,3 +1,8 @@
-from qdray import envs as _envs  # noqa: F401  (registers qdray/PointMaze-v0)
+"""qdray: QD-RL (Cideron et al. 2020) on Ray.
+
+Importing ``qdray`` does nothing but name the version: the gymnasium ids ``qdray/PointMaze-v0``
+and ``qdray/AntMaze-v0`` are registered by ``import qdray.envs`` (which the loop imports), or
+by naming the module in ``gymnasium.make("qdray.envs:qdray/PointMaze-v0")``.
+"""
 
 __version__ = "0.1.0"

@@ -358,8 +358,9 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     _check_choice("env.id", cfg.env.id, ENVS)
     _check_choice("env.reward", cfg.env.reward, POINT_MAZE_REWARDS)
     _check_positive("env.max_episode_steps", cfg.env.max_episode_steps, strict=False)
-    if cfg.env.max_episode_steps and cfg.env.id != "qdray/AntMaze-v0":
-        raise ConfigError(f"env.max_episode_steps: only ANT-MAZE takes it, not {cfg.env.id}")
+    takes = ENVS[cfg.env.id].config_keys
+    if cfg.env.max_episode_steps and "max_episode_steps" not in takes:
+        raise ConfigError(f"env.max_episode_steps: {cfg.env.id} does not take it")
     _check_choice("qdrl.variant", cfg.qdrl.variant, VARIANTS)
     _check_choice("qdrl.selection_quality", cfg.qdrl.selection_quality, SELECTION_QUALITY)
     _check_choice("rollout.archive_episode", cfg.rollout.archive_episode, ARCHIVE_EPISODES)

@@ -301,7 +301,7 @@ def _train_and_record(
             if tracker:
                 for f in files:
                     tracker.log_artifact(f)
-    if tracker and cfg.tracking.log_episode and cfg.env.id == "qdray/AntMaze-v0":
+    if tracker and cfg.tracking.log_episode and algo.env_info.episode_picture:
         log_episode(tracker, algo, table)
     if tracker and cfg.tracking.log_checkpoint:
         tracker.log_artifact(final, "checkpoint")

@@ -238,12 +238,7 @@ class Evaluator:
     def __init__(self, cfg: ExperimentConfig, num_envs: int, seed: np.random.SeedSequence):
         self.cfg = cfg
         self.info = ENVS[cfg.env.id]
-        kwargs: dict = {}
-        if cfg.env.id == "qdray/PointMaze-v0":
-            kwargs["reward_type"] = cfg.env.reward
-        if cfg.env.max_episode_steps:
-            kwargs["max_episode_steps"] = cfg.env.max_episode_steps
-        self.env = make_vec(cfg.env.id, num_envs, **kwargs)
+        self.env = make_vec(cfg.env.id, num_envs, **self.info.make_kwargs(cfg.env))
         self.rng = np.random.default_rng(seed)
 
     def state_dict(self) -> dict:

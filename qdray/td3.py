@@ -351,12 +351,44 @@ class _FusedAdam(torch.optim.Adam):
     Adam's own ``step`` spends about 90 us in Python per call around a 30 us kernel, and the
     POINT-MAZE learner calls it 1.5 times per population step of about 2 ms: calling the kernel
     with the same tensors and hyper-parameters makes a step about 9% faster and changes no number
-    (the tests compare both for every value). The state (``step``, ``exp_avg``, ``exp_avg_sq`` per
-    parameter) is Adam's, so ``state_dict`` and ``load_state_dict`` are Adam's too. Without the
-    kernel (another torch) the step is Adam's.
+    (the tests compare both for every value). The public options were measured against it, one
+    thread, interleaved rounds (README, "The optimiser step"): ``Adam(fused=True)`` takes 1.10x
+    its time per POINT-MAZE population step and 1.07x per ANT-MAZE one, ``Adam(foreach=True)``
+    1.18x and 1.11x. The state (``step``, ``exp_avg``, ``exp_avg_sq`` per parameter) is Adam's, so
+    ``state_dict`` and ``load_state_dict`` are Adam's too.
+
+    The kernel is a private torch API: it is used only when it exists and, tried once on a small
+    tensor, gives what Adam's own fused step gives; otherwise (another torch) the step is Adam's.
     """
 
-    _kernel = getattr(torch, "_fused_adam_", None)
+    _kernel = None
+    _checked = False
+
+    @staticmethod
+    def _find_kernel():
+        return getattr(torch, "_fused_adam_", None)
+
+    @classmethod
+    def _working_kernel(cls):
+        if not cls._checked:
+            cls._checked = True
+            kernel = cls._find_kernel()
+            if kernel is not None:
+                try:
+                    cls._kernel = kernel
+                    ours, theirs = torch.linspace(-1, 1, 5), torch.linspace(-1, 1, 5)
+                    for x, opt in ((ours, cls([ours], 1e-2)), (theirs, None)):
+                        x.requires_grad_(True)
+                        x.grad = torch.linspace(0.5, -0.5, 5)
+                        if opt is None:
+                            torch.optim.Adam([x], lr=1e-2, fused=True).step()
+                        else:
+                            opt.step()
+                    if not torch.equal(ours, theirs):
+                        cls._kernel = None
+                except (RuntimeError, TypeError):  # a torch whose private kernel differs
+                    cls._kernel = None
+        return cls._kernel
 
     def __init__(self, params: list[Tensor], lr: float) -> None:
         super().__init__(params, lr=lr, fused=True)
@@ -364,9 +396,10 @@ class _FusedAdam(torch.optim.Adam):
     @torch.no_grad()
     def step(self, closure=None):  # noqa: D102 (Adam's)
         group = self.param_groups[0]
+        kernel = self._working_kernel()
         if (
             closure is not None
-            or self._kernel is None
+            or kernel is None
             or len(self.param_groups) != 1
             or group["amsgrad"]
             or group["maximize"]
@@ -383,7 +416,7 @@ class _FusedAdam(torch.optim.Adam):
         steps = [state["step"] for state in states]
         torch._foreach_add_(steps, 1)
         beta1, beta2 = group["betas"]
-        self._kernel(
+        kernel(
             params,
             [p.grad for p in params],
             [state["exp_avg"] for state in states],

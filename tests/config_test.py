@@ -100,6 +100,10 @@ def test_overrides_apply_in_order_and_parse_toml_values():
         (["td3.lr=true"], "td3.lr: expected a number"),
         (["qdrl.variant=qd-sac"], "qdrl.variant: 'qd-sac' is not allowed (allowed: qd-td3"),
         (
+            ["env.max_episode_steps=50"],
+            "env.max_episode_steps: qdray/PointMaze-v0 does not take it",
+        ),
+        (
             ["qdrl.n_actors=5"],
             "qdrl.n_actors: qd-td3 splits the population half/half, so N must be even",
         ),

@@ -433,7 +433,20 @@ def test_learner_on_a_gpu_matches_the_cpu(actors):
     cpu.load_state_dict(state_gpu)
 
 
-def test_fused_adam_steps_exactly_as_torch_adam_and_shares_its_state():
+@pytest.mark.parametrize("kernel", ["torch's", "missing", "changed"])
+def test_fused_adam_steps_exactly_as_torch_adam_and_shares_its_state(kernel, monkeypatch):
+    """With torch's private kernel, and with one that is gone or takes other arguments (another
+    torch: the step is then Adam's own), the step and the state are Adam's."""
+
+    def changed(*args, **kwargs):
+        raise TypeError("_fused_adam_() got an unexpected keyword argument")
+
+    monkeypatch.setattr(_FusedAdam, "_checked", False)
+    monkeypatch.setattr(_FusedAdam, "_kernel", None)
+    if kernel != "torch's":
+        found = None if kernel == "missing" else changed
+        monkeypatch.setattr(_FusedAdam, "_find_kernel", staticmethod(lambda: found))
+    assert (_FusedAdam._working_kernel() is not None) == (kernel == "torch's")
     g = _gen(0)
     shapes = [(4, 3, 5), (4, 1, 5), (4, 5, 1)]
     ours = [torch.randn(s, generator=g).requires_grad_() for s in shapes]

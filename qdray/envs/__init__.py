@@ -8,7 +8,7 @@ batched-rollout constructor of every environment.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium
@@ -51,6 +51,10 @@ class EnvInfo:
             (minus the final distance to the goal's centre).
         score_threshold: the score whose first crossing a run reports as
             `threshold_reached_at` (Table 2's "steps to -10"); None where the paper gives none.
+        config_keys: the `env.*` config keys the environment takes, each with the keyword of
+            `make_vec` it sets (a key left at its false default, 0, is not passed); the other
+            `env.*` keys are refused for it when set.
+        episode_picture: a run logs a picture of its best member's episode (`render.py`).
     """
 
     id: str
@@ -63,6 +67,17 @@ class EnvInfo:
     walls: tuple[tuple[float, float, float, float], ...] = ()
     goal: tuple[float, float, float] | None = None
     score_threshold: float | None = None
+    config_keys: dict[str, str] = field(default_factory=dict)
+    episode_picture: bool = False
+
+    def make_kwargs(self, env_config: Any) -> dict[str, Any]:
+        """The `make_vec` keywords that the config's `env` section (`EnvConfig`) sets."""
+        out = {}
+        for key, keyword in self.config_keys.items():
+            value = getattr(env_config, key)
+            if value:
+                out[keyword] = value
+        return out
 
 
 ENVS: dict[str, EnvInfo] = {
@@ -89,6 +104,7 @@ ENVS: dict[str, EnvInfo] = {
             ),
         ),
         goal=(float(point_maze.GOAL[0]), float(point_maze.GOAL[1]), point_maze.GOAL_HALF_SIZE),
+        config_keys={"reward": "reward_type"},
     ),
     ANT_MAZE_ID: EnvInfo(
         id=ANT_MAZE_ID,
@@ -103,6 +119,8 @@ ENVS: dict[str, EnvInfo] = {
         goal=(float(ant_maze.GOAL[0]), float(ant_maze.GOAL[1]), ant_maze.GOAL_HALF_SIZE),
         # Table 2's "steps to -10": the population's best final distance to the goal under 10.
         score_threshold=-10.0,
+        config_keys={"max_episode_steps": "max_episode_steps"},
+        episode_picture=True,
     ),
 }
 
