@@ -112,6 +112,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from qdray.bench.learner import bench_learner
 
         result = bench_learner(steps=args.steps, baseline=not args.no_baseline, device=args.device)
+    elif args.what == "optimiser":
+        from qdray.bench.learner import bench_optimiser
+
+        result = bench_optimiser(rounds=args.repeats or 7)
     elif args.what == "ray":
         from qdray.bench.overhead import bench_ray
 
@@ -119,11 +123,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     elif args.what == "rollout":
         from qdray.bench.rollout import bench_rollout
 
-        result = bench_rollout(n_envs=args.actors, horizon=args.horizon, repeats=args.repeats)
+        result = bench_rollout(n_envs=args.actors, horizon=args.horizon, repeats=args.repeats or 2)
     elif args.what == "workers":
         from qdray.bench.cluster import bench_workers
 
-        result = bench_workers(n_actors=args.actors, horizon=args.horizon, repeats=args.repeats)
+        result = bench_workers(
+            n_actors=args.actors, horizon=args.horizon, repeats=args.repeats or 2
+        )
     else:
         from qdray.bench.cluster import bench_iteration, project_budget
 
@@ -205,10 +211,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser(
         "bench",
-        help="benchmarks: learner (against SB3), ray (overhead), rollout (ANT-MAZE against raw "
+        help="benchmarks: learner (against SB3), optimiser (the fused Adam step against torch's "
+        "public Adams), ray (overhead), rollout (ANT-MAZE against raw "
         "MuJoCo), workers (rollout scaling), iteration (ANT-MAZE cost split and budget projection)",
     )
-    bench.add_argument("what", choices=["learner", "ray", "rollout", "workers", "iteration"])
+    bench.add_argument(
+        "what", choices=["learner", "optimiser", "ray", "rollout", "workers", "iteration"]
+    )
     bench.add_argument("--steps", type=int, default=200, help="gradient steps measured")
     bench.add_argument("--no-baseline", action="store_true", help="skip Stable-Baselines3")
     bench.add_argument(
@@ -219,7 +228,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("--actors", type=int, default=20, help="ANT-MAZE generation size")
     bench.add_argument("--horizon", type=int, default=3000, help="ANT-MAZE episode length")
-    bench.add_argument("--repeats", type=int, default=2, help="timed repeats (best reported)")
+    bench.add_argument(
+        "--repeats",
+        type=int,
+        default=None,
+        help="timed repeats: of rollout and workers (best reported, default 2), of optimiser "
+        "(interleaved rounds, median reported, default 7)",
+    )
     bench.add_argument("--workers", type=int, default=2, help="policy workers of `iteration`")
     bench.add_argument("--iterations", type=int, default=2, help="iterations of `iteration`")
     bench.add_argument(

@@ -97,7 +97,7 @@ class QDRLConfig:
     role_assignment: str = _help(
         "which selected members train in which role when a generation has both (QD-TD3). The "
         "paper's halves are disjoint, and these rules keep them so: 'novelty_half' (the most "
-        "novel half to diversity, the rest to quality; chosen by measurement, see README), "
+        "novel half to diversity, the rest to quality; chosen by measurement, docs/results.md), "
         "'random' (the selection shuffled and dealt). qdray's extensions, where a member may "
         "train in both roles and another in none: 'by_novelty' (diversity gets the most novel, "
         "quality any of the selected at random; the qdray preset), 'by_score' (each role the "
@@ -110,7 +110,7 @@ class QDRLConfig:
         "qdrl.reference_size outcomes of the replay buffer, drawn afresh each update phase, so "
         "that a place visited often is less novel; the qdray preset) or 'visited' (one outcome "
         "per visited cell of side qdrl.visited_cell, from every evaluation episode's steps, "
-        "each cell counted once however often it is visited); see README",
+        "each cell counted once however often it is visited); see docs/design.md",
         default="archive",
     )
     reference_size: int = _help(

@@ -345,107 +345,13 @@ def _soft_update(targets: list[Tensor], sources: list[Tensor], tau: float) -> No
     torch._foreach_lerp_(targets, sources, tau)
 
 
-class _FusedAdam(torch.optim.Adam):
-    """``torch.optim.Adam(fused=True)`` whose step calls the fused kernel directly.
-
-    Adam's own ``step`` spends about 90 us in Python per call around a 30 us kernel, and the
-    POINT-MAZE learner calls it 1.5 times per population step of about 2 ms: calling the kernel
-    with the same tensors and hyper-parameters makes a step about 9% faster and changes no number
-    (the tests compare both for every value). The public options were measured against it, one
-    thread, interleaved rounds (README, "The optimiser step"): ``Adam(fused=True)`` takes 1.10x
-    its time per POINT-MAZE population step and 1.07x per ANT-MAZE one, ``Adam(foreach=True)``
-    1.18x and 1.11x. The state (``step``, ``exp_avg``, ``exp_avg_sq`` per parameter) is Adam's, so
-    ``state_dict`` and ``load_state_dict`` are Adam's too.
-
-    The kernel is a private torch API: it is used only when it exists and, tried once on a small
-    tensor, gives what Adam's own fused step gives; otherwise (another torch) the step is Adam's.
-    """
-
-    _kernel = None
-    _checked = False
-
-    @staticmethod
-    def _find_kernel():
-        return getattr(torch, "_fused_adam_", None)
-
-    @classmethod
-    def _working_kernel(cls):
-        if not cls._checked:
-            cls._checked = True
-            kernel = cls._find_kernel()
-            if kernel is not None:
-                try:
-                    cls._kernel = kernel
-                    ours, theirs = torch.linspace(-1, 1, 5), torch.linspace(-1, 1, 5)
-                    for x, opt in ((ours, cls([ours], 1e-2)), (theirs, None)):
-                        x.requires_grad_(True)
-                        x.grad = torch.linspace(0.5, -0.5, 5)
-                        if opt is None:
-                            torch.optim.Adam([x], lr=1e-2, fused=True).step()
-                        else:
-                            opt.step()
-                    if not torch.equal(ours, theirs):
-                        cls._kernel = None
-                except (RuntimeError, TypeError):  # a torch whose private kernel differs
-                    cls._kernel = None
-        return cls._kernel
-
-    def __init__(self, params: list[Tensor], lr: float) -> None:
-        super().__init__(params, lr=lr, fused=True)
-
-    @torch.no_grad()
-    def step(self, closure=None):  # noqa: D102 (Adam's)
-        group = self.param_groups[0]
-        kernel = self._working_kernel()
-        if (
-            closure is not None
-            or kernel is None
-            or len(self.param_groups) != 1
-            or group["amsgrad"]
-            or group["maximize"]
-            or group["decoupled_weight_decay"]
-        ):
-            return super().step(closure)
-        params = group["params"]
-        states = [self.state[p] for p in params]
-        for p, state in zip(params, states, strict=True):
-            if not state:  # as Adam initialises a fused step's state
-                state["step"] = torch.zeros((), dtype=torch.float32, device=p.device)
-                state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-                state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-        steps = [state["step"] for state in states]
-        torch._foreach_add_(steps, 1)
-        beta1, beta2 = group["betas"]
-        kernel(
-            params,
-            [p.grad for p in params],
-            [state["exp_avg"] for state in states],
-            [state["exp_avg_sq"] for state in states],
-            [],
-            steps,
-            amsgrad=False,
-            lr=group["lr"],
-            beta1=beta1,
-            beta2=beta2,
-            weight_decay=group["weight_decay"],
-            eps=group["eps"],
-            maximize=False,
-            grad_scale=None,
-            found_inf=None,
-        )
-        return None
-
-    def zero_grad(self, set_to_none: bool = True) -> None:  # noqa: D102 (Adam's)
-        if not set_to_none:
-            return super().zero_grad(set_to_none)
-        for group in self.param_groups:
-            for p in group["params"]:
-                p.grad = None
-
-
 def _adam(params: list[Tensor], lr: float) -> torch.optim.Adam:
-    # The fused kernel updates all stacked tensors in one call (CPU support since torch 2.4).
-    return _FusedAdam(params, lr)
+    """torch's fused Adam: one kernel updates all the stacked tensors (CPU support since torch
+    2.4). Measured against the other ways (``qdray bench optimiser``, docs/benchmarks.md): calling
+    torch's private fused kernel directly, without Adam's Python around it, was 5% faster on
+    POINT-MAZE and no faster on ANT-MAZE, so the public API stays; ``foreach`` is 1.22x slower on
+    POINT-MAZE."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
 
 
 def _to_cpu(value: Any) -> Any:

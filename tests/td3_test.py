@@ -14,7 +14,6 @@ from qdray.td3 import (
     BatchedActors,
     PopulationLearner,
     TD3Config,
-    _FusedAdam,
     actor_loss,
     actor_param_dim,
     critic_loss,
@@ -433,44 +432,10 @@ def test_learner_on_a_gpu_matches_the_cpu(actors):
     cpu.load_state_dict(state_gpu)
 
 
-@pytest.mark.parametrize("kernel", ["torch's", "missing", "changed"])
-def test_fused_adam_steps_exactly_as_torch_adam_and_shares_its_state(kernel, monkeypatch):
-    """With torch's private kernel, and with one that is gone or takes other arguments (another
-    torch: the step is then Adam's own), the step and the state are Adam's."""
-
-    def changed(*args, **kwargs):
-        raise TypeError("_fused_adam_() got an unexpected keyword argument")
-
-    monkeypatch.setattr(_FusedAdam, "_checked", False)
-    monkeypatch.setattr(_FusedAdam, "_kernel", None)
-    if kernel != "torch's":
-        found = None if kernel == "missing" else changed
-        monkeypatch.setattr(_FusedAdam, "_find_kernel", staticmethod(lambda: found))
-    assert (_FusedAdam._working_kernel() is not None) == (kernel == "torch's")
-    g = _gen(0)
-    shapes = [(4, 3, 5), (4, 1, 5), (4, 5, 1)]
-    ours = [torch.randn(s, generator=g).requires_grad_() for s in shapes]
-    theirs = [t.detach().clone().requires_grad_() for t in ours]
-    opt_ours, opt_theirs = _FusedAdam(ours, lr=1e-2), torch.optim.Adam(theirs, lr=1e-2, fused=True)
-
-    def steps(n):
-        for _ in range(n):
-            grads = [torch.randn(s, generator=g) for s in shapes]
-            for opt, params in ((opt_ours, ours), (opt_theirs, theirs)):
-                opt.zero_grad(set_to_none=True)
-                assert all(p.grad is None for p in params)
-                for p, grad in zip(params, grads, strict=True):
-                    p.grad = grad.clone()
-                opt.step()
-            for a, b in zip(ours, theirs, strict=True):
-                assert torch.equal(a, b)
-
-    steps(3)
-    # Each loads the other's state and both go on identically.
-    state_ours, state_theirs = opt_ours.state_dict(), opt_theirs.state_dict()
-    opt_ours = _FusedAdam(ours, lr=1e-2)
-    opt_ours.load_state_dict(state_theirs)
-    opt_theirs = torch.optim.Adam(theirs, lr=1e-2, fused=True)
-    opt_theirs.load_state_dict(state_ours)
-    steps(3)
-    assert float(opt_ours.state[ours[0]]["step"]) == 6.0
+def test_the_learners_optimisers_are_torchs_fused_adam():
+    learner = PopulationLearner(TD3Config(), 2, 2, 4, (QUALITY, DIVERSITY), seed=0)
+    roles = np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY])
+    learner.set_generation(init_actor_params(4, 2, 2, (64, 32), _gen(0)), roles)
+    optimisers = [v for v in vars(learner).values() if isinstance(v, torch.optim.Optimizer)]
+    assert len(optimisers) == 2 and all(type(o) is torch.optim.Adam for o in optimisers)
+    assert all(o.defaults["fused"] and o.defaults["lr"] == 3e-4 for o in optimisers)

@@ -22,7 +22,7 @@ def _ant_config(overrides: list[str]):
 
     from qdray.config import load_config
 
-    path = Path(__file__).resolve().parents[1] / ANT_CONFIG
+    path = Path(__file__).resolve().parents[2] / ANT_CONFIG
     return load_config(path, ["tracking.enabled=false", "checkpoint.every=0", *overrides])
 
 

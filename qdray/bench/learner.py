@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from qdray import td3
 from qdray.td3 import (
     DIVERSITY,
     QUALITY,
@@ -231,6 +232,81 @@ def bench_actors(calls: int = 2000, warmup: int = 200) -> dict:
             obs = obs.astype(np.float32)
             seconds = _median_seconds(lambda a=actors, o=obs: a.act(o), calls, warmup)
             results[name] = {"us_per_call": 1e6 * seconds, "n_actors": shape.n_actors}
+        return results
+
+    return _one_thread(run)
+
+
+#: The optimisers ``bench_optimiser`` compares: torch's fused Adam (qdray's), the multi-tensor
+#: ``foreach`` one and the one-tensor-at-a-time loop.
+OPTIMISERS = {
+    "adam_fused": lambda params, lr: torch.optim.Adam(params, lr=lr, fused=True),
+    "adam_foreach": lambda params, lr: torch.optim.Adam(params, lr=lr, foreach=True),
+    "adam_for_loop": lambda params, lr: torch.optim.Adam(params, lr=lr, foreach=False),
+}
+
+
+def _learner_with(shape: Shape, make_optimiser) -> tuple[PopulationLearner, tuple]:
+    """A learner of ``shape`` whose Adams ``make_optimiser`` builds, and a batch of two steps."""
+    default = td3._adam
+    td3._adam = make_optimiser
+    try:
+        cfg = TD3Config(
+            actor_hidden=shape.hidden, critic_hidden=shape.hidden, batch_size=shape.batch_size
+        )
+        learner = PopulationLearner(
+            cfg, shape.obs_dim, shape.action_dim, shape.n_actors, (QUALITY, DIVERSITY), seed=0
+        )
+        # The actors' optimiser is built with each generation.
+        roles = np.repeat([QUALITY, DIVERSITY], shape.n_actors // 2)
+        learner.set_generation(_init_params(shape), roles)
+    finally:
+        td3._adam = default
+    rng = np.random.default_rng(0)
+    lead = (_STEPS_PER_CALL, shape.n_actors, shape.batch_size)
+    batch = (
+        rng.normal(size=(*lead, shape.obs_dim)).astype(np.float32),
+        rng.uniform(-1, 1, (*lead, shape.action_dim)).astype(np.float32),
+        rng.normal(size=lead).astype(np.float32),
+        rng.random(lead).astype(np.float32),
+        rng.normal(size=(*lead, shape.obs_dim)).astype(np.float32),
+        rng.random(lead) < 0.01,
+    )
+    return learner, batch
+
+
+def bench_optimiser(rounds: int = 7, calls: dict[str, int] | None = None) -> dict:
+    """ms per population gradient step (per-actor batches, one thread) with each of
+    :data:`OPTIMISERS`, the optimisers interleaved round by round so that a busy machine slows
+    all of them alike; the median round, and its ratio to qdray's optimiser (``adam_fused``).
+
+    Args:
+        rounds: timed rounds; each times every optimiser once.
+        calls: update calls (of two steps) per round and shape; default 150 on POINT-MAZE, 15 on
+            ANT-MAZE.
+    """
+    calls = {"point_maze": 150, "ant_maze": 15, **(calls or {})}
+
+    def run() -> dict:
+        results = {}
+        for name, shape in SHAPES.items():
+            learners = {k: _learner_with(shape, make) for k, make in OPTIMISERS.items()}
+            times: dict[str, list[float]] = {k: [] for k in OPTIMISERS}
+            for learner, batch in learners.values():
+                for _ in range(3):
+                    learner.update(*batch)
+            for _ in range(rounds):
+                for k, (learner, batch) in learners.items():
+                    start = time.perf_counter()
+                    for _ in range(calls[name]):
+                        learner.update(*batch)
+                    seconds = time.perf_counter() - start
+                    times[k].append(1e3 * seconds / calls[name] / _STEPS_PER_CALL)
+            medians = {k: statistics.median(v) for k, v in times.items()}
+            base = medians["adam_fused"]
+            results[name] = {
+                k: {"ms_per_step": m, "ratio_to_qdray": m / base} for k, m in medians.items()
+            }
         return results
 
     return _one_thread(run)
