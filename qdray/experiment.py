@@ -325,14 +325,13 @@ def load_resume(
     where = Path(run)
     if not where.exists():  # an MLflow run id: its checkpoint folder is a tag of the run
         from mlflow.exceptions import MlflowException
-        from mlflow.tracking import MlflowClient
 
-        from qdray.tracking import TrackingError
+        from qdray.tracking import TrackingError, client_for
         from qdray.tracking import tracking_uri as default_uri
 
         uri = tracking_uri or default_uri()
         try:
-            tags = MlflowClient(tracking_uri=uri).get_run(run).data.tags
+            tags = client_for(uri).get_run(run).data.tags
         except MlflowException as err:
             if err.error_code in ("RESOURCE_DOES_NOT_EXIST", "INVALID_PARAMETER_VALUE"):
                 raise ConfigError(

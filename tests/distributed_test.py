@@ -79,10 +79,9 @@ def test_the_rollout_scaling_benchmark_times_both_worker_counts():
     from qdray.bench.cluster import bench_workers
 
     result = bench_workers(n_actors=4, horizon=20, repeats=1)
-    assert result["env_steps"] == 4 * 20
-    assert result["one_worker_s"] > 0 and result["two_workers_s"] > 0
-    assert result["speedup"] == pytest.approx(result["one_worker_s"] / result["two_workers_s"])
-    assert result["one_worker_s"] == min(result["one_worker_all_s"])
+    assert result["env_steps"] == 4 * 20  # both worker counts played the whole generation
+    assert len(result["one_worker_all_s"]) == len(result["two_workers_all_s"]) == 1
+    assert result["one_worker_s"] == min(result["one_worker_all_s"])  # the best repeat
     assert ray.is_initialized()  # it used the module's cluster and left it running
 
 

@@ -87,9 +87,9 @@ def describe_source(experiment=None, sweep=None) -> str:
 
 
 def _client(uri: str):
-    from mlflow.tracking import MlflowClient
+    from qdray.tracking import client_for
 
-    return MlflowClient(tracking_uri=uri)
+    return client_for(uri)
 
 
 def _search(client, experiment_ids: list[str], filter_string: str = "") -> list:
@@ -284,12 +284,16 @@ def _metric(runs: pd.DataFrame, key: str) -> pd.Series:
 
 def archive_table(run: pd.Series | dict) -> pd.DataFrame | None:
     """The ``archive.csv`` artifact of a run (a row of :func:`load_runs`), None when it has none."""
+    from mlflow.exceptions import MlflowException
+
     client = _client(run["tracking_uri"])
     with tempfile.TemporaryDirectory() as tmp:
         try:
             local = client.download_artifacts(run["run_id"], "archive.csv", tmp)
-        except Exception:
-            return None
+        except MlflowException as err:
+            if err.error_code == "RESOURCE_DOES_NOT_EXIST":  # a run that logged none
+                return None
+            raise
         return pd.read_csv(local)
 
 
