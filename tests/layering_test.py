@@ -1,0 +1,71 @@
+"""qdray's modules depend on each other one way: the core (environments, TD3, replay buffer,
+archive, selection, rollouts, config) -> loop -> distributed -> experiment -> sweep -> cli, with
+tracking used by experiment and sweep only, and analysis and bench beside them. Imports inside
+functions count too."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "qdray"
+CORE = (
+    "archive",
+    "checkpoint",
+    "config",
+    "envs",
+    "plots",
+    "render",
+    "replay",
+    "rollout",
+    "selection",
+    "td3",
+)
+ABOVE_CORE = ("loop", "distributed", "experiment", "sweep", "cli", "tracking", "analysis", "bench")
+#: What each part of the package may not import.
+FORBIDDEN = {
+    **{name: ABOVE_CORE for name in CORE},
+    "loop": ("distributed", "experiment", "sweep", "cli", "tracking", "analysis", "bench"),
+    "distributed": ("experiment", "sweep", "cli", "tracking", "analysis", "bench"),
+    "tracking": ("loop", "distributed", "experiment", "sweep", "cli", "analysis", "bench"),
+    "experiment": ("sweep", "cli", "analysis", "bench"),
+    "sweep": ("cli", "analysis", "bench"),
+    "analysis": ("loop", "distributed", "experiment", "sweep", "cli", "bench"),
+    "bench": ("experiment", "sweep", "cli", "analysis"),
+    "cli": (),  # the top: it may import any part
+}
+
+
+def _part(path: Path) -> str:
+    return path.relative_to(PACKAGE).parts[0].removesuffix(".py")
+
+
+def _qdray_imports(path: Path) -> set[str]:
+    """The parts of qdray that the module at ``path`` imports (``qdray.envs.point_maze``: envs)."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+        elif isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        else:
+            continue
+        for name in names:
+            parts = name.split(".")
+            if parts[0] == "qdray" and len(parts) > 1:
+                found.add(parts[1])
+    return found
+
+
+MODULES = sorted(p for p in PACKAGE.rglob("*.py") if _part(p) in FORBIDDEN)
+
+
+def test_every_part_of_the_package_has_a_rule():
+    parts = {_part(p) for p in PACKAGE.rglob("*.py")} - {"__init__"}
+    assert parts == set(FORBIDDEN)
+
+
+@pytest.mark.parametrize("path", MODULES, ids=lambda p: str(p.relative_to(PACKAGE)))
+def test_imports_go_one_way(path):
+    wrong = _qdray_imports(path) & set(FORBIDDEN[_part(path)])
+    assert not wrong, f"{path.relative_to(PACKAGE)} imports {sorted(wrong)}"
