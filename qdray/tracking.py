@@ -120,6 +120,20 @@ def provenance_tags() -> dict[str, str]:
     return tags
 
 
+@contextlib.contextmanager
+def _fail_fast():
+    """MLflow's HTTP retries off and a short timeout while inside, where the user set neither;
+    the process's environment is as it was afterwards."""
+    defaults = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "10"}
+    added = [k for k in defaults if k not in os.environ]
+    os.environ.update({k: defaults[k] for k in added})
+    try:
+        yield
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
+
+
 class Tracker:
     """One MLflow run. ``log_iteration`` buffers; the buffer is flushed every few seconds and at
     the end, so the store is not touched on every iteration."""
@@ -138,10 +152,12 @@ class Tracker:
         """Checks the store, creates the experiment if needed, starts the run; returns its id."""
         from mlflow.entities import Param
 
-        os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
-        os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
         self.client = client_for(self.uri)
-        exp_id = experiment_id(self.client, self.uri, self.cfg.tracking.experiment)
+        # The first contact fails fast on a store that is not there (no retries, a 10 s
+        # timeout, unless the user set them); later calls keep MLflow's retries, so that a
+        # long run rides out a server's hiccup.
+        with _fail_fast():
+            exp_id = experiment_id(self.client, self.uri, self.cfg.tracking.experiment)
         c = self.cfg
         run_name = c.tracking.run_name or f"{c.qdrl.variant}-seed{c.seed}"
         tags = {

@@ -1,6 +1,7 @@
 """The command line: a run logs to MLflow and writes its summary; bad input writes nothing."""
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -92,10 +93,15 @@ def test_bad_input_is_one_line_and_writes_nothing(workdir, capsys, extra, messag
 
 def test_unreachable_tracking_store_fails_before_the_run(workdir, monkeypatch, capsys):
     monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:9")  # discard port: nothing listens
+    for name in ("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "MLFLOW_HTTP_REQUEST_TIMEOUT"):
+        monkeypatch.delenv(name, raising=False)
     rc = main(["run", str(SMOKE), "--summary", "s.json"])
     assert rc == 2
     assert "cannot be reached" in capsys.readouterr().err
     assert not (workdir / "s.json").exists()
+    # The fail-fast settings of the first contact do not stay in the process's environment.
+    assert "MLFLOW_HTTP_REQUEST_MAX_RETRIES" not in os.environ
+    assert "MLFLOW_HTTP_REQUEST_TIMEOUT" not in os.environ
 
 
 @pytest.mark.slow  # three runs in subprocesses
