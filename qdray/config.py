@@ -41,12 +41,20 @@ class Variant:
     )
 
 
+#: The variants' names (Table 1's rows), written here only.
+QD_TD3, D_TD3_PARETO, D_TD3, Q_TD3_PARETO, Q_TD3 = (
+    "qd-td3",
+    "d-td3-pareto",
+    "d-td3",
+    "q-td3-pareto",
+    "q-td3",
+)
 VARIANTS: dict[str, Variant] = {
-    "qd-td3": Variant(quality_fraction=0.5, pareto=True),
-    "d-td3-pareto": Variant(quality_fraction=0.0, pareto=True),
-    "d-td3": Variant(quality_fraction=0.0, pareto=False),
-    "q-td3-pareto": Variant(quality_fraction=1.0, pareto=True),
-    "q-td3": Variant(quality_fraction=1.0, pareto=False),
+    QD_TD3: Variant(quality_fraction=0.5, pareto=True),
+    D_TD3_PARETO: Variant(quality_fraction=0.0, pareto=True),
+    D_TD3: Variant(quality_fraction=0.0, pareto=False),
+    Q_TD3_PARETO: Variant(quality_fraction=1.0, pareto=True),
+    Q_TD3: Variant(quality_fraction=1.0, pareto=False),
 }
 
 SELECTION_QUALITY = ("discounted", "undiscounted", "final")
@@ -78,7 +86,7 @@ class EnvConfig:
 
 @dataclass
 class QDRLConfig:
-    variant: str = _help("one of " + ", ".join(VARIANTS), default="qd-td3")
+    variant: str = _help("one of " + ", ".join(VARIANTS), default=QD_TD3)
     n_actors: int = _help(
         "population size N (Table 3: 4 for POINT-MAZE, 20 for ANT-MAZE)", default=4
     )

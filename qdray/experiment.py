@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from qdray.config import ConfigError, ExperimentConfig
+from qdray.tracking import CHECKPOINT_TAG
 
 
 def format_duration(seconds: float) -> str:
@@ -187,7 +188,7 @@ def run_experiment(
         Path(resume["checkpoint_dir"]) if resume else Path(cfg.checkpoint.dir).resolve() / run_name
     )
     if tracker and not resume:
-        tracker.set_tag("checkpoint_dir", str(checkpoint_dir))
+        tracker.set_tag(CHECKPOINT_TAG, str(checkpoint_dir))
 
     with _parts_for(cfg, options.address) as parts:
         return _train_and_record(cfg, options, parts, tracker, checkpoint_dir, resume)
@@ -338,7 +339,7 @@ def load_resume(
                     f"{run}: neither a checkpoint folder nor an MLflow run id in {uri}"
                 ) from None
             raise TrackingError(f"MLflow tracking store {uri}: {err}") from None
-        where = Path(tags.get("checkpoint_dir", ""))
+        where = Path(tags.get(CHECKPOINT_TAG, ""))
     try:
         path = find_checkpoint(where)
     except FileNotFoundError as err:

@@ -44,7 +44,7 @@ from typing import Any
 import tomllib
 
 from qdray.config import ConfigError, ExperimentConfig, load_config, to_toml, toml_value
-from qdray.tracking import MEMBER_TAG, ROLE_TAG, SWEEP_TAG
+from qdray.tracking import CHECKPOINT_TAG, MEMBER_TAG, ROLE_TAG, SWEEP_TAG
 
 SWEEP_KEYS = {
     "name",
@@ -312,7 +312,7 @@ def plan(sweep: Sweep, client, experiment_id: str) -> dict[str, str]:
     for m in sweep.members:
         run = runs.get(m.key)
         saved = run is not None and (
-            (Path(run.data.tags.get("checkpoint_dir", "/-")) / CHECKPOINT_FILE).is_file()
+            (Path(run.data.tags.get(CHECKPOINT_TAG, "/-")) / CHECKPOINT_FILE).is_file()
         )
         if run is None:
             out[m.key] = "start"

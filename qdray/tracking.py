@@ -20,11 +20,23 @@ from typing import Any
 from qdray import __version__
 from qdray.config import ExperimentConfig, flatten, to_dict, to_toml
 
+#: The tags of every qdray run: its variant, environment id and seed, where its checkpoints are,
+#: and its provenance (qdray's version, the git commit of the source tree).
+VARIANT_TAG = "variant"
+ENV_TAG = "env"
+SEED_TAG = "seed"
+CHECKPOINT_TAG = "checkpoint_dir"
+VERSION_TAG = "qdray_version"
+COMMIT_TAG = "git_commit"
 #: Tags of a sweep's runs: the sweep's name, the run's role in it ("sweep" for the parent run,
 #: "member"), and a member's key (its config, seed and settings).
 SWEEP_TAG = "sweep_id"
 ROLE_TAG = "qdray.role"
 MEMBER_TAG = "qdray.member"
+#: An experiment tag of the MLflow 3 UI: with this value it opens the experiment on its runs
+#: table (its default for a new experiment is the GenAI view).
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+EXPERIMENT_KIND = "custom_model_development"
 
 
 class TrackingError(RuntimeError):
@@ -97,12 +109,16 @@ def experiment_id(client, uri: str, name: str) -> str:
         except Exception as err:  # any failure to reach the store means the same to the user
             raise TrackingError(f"MLflow tracking store {uri} cannot be reached: {err}") from None
         if exp is not None:
+            if exp.tags.get(EXPERIMENT_KIND_TAG) is None:
+                client.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
             return exp.experiment_id
         location = None
         if uri.startswith("sqlite:///"):
             location = (Path(uri[len("sqlite:///") :]).parent / "mlruns").as_uri()
         try:
-            return client.create_experiment(name, artifact_location=location)
+            return client.create_experiment(
+                name, artifact_location=location, tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND}
+            )
         except Exception:
             # On a tracking server, another run starting at the same time may have made it.
             exp = client.get_experiment_by_name(name)
@@ -114,9 +130,9 @@ def experiment_id(client, uri: str, name: str) -> str:
 def provenance_tags() -> dict[str, str]:
     """The tags every qdray run and sweep carries: the qdray version and, in a git checkout,
     the commit."""
-    tags = {"qdray_version": __version__}
+    tags = {VERSION_TAG: __version__}
     if commit := git_commit():
-        tags["git_commit"] = commit
+        tags[COMMIT_TAG] = commit
     return tags
 
 
@@ -161,9 +177,9 @@ class Tracker:
         c = self.cfg
         run_name = c.tracking.run_name or f"{c.qdrl.variant}-seed{c.seed}"
         tags = {
-            "variant": c.qdrl.variant,
-            "env": c.env.id,
-            "seed": str(c.seed),
+            VARIANT_TAG: c.qdrl.variant,
+            ENV_TAG: c.env.id,
+            SEED_TAG: str(c.seed),
             **provenance_tags(),
             **self.extra_tags,
         }

@@ -10,11 +10,16 @@ from qdray.tracking import TrackingError
 
 def test_an_experiment_runs_from_python_and_is_logged(workdir):
     cfg = load_config(SMOKE, ["runtime.backend=local", "qdrl.max_env_steps=2000"], seed=3)
+    client = mlflow_client(workdir)
+    client.create_experiment(cfg.tracking.experiment)  # as an older qdray made it: no kind
     summary = run_experiment(cfg, RunOptions(quiet=True))
     assert summary["seed"] == 3 and summary["env_steps"] >= 2000
-    run = mlflow_client(workdir).get_run(summary["mlflow_run_id"])
+    run = client.get_run(summary["mlflow_run_id"])
     assert run.info.status == "FINISHED"
     assert run.data.metrics["summary/env_steps"] == summary["env_steps"]
+    # The MLflow 3 UI opens the experiment on its runs table.
+    tags = client.get_experiment(run.info.experiment_id).tags
+    assert tags["mlflow.experimentKind"] == "custom_model_development"
     # Its run id finds its checkpoint again.
     resumed_cfg, state = load_resume(summary["mlflow_run_id"])
     assert resumed_cfg.seed == 3 and state["mlflow_run_id"] == summary["mlflow_run_id"]

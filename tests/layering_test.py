@@ -36,8 +36,24 @@ FORBIDDEN = {
 }
 
 
+#: Libraries the core and the loop never import: they run in process, without a cluster or a
+#: tracking store (and qdray.cli is above them all, FORBIDDEN says).
+SERVICES = ("ray", "mlflow")
+
+
 def _part(path: Path) -> str:
     return path.relative_to(PACKAGE).parts[0].removesuffix(".py")
+
+
+def _top_level_imports(path: Path) -> set[str]:
+    """Every package the module at ``path`` imports (``mlflow.tracking``: mlflow)."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            found.add(node.module.split(".")[0])
+        elif isinstance(node, ast.Import):
+            found |= {a.name.split(".")[0] for a in node.names}
+    return found
 
 
 def _qdray_imports(path: Path) -> set[str]:
@@ -68,4 +84,14 @@ def test_every_part_of_the_package_has_a_rule():
 @pytest.mark.parametrize("path", MODULES, ids=lambda p: str(p.relative_to(PACKAGE)))
 def test_imports_go_one_way(path):
     wrong = _qdray_imports(path) & set(FORBIDDEN[_part(path)])
+    assert not wrong, f"{path.relative_to(PACKAGE)} imports {sorted(wrong)}"
+
+
+@pytest.mark.parametrize(
+    "path",
+    [p for p in MODULES if _part(p) in (*CORE, "loop")],
+    ids=lambda p: str(p.relative_to(PACKAGE)),
+)
+def test_the_core_and_the_loop_need_no_cluster_or_store(path):
+    wrong = _top_level_imports(path) & set(SERVICES)
     assert not wrong, f"{path.relative_to(PACKAGE)} imports {sorted(wrong)}"

@@ -24,6 +24,7 @@ from qdray.analysis.runs import (
     latest_per_seed,
     representative_run,
 )
+from qdray.config import QD_TD3
 
 #: The curve of each maze in Figure 3: the highest return on POINT-MAZE, the score on ANT-MAZE.
 FIGURE3_METRICS = {POINT_MAZE: TABLE1_METRIC, ANT_MAZE: SCORE_METRIC}
@@ -79,7 +80,7 @@ def figure3(
                 c["mean"],
                 color=colour,
                 label=f"{label(variant, setting)} ({int(c['seeds'].iloc[0])} seeds)",
-                zorder=3 if variant == "qd-td3" else 2,  # QD-TD3 on top of curves it ties with
+                zorder=3 if variant == QD_TD3 else 2,  # QD-TD3 on top of curves it ties with
             )
             ax.fill_between(
                 c["step"],

@@ -17,7 +17,16 @@ from qdray.config import VARIANTS as _VARIANT_KINDS
 from qdray.envs import ANT_MAZE_ID as ANT_MAZE
 from qdray.envs import ENVS
 from qdray.envs import POINT_MAZE_ID as POINT_MAZE
-from qdray.tracking import MEMBER_TAG, ROLE_TAG, SWEEP_TAG
+from qdray.tracking import (
+    COMMIT_TAG,
+    ENV_TAG,
+    MEMBER_TAG,
+    ROLE_TAG,
+    SEED_TAG,
+    SWEEP_TAG,
+    VARIANT_TAG,
+    VERSION_TAG,
+)
 
 #: The variants in the paper's order (Table 1's rows).
 VARIANTS = tuple(_VARIANT_KINDS)
@@ -105,15 +114,15 @@ def _search(client, experiment_ids: list[str], filter_string: str = "") -> list:
 
 
 _TAGS = {
-    "variant": "variant",
-    "env": "env",
-    "seed": "seed",
+    VARIANT_TAG: "variant",
+    ENV_TAG: "env",
+    SEED_TAG: "seed",
     SWEEP_TAG: "sweep_id",
     ROLE_TAG: "role",
     "mlflow.parentRunId": "parent_run_id",
     MEMBER_TAG: "member",
-    "qdray_version": "qdray_version",
-    "git_commit": "git_commit",
+    VERSION_TAG: "qdray_version",
+    COMMIT_TAG: "git_commit",
 }
 
 

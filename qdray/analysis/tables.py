@@ -27,6 +27,7 @@ from qdray.analysis.runs import (
     label,
     latest_per_seed,
 )
+from qdray.config import Q_TD3, QD_TD3
 
 
 @dataclass
@@ -123,7 +124,7 @@ def _archive_episodes(runs: pd.DataFrame) -> str:
 
 def _role_assignments(runs: pd.DataFrame) -> str | None:
     """How the QD-TD3 runs dealt their roles, for a table's notes (None: no QD-TD3 run)."""
-    mine = runs[runs["variant"] == "qd-td3"] if "variant" in runs else runs.iloc[:0]
+    mine = runs[runs["variant"] == QD_TD3] if "variant" in runs else runs.iloc[:0]
     return " and ".join(_distinct(mine, "role_assignment")) or None
 
 
@@ -251,7 +252,7 @@ def table2(
     picked, notes = _env_runs(runs, env)
     curves = learning_curves(picked, metric) if len(picked) else pd.DataFrame()
     ours = []
-    for variant, setting in groups(picked, required=("qd-td3", "q-td3")):
+    for variant, setting in groups(picked, required=(QD_TD3, Q_TD3)):
         mine = picked[(picked["variant"] == variant) & (picked["setting"] == setting)]
         name = label(variant, setting)
         final_mean, final_std = _mean_std(_metric(mine, metric))
@@ -285,7 +286,7 @@ def table2(
                 "seeds_reaching_threshold": reaching if len(mine) else math.nan,
             }
         )
-    qd_rows = [r for r in ours if r["variant"] == "qd-td3"]
+    qd_rows = [r for r in ours if r["variant"] == QD_TD3]
     qd = qd_rows[0]["steps_to_threshold"]
     if len(qd_rows) > 1:
         notes.append(f"Ratio to QD-TD3: to {qd_rows[0]['algorithm']}.")
