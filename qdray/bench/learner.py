@@ -67,6 +67,20 @@ def _init_params(shape: Shape) -> np.ndarray:
     return init_actor_params(shape.n_actors, shape.obs_dim, shape.action_dim, shape.hidden, gen)
 
 
+def _random_batch(shape: Shape, lead: tuple[int, ...]) -> tuple[np.ndarray, ...]:
+    """Random (obs, actions, rewards, novelty, next obs, terminated) of leading shape ``lead``, as
+    the learner's ``update`` takes them: built before the clock starts."""
+    rng = np.random.default_rng(0)
+    return (
+        rng.normal(size=(*lead, shape.obs_dim)).astype(np.float32),
+        rng.uniform(-1, 1, (*lead, shape.action_dim)).astype(np.float32),
+        rng.normal(size=lead).astype(np.float32),
+        rng.random(lead).astype(np.float32),
+        rng.normal(size=(*lead, shape.obs_dim)).astype(np.float32),
+        rng.random(lead) < 0.01,
+    )
+
+
 def _ours_ms_per_step(
     shape: Shape, steps: int, warmup: int, device: str = "cpu", batch_mode: str = "per_actor"
 ) -> float:
@@ -88,18 +102,9 @@ def _ours_ms_per_step(
     params = _init_params(shape)
     roles = np.repeat([QUALITY, DIVERSITY], shape.n_actors // 2)
     learner.set_generation(params, roles)
-    rng = np.random.default_rng(0)
     g, b = _STEPS_PER_CALL, shape.batch_size
     # One batch per actor and step (Algorithm 2), or one a step shared by all.
-    lead = (g, shape.n_actors, b) if batch_mode == "per_actor" else (g, b)
-    batch = (
-        rng.normal(size=(*lead, shape.obs_dim)).astype(np.float32),
-        rng.uniform(-1, 1, (*lead, shape.action_dim)).astype(np.float32),
-        rng.normal(size=lead).astype(np.float32),
-        rng.random(lead).astype(np.float32),
-        rng.normal(size=(*lead, shape.obs_dim)).astype(np.float32),
-        rng.random(lead) < 0.01,
-    )
+    batch = _random_batch(shape, (g, shape.n_actors, b) if batch_mode == "per_actor" else (g, b))
     calls, warmup_calls = max(1, steps // g), max(1, warmup // g)
     return 1e3 * _median_seconds(lambda: learner.update(*batch), calls, warmup_calls) / g
 
@@ -262,16 +267,7 @@ def _learner_with(shape: Shape, make_optimiser) -> tuple[PopulationLearner, tupl
         learner.set_generation(_init_params(shape), roles)
     finally:
         td3._adam = default
-    rng = np.random.default_rng(0)
-    lead = (_STEPS_PER_CALL, shape.n_actors, shape.batch_size)
-    batch = (
-        rng.normal(size=(*lead, shape.obs_dim)).astype(np.float32),
-        rng.uniform(-1, 1, (*lead, shape.action_dim)).astype(np.float32),
-        rng.normal(size=lead).astype(np.float32),
-        rng.random(lead).astype(np.float32),
-        rng.normal(size=(*lead, shape.obs_dim)).astype(np.float32),
-        rng.random(lead) < 0.01,
-    )
+    batch = _random_batch(shape, (_STEPS_PER_CALL, shape.n_actors, shape.batch_size))
     return learner, batch
 
 
