@@ -137,6 +137,7 @@ tables: install  ## Tables 1, 2 and the figures from the store's runs (a table w
 MLFLOW_PORT ?= 5000
 MLFLOW_WORKERS ?= 1
 mlflow-ui: install  ## the MLflow UI on this folder's store (mlflow.db, mlruns/) at 127.0.0.1:MLFLOW_PORT
+	@echo "qdray's runs: http://127.0.0.1:$(MLFLOW_PORT)/#/experiments?workflowType=machine_learning"
 	$(BIN)/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db \
 	  --default-artifact-root $(CURDIR)/mlruns --artifacts-destination $(CURDIR)/mlruns \
 	  --host 127.0.0.1 --port $(MLFLOW_PORT) --workers $(MLFLOW_WORKERS)
