@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from qdray.analysis.paper import PAPER_TABLE1
 from qdray.config import VARIANTS
+from qdray.paper import PAPER_TABLE1
 
 
 def paper(variant: str) -> str:

@@ -14,6 +14,7 @@ CORE = (
     "checkpoint",
     "config",
     "envs",
+    "paper",
     "plots",
     "render",
     "replay",

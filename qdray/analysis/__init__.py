@@ -17,7 +17,7 @@ the member runs of one sweep, as a pandas DataFrame, one row a run, with its tag
   run-notebooks``).
 
 The package's modules: :mod:`~qdray.analysis.runs` (reading runs), :mod:`~qdray.analysis.curves`,
-:mod:`~qdray.analysis.tables`, :mod:`~qdray.analysis.figures`, :mod:`~qdray.analysis.paper` (the
+:mod:`~qdray.analysis.tables`, :mod:`~qdray.analysis.figures`, :mod:`~qdray.paper` (the
 paper's published numbers, written nowhere else) and :mod:`~qdray.analysis.notebooks`. Every
 public name is importable from ``qdray.analysis`` itself (``from qdray import analysis as qa``).
 
@@ -31,7 +31,6 @@ Metric histories are cached per (store, run, metric): runs are expected to be fi
 from qdray.analysis.curves import first_step_at, learning_curves, mean_curve
 from qdray.analysis.figures import FIGURE3_METRICS, env_slug, figure3, figure5
 from qdray.analysis.notebooks import NOTEBOOKS, run_notebooks
-from qdray.analysis.paper import LABELS, PAPER_SEEDS, PAPER_TABLE1, PAPER_TABLE2
 from qdray.analysis.runs import (
     ANT_MAZE,
     DASH,
@@ -59,6 +58,7 @@ from qdray.analysis.runs import (
     source_from_env,
 )
 from qdray.analysis.tables import Table, table1, table2
+from qdray.paper import LABELS, PAPER_SEEDS, PAPER_TABLE1, PAPER_TABLE2
 
 __all__ = [
     "ANT_MAZE",

@@ -8,7 +8,6 @@ from pathlib import Path
 import pandas as pd
 
 from qdray.analysis.curves import learning_curves
-from qdray.analysis.paper import LABELS
 from qdray.analysis.runs import (
     ANT_MAZE,
     ENV_LABELS,
@@ -25,6 +24,7 @@ from qdray.analysis.runs import (
     representative_run,
 )
 from qdray.config import QD_TD3
+from qdray.paper import LABELS
 
 #: The curve of each maze in Figure 3: the highest return on POINT-MAZE, the score on ANT-MAZE.
 FIGURE3_METRICS = {POINT_MAZE: TABLE1_METRIC, ANT_MAZE: SCORE_METRIC}

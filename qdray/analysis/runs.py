@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from qdray.analysis.paper import LABELS
 from qdray.config import VARIANTS as _VARIANT_KINDS
 from qdray.envs import ANT_MAZE_ID as ANT_MAZE
 from qdray.envs import ENVS
 from qdray.envs import POINT_MAZE_ID as POINT_MAZE
+from qdray.paper import LABELS
 from qdray.tracking import (
     COMMIT_TAG,
     ENV_TAG,

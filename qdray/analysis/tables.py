@@ -10,7 +10,6 @@ from pathlib import Path
 import pandas as pd
 
 from qdray.analysis.curves import first_step_at, learning_curves
-from qdray.analysis.paper import PAPER_SEEDS, PAPER_TABLE1, PAPER_TABLE2
 from qdray.analysis.runs import (
     ANT_MAZE,
     DASH,
@@ -28,6 +27,7 @@ from qdray.analysis.runs import (
     latest_per_seed,
 )
 from qdray.config import Q_TD3, QD_TD3
+from qdray.paper import PAPER_SEEDS, PAPER_TABLE1, PAPER_TABLE2
 
 
 @dataclass

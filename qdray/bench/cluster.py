@@ -13,7 +13,11 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-PAPER_ENV_STEPS = 600_000_000
+from qdray.config import QD_TD3
+from qdray.paper import PAPER_TABLE2
+
+#: The paper's budget of a QD-TD3 run on ANT-MAZE: Table 2's sampled steps.
+PAPER_ENV_STEPS = int(next(row[4] for row in PAPER_TABLE2 if row[1] == QD_TD3))
 ANT_CONFIG = "experiments/ant_maze/qd-td3.toml"
 
 

@@ -1,7 +1,8 @@
 """The paper's published numbers (Cideron et al. 2020, Tables 1 and 2) and its names of the
-variants: the one place in qdray where they are written (the variants' ids are
-:mod:`qdray.config`'s; Table 2's threshold of -10 is the ANT-MAZE entry of the environment
-registry, which reports when a run crosses it)."""
+variants: the one place in qdray where they are written. The analysis compares runs with them,
+and the budget projection of ``qdray bench iteration`` takes Table 2's sampled steps. The
+variants' ids are :mod:`qdray.config`'s; Table 2's threshold of -10 is the ANT-MAZE entry of the
+environment registry, which reports when a run crosses it."""
 
 from __future__ import annotations
 
