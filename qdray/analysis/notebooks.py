@@ -17,20 +17,21 @@ NOTEBOOKS = ("table1_point_maze", "table2_ant_maze", "figures")
 
 @contextlib.contextmanager
 def _environ(values: dict[str, str | None]):
+    """The environment with ``values`` set (None: unset) while inside, as it was afterwards."""
+
+    def put(settings: dict[str, str | None]) -> None:
+        for k, v in settings.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
     saved = {k: os.environ.get(k) for k in values}
     try:
-        for k, v in values.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        put(values)
         yield
     finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        put(saved)
 
 
 def run_notebooks(

@@ -95,7 +95,10 @@ def describe_source(experiment=None, sweep=None) -> str:
     return "experiment " + ", ".join(repr(n) for n in names)
 
 
+@functools.lru_cache(maxsize=8)
 def _client(uri: str):
+    """One client per store: every metric history of a table reads through it (building a client
+    takes the store's lock)."""
     from qdray.tracking import client_for
 
     return client_for(uri)
