@@ -12,7 +12,7 @@ import pytest
 from conftest import BIN, SMOKE, mlflow_client, scrubbed_environ
 
 from qdray.config import ConfigError
-from qdray.sweep import load_sweep
+from qdray.sweep import load_sweep, plan
 
 # Starts a Ray cluster or runs experiments end to end: `make test-fast` skips it.
 pytestmark = pytest.mark.slow
@@ -188,8 +188,15 @@ def test_a_larger_budget_extends_finished_members_as_if_they_had_run_on(tmp_path
     for key in ("env_steps", "gradient_steps", "iterations", "archive_size", "best_return"):
         assert after.data.metrics[f"summary/{key}"] == pytest.approx(expected[key], rel=1e-6), key
 
-    again = qdray("sweep", path, "--quiet", "--set", "qdrl.max_env_steps=4000", cwd=tmp_path)
-    assert "1 done, 0 to resume, 0 to start" in again.stderr
+    # At the new budget the extended member is done: a rerun would start nothing (the sweep's plan,
+    # asked directly; the first test reruns a whole sweep).
+    client = mlflow_client(tmp_path)
+    exp = client.get_experiment_by_name("qdray-sweep-test")
+    longer_sweep = load_sweep(path, ["qdrl.max_env_steps=4000"])
+    assert plan(longer_sweep, client, exp.experiment_id) == {"smoke,seed=0": "done"}
+    assert plan(load_sweep(path, ["qdrl.max_env_steps=8000"]), client, exp.experiment_id) == {
+        "smoke,seed=0": "extend"
+    }
 
 
 def test_an_interrupted_sweep_finishes_only_what_is_missing(tmp_path):
