@@ -162,6 +162,10 @@ class Tracker:
         self.uri = uri or tracking_uri()
         self.run_id: str | None = None
         self._pending: list[Any] = []
+        # A resumed run: per metric, the last step the run logged before it stopped. The run
+        # plays those steps again from its checkpoint (with the same numbers), and they are not
+        # logged twice.
+        self._logged_until: dict[str, int] = {}
         self._last_flush = time.monotonic()
 
     def start(self) -> str:
@@ -192,12 +196,18 @@ class Tracker:
         return self.run_id
 
     def resume(self, run_id: str) -> str:
-        """Logs into an existing run (a resumed one) from now on."""
+        """Logs into an existing run (a resumed one) from now on. The steps of each metric that
+        the run logged before it stopped (after its last checkpoint, say) are not logged again:
+        a metric keeps one value per step."""
         self.client = client_for(self.uri)
         try:
-            self.client.get_run(run_id)
+            run = self.client.get_run(run_id)
         except Exception as err:
             raise TrackingError(f"MLflow run {run_id} in {self.uri}: {err}") from None
+        self._logged_until = {
+            key: max(m.step for m in self.client.get_metric_history(run_id, key))
+            for key in run.data.metrics
+        }
         self.client.update_run(run_id, status="RUNNING")
         self.run_id = run_id
         return run_id
@@ -209,10 +219,10 @@ class Tracker:
         from mlflow.entities import Metric
 
         now = int(time.time() * 1000)
-        self._pending.append(Metric("iteration", float(iteration), now, env_steps))
-        self._pending.append(Metric("env_steps", float(env_steps), now, env_steps))
-        for key, value in metrics.items():
-            self._pending.append(Metric(key, float(value), now, env_steps))
+        values = {"iteration": float(iteration), "env_steps": float(env_steps), **metrics}
+        for key, value in values.items():
+            if env_steps > self._logged_until.get(key, -1):
+                self._pending.append(Metric(key, float(value), now, env_steps))
         if time.monotonic() - self._last_flush >= self.cfg.tracking.flush_every_s:
             self.flush()
 
@@ -243,10 +253,15 @@ class Tracker:
             from mlflow.entities import Metric
 
             now = int(time.time() * 1000)
+            # At the run's final env step: a run extended to a larger budget (a sweep's) logs its
+            # new summary at a later step, and each summary metric keeps one value per step.
+            step = int(summary.get("env_steps") or 0)
             metrics = [
-                Metric(f"summary/{k}", float(v), now, 0)
+                Metric(f"summary/{k}", float(v), now, step)
                 for k, v in summary.items()
-                if isinstance(v, int | float) and not isinstance(v, bool)
+                if isinstance(v, int | float)
+                and not isinstance(v, bool)
+                and step > self._logged_until.get(f"summary/{k}", -1)
             ]
             if metrics:
                 self.client.log_batch(self.run_id, metrics=metrics)

@@ -102,3 +102,98 @@ def test_a_checkpoint_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
 def test_resume_of_nothing_is_a_clear_error(workdir, capsys):
     assert main(["resume", "no-such-run"]) == 2
     assert "neither a checkpoint folder nor an MLflow run id" in capsys.readouterr().err
+
+
+# The driver killed with SIGKILL after it logged iteration KILL_AT (flushed to the store) and
+# before its next checkpoint: a deterministic point, not a race with a rollout.
+KILL_AT = 5
+_DIE_AFTER_LOGGING = f"""
+import os, signal, sys
+from qdray import tracking
+
+log_iteration = tracking.Tracker.log_iteration
+
+def log_then_die(self, env_steps, metrics, iteration):
+    log_iteration(self, env_steps, metrics, iteration)
+    if iteration == {KILL_AT}:
+        self.flush()
+        os.kill(os.getpid(), signal.SIGKILL)
+
+tracking.Tracker.log_iteration = log_then_die
+from qdray.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+# What differs between two runs of the same seed: the clock and where things were written.
+_NOT_COMPARED = {"wall_s", "mlflow_run_id", "checkpoint"}
+
+
+def _histories(folder: Path, run_id: str) -> dict[str, list[tuple[int, float]]]:
+    client = mlflow_client(folder)
+    keys = client.get_run(run_id).data.metrics
+    return {
+        k: sorted((m.step, m.value) for m in client.get_metric_history(run_id, k)) for k in keys
+    }
+
+
+@pytest.mark.slow
+def test_a_driver_killed_between_checkpoints_resumes_to_the_straight_run(tmp_path):
+    import subprocess
+    import sys
+
+    from conftest import BIN, scrubbed_environ
+
+    run = [str(SMOKE), "--local", "--quiet", "--max-env-steps", "8000", *LOCAL[1:]]
+    env = scrubbed_environ()
+    straight_dir, killed_dir = tmp_path / "straight", tmp_path / "killed"
+    for d in (straight_dir, killed_dir):
+        d.mkdir()
+    straight = subprocess.run(
+        [BIN / "qdray", "run", *run, "--summary", "s.json"],
+        cwd=straight_dir,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert straight.returncode == 0, straight.stderr[-3000:]
+    killed = subprocess.run(
+        [sys.executable, "-c", _DIE_AFTER_LOGGING, "run", *run],
+        cwd=killed_dir,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert killed.returncode == -9, killed.stderr[-3000:]
+    (stopped,) = mlflow_client(killed_dir).search_runs(
+        [mlflow_client(killed_dir).get_experiment_by_name("qdray-smoke").experiment_id]
+    )
+    assert stopped.info.status == "RUNNING"  # nobody ended it
+    # Logged past the checkpoint it will resume from (iteration 4): iteration 5 is played again.
+    assert stopped.data.metrics["iteration"] == KILL_AT
+
+    resumed = subprocess.run(
+        [BIN / "qdray", "resume", stopped.info.run_id, "--quiet", "--summary", "r.json"],
+        cwd=killed_dir,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    a = json.loads((straight_dir / "s.json").read_text())
+    b = json.loads((killed_dir / "r.json").read_text())
+    assert b["mlflow_run_id"] == stopped.info.run_id
+    assert {k: v for k, v in b.items() if k not in _NOT_COMPARED} == {
+        k: v for k, v in a.items() if k not in _NOT_COMPARED
+    }
+
+    ha = _histories(straight_dir, a["mlflow_run_id"])
+    hb = _histories(killed_dir, b["mlflow_run_id"])
+    assert sorted(hb) == sorted(ha)  # the same metrics
+    for key, points in hb.items():
+        steps = [s for s, _ in points]
+        assert len(steps) == len(set(steps)), f"{key}: a step logged twice"
+        assert steps == [s for s, _ in ha[key]], key
+        if not key.startswith(("time/", "summary/wall_s")):
+            assert [v for _, v in points] == pytest.approx([v for _, v in ha[key]]), key
