@@ -10,7 +10,7 @@ SEED ?= 0
 
 .PHONY: help install run smoke test test-fast lint format bench point-maze-seeds ray-start ray-stop submit \
   submit-sweep reproduce-point-maze reproduce-point-maze-quick reproduce-ant-maze \
-  reproduce-ant-maze-quick tables mlflow-ui clean
+  reproduce-ant-maze-quick tables mlflow-ui mlflow-server gpu-check clean
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-28s %s\n", $$1, $$2}'
@@ -62,19 +62,39 @@ ray-start: install  ## start a local Ray head (then: make submit, or ray job sub
 	  --dashboard-host=127.0.0.1 --dashboard-port=$(RAY_DASHBOARD_PORT) --disable-usage-stats \
 	  $(RAY_START_ARGS)
 
-ray-stop: install  ## stop the local Ray head (ray stop: every Ray of this machine, embedded ones and sweeps included)
-	$(BIN)/ray stop
+ray-stop: install  ## stop the Ray head that ray-start started (by its port, RAY_PORT); no other Ray of this machine
+	$(BIN)/qdray ray-stop --port $(RAY_PORT)
 
-submit: install  ## the main job through `ray job submit` to RAY_JOBS (CONFIG=, SEED=)
-	$(BIN)/ray job submit --address $(RAY_JOBS) --working-dir . \
-	  --runtime-env-json '{"env_vars": {"MLFLOW_TRACKING_URI": "sqlite:///$(CURDIR)/mlflow.db"}}' \
-	  -- $(CURDIR)/$(BIN)/python -m qdray.cli run $(CONFIG) --seed $(SEED)
+# Jobs for a Ray cluster (RAY_JOBS, its dashboard's address), the way Ray runs jobs: the entrypoint
+# is `python -m qdray.cli ...` in the cluster's Python, which has qdray's dependencies (an image,
+# a conda env, or RUNTIME_ENV_JSON's "pip"); qdray itself travels in the job's working dir (this
+# checkout, as git would see it: .gitignore'd files stay here). The runs log to TRACKING_URI, a
+# tracking server the cluster reaches: `make mlflow-server` on the head, MLflow's default
+# http://127.0.0.1:5000 there. SUBMIT_ARGS: more flags of the run or sweep.
+TRACKING_URI ?= http://127.0.0.1:$(MLFLOW_PORT)
+RUNTIME_ENV_JSON ?= {"env_vars": {"MLFLOW_TRACKING_URI": "$(TRACKING_URI)"}}
+SUBMIT = $(BIN)/ray job submit --address $(RAY_JOBS) --working-dir . --runtime-env-json '$(RUNTIME_ENV_JSON)' --
+submit: install  ## the main job through `ray job submit` to RAY_JOBS, logged to TRACKING_URI (CONFIG=, SEED=)
+	$(SUBMIT) python -m qdray.cli run $(CONFIG) --seed $(SEED) $(SUBMIT_ARGS)
 
 SWEEP ?= experiments/point_maze/table1-quick.toml
-submit-sweep: install  ## a sweep through `ray job submit` to RAY_JOBS (SWEEP=, default the quick Table 1)
-	$(BIN)/ray job submit --address $(RAY_JOBS) --working-dir . \
-	  --runtime-env-json '{"env_vars": {"MLFLOW_TRACKING_URI": "sqlite:///$(CURDIR)/mlflow.db"}}' \
-	  -- $(CURDIR)/$(BIN)/python -m qdray.cli sweep $(SWEEP) $(SWEEP_ARGS)
+submit-sweep: install  ## a sweep through `ray job submit` to RAY_JOBS, logged to TRACKING_URI (SWEEP=, default the quick Table 1)
+	$(SUBMIT) python -m qdray.cli sweep $(SWEEP) $(SWEEP_ARGS) $(SUBMIT_ARGS)
+
+# The GPU learner, measured: one script for a machine with a CUDA GPU and 16 cores (about 8
+# minutes), with torch's CUDA build (make install TORCH_SPEC=torch, or the machine's own). It
+# runs the CPU-against-CUDA learner equality test, the learner benchmark on CUDA (both network
+# shapes, both batch modes) and a few ANT-MAZE QD-TD3 iterations with the parameter server on the
+# GPU and 15 policy workers, with the paper's budget projected from them onto 16 cores; the JSON
+# and the test's output go to GPU_OUT.
+GPU_OUT ?= outputs/gpu-check
+gpu-check: install  ## on a CUDA machine: learner equality, learner speed, an ANT-MAZE run with the learner on the GPU (GPU_OUT=)
+	@mkdir -p $(GPU_OUT)
+	$(BIN)/python -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 'gpu-check: torch sees no CUDA GPU')"
+	QDRAY_REQUIRE_GPU=1 $(BIN)/pytest -q -p no:cacheprovider tests/td3_test.py -k gpu 2>&1 | tee $(GPU_OUT)/equality.txt
+	$(BIN)/qdray bench learner --device cuda --no-baseline | tee $(GPU_OUT)/learner.json
+	$(BIN)/qdray bench iteration --workers 15 --actors 20 --iterations 4 --cores 16 \
+	  --set runtime.device=cuda | tee $(GPU_OUT)/iteration.json
 
 # The paper's tables and figures: a sweep (its runs go to MLflow: MLFLOW_TRACKING_URI, else
 # mlflow.db here), then the notebooks on that sweep's runs, written to analysis/output/ (the
@@ -136,11 +156,17 @@ tables: install  ## Tables 1, 2 and the figures from the store's runs (a table w
 
 MLFLOW_PORT ?= 5000
 MLFLOW_WORKERS ?= 1
+MLFLOW_HOST ?= 127.0.0.1
+MLFLOW_STORE = --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --artifacts-destination $(CURDIR)/mlruns
 mlflow-ui: install  ## the MLflow UI on this folder's store (mlflow.db, mlruns/) at 127.0.0.1:MLFLOW_PORT
 	@echo "qdray's runs: http://127.0.0.1:$(MLFLOW_PORT)/#/experiments?workflowType=machine_learning"
-	$(BIN)/mlflow ui --backend-store-uri sqlite:///$(CURDIR)/mlflow.db \
-	  --default-artifact-root $(CURDIR)/mlruns --artifacts-destination $(CURDIR)/mlruns \
+	$(BIN)/mlflow ui $(MLFLOW_STORE) --default-artifact-root $(CURDIR)/mlruns \
 	  --host 127.0.0.1 --port $(MLFLOW_PORT) --workers $(MLFLOW_WORKERS)
+
+mlflow-server: install  ## a tracking server for a cluster's runs (this folder's store; MLFLOW_HOST=127.0.0.1: on a head, its jobs reach it; 0.0.0.0 only on a network you trust)
+	@echo "runs log to http://$(MLFLOW_HOST):$(MLFLOW_PORT) (TRACKING_URI for make submit); the UI: http://$(MLFLOW_HOST):$(MLFLOW_PORT)/#/experiments?workflowType=machine_learning"
+	$(BIN)/mlflow server $(MLFLOW_STORE) --serve-artifacts \
+	  --host $(MLFLOW_HOST) --port $(MLFLOW_PORT) --workers $(MLFLOW_WORKERS)
 
 SEEDS ?= 0 1 2 3 4
 VARIANTS ?= qd-td3 d-td3-pareto d-td3 q-td3-pareto q-td3

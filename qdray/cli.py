@@ -11,6 +11,7 @@ from typing import Any
 
 from qdray.config import PRESETS, ConfigError, describe_keys, load_config, toml_value
 from qdray.experiment import RunOptions, format_duration, load_resume, run_experiment
+from qdray.loop import PartDied
 from qdray.tracking import TrackingError
 
 
@@ -90,6 +91,18 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0 if summary["failed"] == 0 else 1
 
 
+def _cmd_ray_stop(args: argparse.Namespace) -> int:
+    from qdray.distributed.head import stop_head
+
+    n = stop_head(args.port)
+    print(
+        f"qdray: stopped the Ray head on port {args.port} ({n} processes)"
+        if n
+        else f"qdray: no Ray head on port {args.port}"
+    )
+    return 0
+
+
 def _cmd_keys(args: argparse.Namespace) -> int:
     for key, default, text in describe_keys():
         print(f"{key:32s} {default:20s} {text}")
@@ -119,7 +132,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     elif args.what == "ray":
         from qdray.bench.overhead import bench_ray
 
-        result = bench_ray(max_env_steps=args.max_env_steps)
+        result = bench_ray(max_env_steps=args.max_env_steps or 40_000)
     elif args.what == "rollout":
         from qdray.bench.rollout import bench_rollout
 
@@ -130,6 +143,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         result = bench_workers(
             n_actors=args.actors, horizon=args.horizon, repeats=args.repeats or 2
         )
+    elif args.what == "nodes":
+        from qdray.bench.cluster import bench_nodes
+
+        result = bench_nodes(max_env_steps=args.max_env_steps or 36_000, workers=args.workers)
     else:
         from qdray.bench.cluster import bench_iteration, project_budget
 
@@ -145,6 +162,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         ]
     print(json.dumps(result, indent=2))
     return 0
+
+
+ADDRESS_HELP = (
+    "Ray cluster to join, host:port, or 'local' for an embedded Ray of this run's own (default: "
+    "RAY_ADDRESS, else a head started with `ray start` on this machine, else an embedded Ray)"
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -167,9 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a config key, e.g. --set td3.lr=1e-3 (repeatable; `qdray keys` lists them)",
     )
     run.add_argument("--summary", metavar="FILE", help="also write the summary as JSON")
-    run.add_argument(
-        "--address", help="Ray cluster to join (default: RAY_ADDRESS, else an embedded local Ray)"
-    )
+    run.add_argument("--address", help=ADDRESS_HELP)
     run.add_argument("--workers", type=int, help="policy workers (runtime.workers)")
     run.add_argument(
         "--local", action="store_true", help="run everything in this process, without Ray"
@@ -187,7 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     resume.add_argument("run", help="a checkpoint folder, or the run's MLflow run id")
     resume.add_argument("--max-env-steps", type=int, help="a new env-step budget")
     resume.add_argument("--summary", metavar="FILE", help="also write the summary as JSON")
-    resume.add_argument("--address", help="Ray cluster to join")
+    resume.add_argument("--address", help=ADDRESS_HELP)
     resume.add_argument("--quiet", action="store_true", help="no progress lines")
     resume.set_defaults(func=_cmd_resume)
 
@@ -198,11 +219,18 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override for every member"
     )
-    sweep.add_argument("--address", help="Ray cluster to join (default: RAY_ADDRESS, else local)")
+    sweep.add_argument("--address", help=ADDRESS_HELP)
     sweep.add_argument("--summary", metavar="FILE", help="also write the sweep's summary as JSON")
     sweep.add_argument("--dry-run", action="store_true", help="list the members and stop")
     sweep.add_argument("--quiet", action="store_true", help="no Tune status lines")
     sweep.set_defaults(func=_cmd_sweep)
+
+    stop = sub.add_parser(
+        "ray-stop",
+        help="stop the Ray head on --port (and its nodes) started with `ray start`; no other Ray",
+    )
+    stop.add_argument("--port", type=int, required=True, help="the head's port (ray start --port)")
+    stop.set_defaults(func=_cmd_ray_stop)
 
     keys = sub.add_parser("keys", help="list every config key with its default and help")
     keys.set_defaults(func=_cmd_keys)
@@ -212,11 +240,13 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser(
         "bench",
         help="benchmarks: learner (against SB3), optimiser (the fused Adam step against torch's "
-        "public Adams), ray (overhead), rollout (ANT-MAZE against raw "
-        "MuJoCo), workers (rollout scaling), iteration (ANT-MAZE cost split and budget projection)",
+        "public Adams), ray (overhead), rollout (ANT-MAZE against raw MuJoCo), workers (rollout "
+        "scaling), iteration (ANT-MAZE cost split and budget projection), nodes (a run on two "
+        "Ray nodes against one)",
     )
     bench.add_argument(
-        "what", choices=["learner", "optimiser", "ray", "rollout", "workers", "iteration"]
+        "what",
+        choices=["learner", "optimiser", "ray", "rollout", "workers", "iteration", "nodes"],
     )
     bench.add_argument("--steps", type=int, default=200, help="gradient steps measured")
     bench.add_argument("--no-baseline", action="store_true", help="skip Stable-Baselines3")
@@ -224,7 +254,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--device", default="cpu", help="device of qdray's learner in `bench learner` (cuda)"
     )
     bench.add_argument(
-        "--max-env-steps", type=int, default=40_000, help="run length of `bench ray`"
+        "--max-env-steps",
+        type=int,
+        default=None,
+        help="run length of `bench ray` (default 40,000) and `bench nodes` (36,000)",
     )
     bench.add_argument("--actors", type=int, default=20, help="ANT-MAZE generation size")
     bench.add_argument("--horizon", type=int, default=3000, help="ANT-MAZE episode length")
@@ -235,7 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="timed repeats: of rollout and workers (best reported, default 2), of optimiser "
         "(interleaved rounds, median reported, default 7)",
     )
-    bench.add_argument("--workers", type=int, default=2, help="policy workers of `iteration`")
+    bench.add_argument(
+        "--workers", type=int, default=2, help="policy workers of `iteration` and `nodes`"
+    )
     bench.add_argument("--iterations", type=int, default=2, help="iterations of `iteration`")
     bench.add_argument(
         "--cores",
@@ -272,6 +307,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("qdray: interrupted", file=sys.stderr)
         return 130
+    except PartDied as err:
+        print(f"qdray: error: {err}", file=sys.stderr)
+        return 1
     except Exception as err:
         if type(err).__module__.startswith("ray."):
             first = str(err).strip().splitlines()[0] if str(err).strip() else ""

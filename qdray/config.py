@@ -215,8 +215,21 @@ class RuntimeConfig:
         default=0.0,
     )
     torch_threads: int = _help(
-        "torch intra-op threads of the learner (1 is fastest for the POINT-MAZE networks)",
-        default=1,
+        "torch intra-op threads of the learner; 0: as many as the CPUs the parameter server "
+        "holds (runtime.learner_cpus on Ray, rounded down; 1 in process). 1 is fastest for the "
+        "POINT-MAZE networks",
+        default=0,
+    )
+    learner_cpus: float = _help(
+        "CPUs the parameter server asks for (Ray backend), where the cluster has them to spare; "
+        "its torch threads follow them (runtime.torch_threads = 0)",
+        default=1.0,
+    )
+    max_worker_restarts: int = _help(
+        "times a policy worker that dies is restarted (Ray backend); each restart replays the "
+        "worker's unfinished episodes from the random state it had at the start of the phase, "
+        "so the run's numbers do not change; one more death ends the run",
+        default=3,
     )
     device: str = _help(
         "where the learner (the parameter server's critics and generation) computes: 'auto' "
@@ -416,7 +429,9 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     _check_positive("archive.max_size", cfg.archive.max_size)
     _check_positive("archive.threshold", cfg.archive.threshold, strict=False)
     _check_positive("archive.k", cfg.archive.k)
-    _check_positive("runtime.torch_threads", cfg.runtime.torch_threads)
+    _check_positive("runtime.torch_threads", cfg.runtime.torch_threads, strict=False)
+    _check_positive("runtime.learner_cpus", cfg.runtime.learner_cpus)
+    _check_positive("runtime.max_worker_restarts", cfg.runtime.max_worker_restarts, strict=False)
     _check_choice("runtime.backend", cfg.runtime.backend, BACKENDS)
     _check_positive("checkpoint.every", cfg.checkpoint.every, strict=False)
     if not 1 <= cfg.runtime.workers <= cfg.qdrl.n_actors:

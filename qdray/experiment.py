@@ -175,7 +175,7 @@ def run_experiment(
 
     options = options or RunOptions()
 
-    torch.set_num_threads(cfg.runtime.torch_threads)
+    torch.set_num_threads(cfg.runtime.torch_threads or 1)
     tracker = (
         Tracker(cfg, tags=options.tags, uri=options.tracking_uri) if cfg.tracking.enabled else None
     )
@@ -227,7 +227,7 @@ def _train_and_record(
     """Trains, with progress lines, MLflow metrics, checkpoints, outputs and the summary."""
     from qdray.checkpoint import save_checkpoint
     from qdray.config import to_toml
-    from qdray.loop import QDRL, train
+    from qdray.loop import QDRL, PartDied, train
 
     run_id = tracker.run_id if tracker else None
     progress = None if options.quiet else Progress(cfg.qdrl.max_env_steps)
@@ -249,6 +249,17 @@ def _train_and_record(
         )
 
     def on_iteration(report) -> bool:
+        if parts is not None:
+            for worker in parts.restarts():
+                print(
+                    f"qdray: policy worker {worker} died and was restarted "
+                    f"({parts.worker_restarts} of runtime.max_worker_restarts = "
+                    f"{cfg.runtime.max_worker_restarts} restarts used); its episodes were "
+                    "played again from the random state of the start of the phase",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            report.metrics["runtime/worker_restarts"] = float(parts.worker_restarts)
         if tracker:
             tracker.log_iteration(report.env_steps, report.metrics, report.iteration)
         if progress:
@@ -270,7 +281,11 @@ def _train_and_record(
             tracker.finish(
                 None, status="KILLED" if isinstance(err, KeyboardInterrupt) else "FAILED"
             )
-        if (checkpoint_dir / "checkpoint.pt").exists():
+        saved = (checkpoint_dir / "checkpoint.pt").exists()
+        if isinstance(err, PartDied):  # one line: what died, and how to go on
+            resume = f"; resume from its last checkpoint: qdray resume {checkpoint_dir}"
+            raise PartDied(f"{err}{resume if saved else ''}") from err
+        if saved:
             print(
                 f"qdray: the run stopped; its last checkpoint is in {checkpoint_dir}: "
                 f"qdray resume {checkpoint_dir}",
@@ -283,7 +298,9 @@ def _train_and_record(
         "env_steps": algo.env_steps,
         "best_return": algo.best_return,
         "goal_reached_at": algo.goal_reached_at,
-        "best_score": algo.best_score if algo.last_scores is not None else None,
+        # Where the env has a goal (a resumed run that plays no more iterations has no
+        # last_scores of its own, but its best score is in its counters).
+        "best_score": algo.best_score if algo.env_info.goal is not None else None,
         "steps_to_threshold": algo.threshold_reached_at,
         "wall_s": round(wall_before + time.perf_counter() - t0, 3),
         "mlflow_run_id": run_id,

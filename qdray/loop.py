@@ -384,6 +384,11 @@ def slice_bounds(n_actors: int, n_evaluators: int) -> np.ndarray:
     return np.linspace(0, n_actors, n_evaluators + 1).astype(int)
 
 
+class PartDied(RuntimeError):
+    """A part of the run died for good (a policy worker past its restarts, the parameter server
+    or the archive actor on Ray); the message is one line that names it."""
+
+
 class Parts(Protocol):
     """Where the loop's three parts run, one method per thing the driver asks of them.
 

@@ -34,6 +34,18 @@ def scrubbed_environ(**extra: str) -> dict[str, str]:
     return {**{k: v for k, v in os.environ.items() if k not in SCRUB}, **extra}
 
 
+#: Set to 1 where a CUDA GPU must be used (``make gpu-check``): the GPU tests then fail instead
+#: of skipping.
+REQUIRE_GPU = "QDRAY_REQUIRE_GPU"
+
+
+def no_gpu(reason: str) -> None:
+    """Skips the test for want of a CUDA GPU, or fails it where one is required."""
+    if os.environ.get(REQUIRE_GPU) == "1":
+        pytest.fail(f"a CUDA GPU is required ({REQUIRE_GPU}=1): {reason}")
+    pytest.skip(reason)
+
+
 def no_offscreen_gl(reason: str) -> None:
     """Skips the test for want of offscreen OpenGL, or fails it where it is required."""
     if os.environ.get(REQUIRE_OFFSCREEN_GL) == "1":

@@ -85,26 +85,92 @@ def test_the_rollout_scaling_benchmark_times_both_worker_counts():
     assert ray.is_initialized()  # it used the module's cluster and left it running
 
 
-def test_a_killed_policy_worker_is_restarted_and_its_episodes_played_again():
-    cfg = load_config(SMOKE, ["qdrl.max_env_steps=4000", "runtime.workers=2"])
+def _kill_mid_iteration(cfg, kill_at: int):
+    """Trains ``cfg`` on Ray; in iteration ``kill_at``, between the update and the evaluation,
+    policy worker 0 is killed: its episodes of that phase run on the restarted worker. Returns
+    the run, its reports, the parts and the workers found restarted after each phase."""
     parts = RayParts(cfg, RunSeeds(cfg.seed))
     algo = QDRL(cfg, parts)
-    train(algo, 1600)  # the initial episodes and an iteration
-    before = algo.env_steps
-    generation = algo.select()
-    generation, losses = algo.update(generation)
-    transitions, scored, stats = algo.evaluate(generation)
-    victim = parts.evaluators[0]
-    ray.kill(victim, no_restart=False)  # mid-iteration: its rollout is in flight or queued
-    statuses, stats = algo.store(generation, transitions, scored, stats)
-    assert len(stats.scored_returns) == cfg.qdrl.n_actors  # every actor's episode came back
-    assert algo.env_steps > before
-    algo.iteration += 1
-    train(algo, 4000)
-    assert algo.env_steps >= 4000
+    reports, restarted = [], []
+    try:
+        train(algo, 1, reports.append)  # the initial episodes
+        while algo.env_steps < cfg.qdrl.max_env_steps:
+            algo.iteration += 1
+            generation, losses = algo.update(algo.select())
+            if algo.iteration == kill_at:
+                ray.kill(parts.evaluators[0], no_restart=False)
+            transitions, scored, stats = algo.evaluate(generation)
+            statuses, stats = algo.store(generation, transitions, scored, stats)
+            reports.append(algo.report(statuses, stats, losses, 0.0))
+            restarted.append(parts.restarts())
+    except BaseException:
+        parts.shutdown()  # its actors would hold the module's CPUs
+        raise
+    return algo, reports, parts, restarted
+
+
+def test_a_killed_policy_worker_changes_no_result_and_loses_no_episode():
+    cfg = load_config(SMOKE, ["qdrl.max_env_steps=6000", "runtime.workers=2"])
+    straight_parts = RayParts(cfg, RunSeeds(cfg.seed))
+    straight, straight_reports = _run(cfg, straight_parts)
+    straight_params, straight_outcomes = straight.generation_params(), straight.archive.outcomes
+    straight_states = straight_parts.get(straight_parts.state_dict()["evaluators"])
+    straight_parts.shutdown()  # the module's 2 CPUs hold one run's actors at a time
+    killed, killed_reports, parts, restarted = _kill_mid_iteration(cfg, kill_at=2)
+    assert restarted[1] == [0] and parts.worker_restarts == 1  # found in its phase, once
+    assert _metrics(killed_reports) == _metrics(straight_reports)
+    np.testing.assert_array_equal(killed.generation_params(), straight_params)
+    np.testing.assert_array_equal(killed.archive.outcomes, straight_outcomes)
     buffer_size = ray.get(parts.learner.add.remote())  # adding nothing returns the size
-    assert buffer_size == algo.env_steps  # nothing lost, nothing stored twice
+    assert buffer_size == killed.env_steps == straight.env_steps  # nothing lost or doubled
+    # A checkpoint taken after the restart holds the worker's state, not its seed's.
+    assert parts.get(parts.state_dict()["evaluators"]) == straight_states
     parts.shutdown()
+
+
+def test_a_worker_past_its_restarts_ends_the_run_naming_it():
+    from qdray.loop import PartDied
+
+    cfg = load_config(
+        SMOKE, ["qdrl.max_env_steps=4000", "runtime.workers=2", "runtime.max_worker_restarts=0"]
+    )
+    with pytest.raises(PartDied, match=r"^policy worker 0 died and has no restart left") as err:
+        _kill_mid_iteration(cfg, kill_at=1)
+    assert "runtime.max_worker_restarts = 0" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_restart_is_a_line_and_a_metric_of_the_run(tmp_path, monkeypatch, capsys):
+    from conftest import mlflow_client
+
+    import qdray.distributed.runtime as runtime
+    from qdray.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    evaluate = runtime.RayParts.evaluate
+    calls = []
+
+    def kill_once(self, worker, params, start, stop):
+        calls.append(worker)
+        if len(calls) == 5:  # worker 0 in iteration 2: a phase in flight on a dead worker
+            ray.kill(self.evaluators[worker], no_restart=False)
+        return evaluate(self, worker, params, start, stop)
+
+    monkeypatch.setattr(runtime.RayParts, "evaluate", kill_once)
+    args = ["run", str(SMOKE), "--quiet", "--set", "runtime.workers=2", "--summary", "s.json"]
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert err.count("policy worker 0 died and was restarted (1 of") == 1, err
+    client = mlflow_client(tmp_path)
+    (run,) = client.search_runs([client.get_experiment_by_name("qdray-smoke").experiment_id])
+    restarts = client.get_metric_history(run.info.run_id, "runtime/worker_restarts")
+    assert [m.value for m in sorted(restarts, key=lambda m: m.step)][:2] == [0.0, 0.0]
+    assert run.data.metrics["runtime/worker_restarts"] == 1.0
+
+
+def _qdray_lines(err: str) -> list[str]:
+    """What qdray itself printed (not MLflow's or Ray's log lines)."""
+    return [line for line in err.splitlines() if line.startswith("qdray:")]
 
 
 def test_a_dead_parameter_server_ends_the_run_with_a_clear_error(tmp_path, monkeypatch, capsys):
@@ -124,4 +190,36 @@ def test_a_dead_parameter_server_ends_the_run_with_a_clear_error(tmp_path, monke
     rc = main(["run", str(SMOKE), "--max-env-steps", "2400", "--quiet"])
     assert rc == 1
     err = capsys.readouterr().err
-    assert "a Ray actor of the run failed" in err
+    assert _qdray_lines(err) == ["qdray: error: the parameter server died"], err
+
+
+def test_a_dead_archive_actor_ends_the_run_with_the_resume_command(tmp_path, monkeypatch, capsys):
+    import re
+
+    import qdray.distributed.runtime as runtime
+    from qdray.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    select = runtime.RayParts.select
+    calls = []
+
+    def doomed(self, n):
+        calls.append(n)
+        if len(calls) == 3:  # iteration 3, after the checkpoint of iteration 2
+            ray.kill(self.archive, no_restart=True)
+        return select(self, n)
+
+    monkeypatch.setattr(runtime.RayParts, "select", doomed)
+    run = ["run", str(SMOKE), "--quiet", "--set", "checkpoint.every=2", "--summary", "s.json"]
+    assert main(run) == 1
+    (line,) = _qdray_lines(capsys.readouterr().err)
+    found = re.fullmatch(
+        r"qdray: error: the archive actor died; resume from its last checkpoint: "
+        r"qdray resume (\S+)",
+        line,
+    )
+    assert found, line
+    monkeypatch.undo()
+    monkeypatch.chdir(tmp_path)
+    assert main(["resume", found.group(1), "--quiet", "--summary", "r.json"]) == 0

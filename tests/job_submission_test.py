@@ -1,22 +1,21 @@
-"""`ray job submit` against a real local head started the way users start it (`make ray-start`)."""
+"""`make submit` to a cluster that is not the submitter's environment: a head started from another
+Python environment, one without qdray installed (only its dependencies), and a tracking server
+on loopback that the job's runs log to. qdray reaches the cluster in the job's working dir."""
 
-import json
 import os
-import re
-import signal
 import socket
 import subprocess
-import tempfile
+import sys
+import sysconfig
 import time
-from pathlib import Path
 
 import pytest
-from conftest import BIN, ROOT
+from conftest import BIN, ROOT, scrubbed_environ
+
+from qdray.distributed.head import stop_head
 
 # Starts a Ray cluster or runs experiments end to end: `make test-fast` skips it.
 pytestmark = pytest.mark.slow
-
-GCS_PORT, DASHBOARD_PORT = "6391", "8276"
 
 
 def _free_port() -> int:
@@ -26,113 +25,133 @@ def _free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def head():
-    env = {**os.environ, "PATH": f"{BIN}:{os.environ['PATH']}"}
+def cluster_python(tmp_path_factory) -> tuple[object, dict]:
+    """A virtual environment that sees qdray's dependencies (this environment's packages, read
+    as a plain path) but not qdray; its ``ray`` command; the environment to run it in."""
+    venv = tmp_path_factory.mktemp("cluster") / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", venv], check=True)
+    purelib = sysconfig.get_paths()["purelib"]
+    site = next((venv / "lib").glob("python3*/site-packages"))
+    # A path, not a site dir: the editable install's .pth file there is not run, so no qdray.
+    (site / "dependencies.pth").write_text(purelib + "\n")
+    ray = venv / "bin" / "ray"
+    ray.write_text(f"#!{venv}/bin/python\nfrom ray.scripts.scripts import main\nmain()\n")
+    ray.chmod(0o755)
+    env = scrubbed_environ(PATH=f"{venv / 'bin'}:/usr/bin:/bin")
+    env.pop("VIRTUAL_ENV", None)
+    probe = (
+        "import ray, torch, mlflow\ntry:\n import qdray\nexcept ImportError:\n print('no qdray')"
+    )
+    out = subprocess.run(
+        [venv / "bin" / "python", "-c", probe], env=env, cwd=venv, capture_output=True, text=True
+    )
+    assert out.stdout.strip() == "no qdray", out.stdout + out.stderr
+    return venv, env
+
+
+@pytest.fixture(scope="module")
+def head(cluster_python):
+    venv, env = cluster_python
+    port, dashboard = _free_port(), _free_port()
     subprocess.run(
         [
-            BIN / "ray",
+            venv / "bin" / "ray",
             "start",
             "--head",
-            f"--port={GCS_PORT}",
+            f"--port={port}",
             "--node-ip-address=127.0.0.1",
             "--dashboard-host=127.0.0.1",
-            f"--dashboard-port={DASHBOARD_PORT}",
-            # Not the default 52365: a Ray already running on the machine (a sweep's embedded
-            # one) may hold it, and the head's job agent then never comes up ("No available
-            # agent to submit job").
+            f"--dashboard-port={dashboard}",
             f"--dashboard-agent-listen-port={_free_port()}",
+            f"--metrics-export-port={_free_port()}",
             "--num-cpus=2",
             "--disable-usage-stats",
         ],
         check=True,
         capture_output=True,
         env=env,
+        cwd=venv.parent,
         timeout=180,
     )
-    yield env
-    _stop_head(GCS_PORT)
+    try:
+        yield f"http://127.0.0.1:{dashboard}"
+    finally:
+        stop_head(port)
 
 
-def _stop_head(port: str) -> None:
-    """Stops the processes of the head on ``port`` only. (``ray stop`` would stop every Ray on
-    the machine, a user's embedded Ray or a running sweep included.)"""
-    # Every process of the head names the GCS's port in an argument (host:port, whatever
-    # address Ray picked for the node, or --gcs_server_port=port).
-    marker = re.compile(rb"[:=]" + port.encode() + rb"(\x00|$)")
+@pytest.fixture(scope="module")
+def tracking_server(tmp_path_factory):
+    """``mlflow server`` on loopback, as ``make mlflow-server`` starts it."""
+    where = tmp_path_factory.mktemp("tracking")
+    port = _free_port()
+    server = subprocess.Popen(
+        [
+            BIN / "mlflow",
+            "server",
+            "--backend-store-uri",
+            f"sqlite:///{where / 'mlflow.db'}",
+            "--artifacts-destination",
+            str(where / "mlruns"),
+            "--serve-artifacts",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--workers",
+            "1",
+        ],
+        cwd=where,
+        env=scrubbed_environ(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    uri = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 120
+    while True:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                break
+        assert server.poll() is None and time.monotonic() < deadline, "mlflow server did not start"
+        time.sleep(0.5)
+    try:
+        yield uri
+    finally:
+        os.killpg(server.pid, 15)
+        server.wait(timeout=30)
 
-    def head_pids() -> list[int]:
-        pids = []
-        for proc in Path("/proc").iterdir():
-            if not proc.name.isdigit():
-                continue
-            try:
-                cmdline = (proc / "cmdline").read_bytes()
-            except OSError:
-                continue
-            if marker.search(cmdline):
-                pids.append(int(proc.name))
-        return pids
 
-    for sig, wait_s in ((signal.SIGTERM, 10.0), (signal.SIGKILL, 5.0)):
-        for pid in head_pids():
-            try:
-                os.kill(pid, sig)
-            except ProcessLookupError:
-                pass
-        deadline = time.monotonic() + wait_s
-        while head_pids() and time.monotonic() < deadline:
-            time.sleep(0.2)
-        if not head_pids():
-            break
-    # `ray start` recorded the head as the machine's current cluster, which a later plain
-    # `ray.init()` would try to join: forget it, as `ray stop` does.
-    current = Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster"
-    if current.is_file() and current.read_text().strip().endswith(f":{port}"):
-        current.unlink()
-
-
-def test_submitted_run_succeeds_and_logs_to_mlflow(head, tmp_path):
-    store = tmp_path / "mlflow.db"
-    summary = tmp_path / "summary.json"
-    runtime_env = {"env_vars": {"MLFLOW_TRACKING_URI": f"sqlite:///{store}"}}
-    submit = [
-        BIN / "ray",
-        "job",
+def test_make_submit_runs_on_a_cluster_without_qdray_and_logs_to_its_server(head, tracking_server):
+    make = [
+        "make",
+        "-s",
         "submit",
-        "--address",
-        f"http://127.0.0.1:{DASHBOARD_PORT}",
-        "--working-dir",
-        str(ROOT),
-        "--runtime-env-json",
-        json.dumps(runtime_env),
-        "--",
-        str(BIN / "python"),
-        "-m",
-        "qdray.cli",
-        "run",
-        "experiments/point_maze/smoke.toml",
-        "--max-env-steps",
-        "2400",
-        "--summary",
-        str(summary),
-        "--quiet",
+        f"RAY_JOBS={head}",
+        f"TRACKING_URI={tracking_server}",
+        "CONFIG=experiments/point_maze/smoke.toml",
+        "SEED=3",
+        "SUBMIT_ARGS=--max-env-steps 2400 --quiet",
     ]
     # A head just started may not have its job agent up yet ("No available agent to submit
     # job"); nothing was submitted then, so asking again is safe.
     for _ in range(12):
         out = subprocess.run(
-            submit, capture_output=True, text=True, env=head, timeout=900, cwd=ROOT
+            make, capture_output=True, text=True, env=scrubbed_environ(), timeout=900, cwd=ROOT
         )
         if "No available agent" not in out.stderr + out.stdout:
             break
         time.sleep(5)
-    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     assert "succeeded" in out.stdout + out.stderr
-    result = json.loads(summary.read_text())
-    assert result["env_steps"] >= 2400
+    # the job ran its entrypoint in the cluster's Python, not this checkout's environment
+    assert str(BIN) not in out.stdout + out.stderr
 
     from mlflow.tracking import MlflowClient
 
-    run = MlflowClient(tracking_uri=f"sqlite:///{store}").get_run(result["mlflow_run_id"])
+    client = MlflowClient(tracking_uri=tracking_server)
+    (run,) = client.search_runs([client.get_experiment_by_name("qdray-smoke").experiment_id])
     assert run.info.status == "FINISHED"
-    assert run.data.params["runtime.backend"] == "ray"
+    assert run.data.params["runtime.backend"] == "ray" and run.data.params["seed"] == "3"
+    assert run.data.metrics["summary/env_steps"] >= 2400
+    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+    assert {"summary.json", "archive.csv", "config.toml"} <= artifacts

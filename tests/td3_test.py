@@ -6,6 +6,7 @@ import io
 import numpy as np
 import pytest
 import torch
+from conftest import no_gpu
 from torch import nn
 
 from qdray.td3 import (
@@ -407,9 +408,10 @@ def test_without_target_actor_equals_a_target_actor_that_tracks_fully():
     np.testing.assert_allclose(results[0][1], results[1][1], atol=1e-6)
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
 @pytest.mark.parametrize("actors", [4, None], ids=["per_actor", "shared"])
 def test_learner_on_a_gpu_matches_the_cpu(actors):
+    if not torch.cuda.is_available():
+        no_gpu("needs a GPU")
     params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(0))
     roles = np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY])
     # Without target noise both devices draw nothing, so they compute the same update.

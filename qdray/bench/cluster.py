@@ -144,6 +144,8 @@ def bench_iteration(
         "env_steps_per_iteration": steps_per_iteration,
         "gradient_steps_per_iteration": gradient_steps,
         **{k: round(v, 3) for k, v in mean.items()},
+        "env_steps_per_s": round(steps_per_iteration / mean["iteration_s"], 1),
+        "gradient_steps_per_s": round(gradient_steps / mean["update_s"], 1),
         "update_ms_per_gradient_step": round(1e3 * mean["update_s"] / gradient_steps, 3),
         "rollout_core_s_per_env_step": mean["rollout_s"]
         * min(workers, n_actors)
@@ -190,3 +192,73 @@ def project_budget(
         "total_hours": round(total_s / 3600, 1),
         "total_days": round(total_s / 86400, 2),
     }
+
+
+def bench_nodes(
+    config: str = "experiments/ant_maze/quick.toml",
+    max_env_steps: int = 36_000,
+    workers: int = 2,
+    cpus_per_node: int = 3,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The same run on one Ray node and on two (``ray.cluster_utils.Cluster``: raylets on this
+    machine, as ``ray start`` starts them), timed from the actors' creation to the last report.
+
+    The one node has ``2 × cpus_per_node`` CPUs, the two nodes ``cpus_per_node`` each (logical
+    CPUs: on one machine both layouts share its cores), so each layout holds the same actors,
+    and the policy workers spread over the two nodes. Weights and transitions then cross from
+    one node's object store to the other's, which is the cost measured.
+
+    Returns:
+        ``one_node_s``, ``two_nodes_s``, ``ratio`` (two over one), ``identical`` (the same
+        metrics, time aside), and the nodes each layout's workers ran on.
+    """
+    from pathlib import Path
+
+    import ray
+    from ray.cluster_utils import Cluster
+
+    from qdray.config import load_config
+    from qdray.distributed import RayParts
+    from qdray.loop import QDRL, RunSeeds, train
+
+    path = Path(config)
+    if not path.is_absolute():
+        path = Path(__file__).resolve().parents[2] / path
+    cfg = load_config(
+        path,
+        [
+            f"seed={seed}",
+            f"qdrl.max_env_steps={max_env_steps}",
+            f"runtime.workers={workers}",
+            "tracking.enabled=false",
+            "checkpoint.every=0",
+        ],
+    )
+    if ray.is_initialized():
+        raise RuntimeError("bench nodes starts its own clusters: run it outside any Ray")
+    out: dict[str, Any] = {"config": config, "max_env_steps": max_env_steps, "workers": workers}
+    metrics = {}
+    for name, layout in (("one_node", [2 * cpus_per_node]), ("two_nodes", [cpus_per_node] * 2)):
+        cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": layout[0]})
+        for cpus in layout[1:]:
+            cluster.add_node(num_cpus=cpus)
+        cluster.wait_for_nodes()
+        ray.init(address=cluster.address, log_to_driver=False)
+        try:
+            reports: list = []
+            start = time.perf_counter()
+            parts = RayParts(cfg, RunSeeds(cfg.seed))
+            train(QDRL(cfg, parts), cfg.qdrl.max_env_steps, reports.append)
+            out[f"{name}_s"] = round(time.perf_counter() - start, 3)
+            out[f"{name}_worker_nodes"] = len(set(parts.placement()["workers"]))
+            parts.shutdown()
+        finally:
+            ray.shutdown()
+            cluster.shutdown()
+        metrics[name] = [
+            {k: v for k, v in r.metrics.items() if not k.startswith("time/")} for r in reports
+        ]
+    out["ratio"] = round(out["two_nodes_s"] / out["one_node_s"], 3)
+    out["identical"] = metrics["one_node"] == metrics["two_nodes"]
+    return out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from typing import Any
 
 import numpy as np
@@ -10,13 +11,23 @@ import ray
 import torch
 
 from qdray.config import ConfigError, ExperimentConfig
-from qdray.loop import ArchiveKeeper, Evaluator, Learner, RunSeeds, slice_bounds
+from qdray.loop import ArchiveKeeper, Evaluator, Learner, PartDied, RunSeeds, slice_bounds
+
+
+def _node_id(self) -> str:
+    """The id of the Ray node this actor runs on."""
+    return ray.get_runtime_context().get_node_id()
 
 
 class _ParameterServer(Learner):
-    def __init__(self, cfg: ExperimentConfig, seeds: RunSeeds):
-        torch.set_num_threads(cfg.runtime.torch_threads)
+    node_id = _node_id
+
+    def __init__(self, cfg: ExperimentConfig, seeds: RunSeeds, threads: int):
+        torch.set_num_threads(threads)
         super().__init__(cfg, seeds)
+
+    def threads(self) -> int:
+        return torch.get_num_threads()
 
 
 class _PolicyWorker(Evaluator):
@@ -26,37 +37,103 @@ class _PolicyWorker(Evaluator):
         torch.set_num_threads(1)
         super().__init__(cfg, num_envs, seed)
 
+    def evaluate_from(self, params, start: int, stop: int, state: dict | None):
+        """``evaluate`` from the random state ``state`` (the one this worker ended its previous
+        phase with; None in the first phase, which starts from the worker's seed). Returns the
+        episodes, the state after them, and where this incarnation of the worker runs. A worker
+        that died and was restarted gets the same arguments again, so it plays the same
+        episodes."""
+        if state is not None:
+            self.load_state_dict(state)
+        transitions, scored, stats = self.evaluate(params, start, stop)
+        return transitions, scored, stats, self.state_dict(), self.where()
+
+    node_id = _node_id
+
+    def where(self) -> tuple[str, int]:
+        """The node and process of this incarnation of the worker."""
+        return ray.get_runtime_context().get_node_id(), os.getpid()
+
     def pid(self) -> int:
         return os.getpid()
 
 
+class _ArchiveActor(ArchiveKeeper):
+    node_id = _node_id
+
+
 ParameterServer = ray.remote(_ParameterServer)
 PolicyWorker = ray.remote(_PolicyWorker)
-ArchiveActor = ray.remote(ArchiveKeeper)
+ArchiveActor = ray.remote(_ArchiveActor)
 
 
-def init_ray(address: str | None = None, num_cpus: int | None = None) -> bool:
-    """Joins the cluster at ``address`` (or ``RAY_ADDRESS``), else starts an embedded local Ray.
-    Inside a Ray job (``ray job submit``) the job's cluster is joined. Returns whether this call
-    connected (so the caller knows to disconnect)."""
+def _head_on_this_machine() -> str | None:
+    """The address of the head that ``ray start`` last started on this machine, if Ray recorded
+    one (the file Ray itself reads when ``ray.init()`` is given no address)."""
+    try:
+        from ray._private.utils import read_ray_address
+    except ImportError:  # a Ray that keeps it elsewhere: only RAY_ADDRESS and --address then
+        return None
+    return read_ray_address() or None
+
+
+def cluster_address(address: str | None = None) -> str | None:
+    """The Ray cluster a run joins, by Ray's own rule: ``address`` (``"local"``: none, an
+    embedded Ray), else ``RAY_ADDRESS``, else a head started with ``ray start`` on this
+    machine; None: start an embedded Ray. Another process's embedded Ray is never joined."""
+    if address == "local":
+        return None
+    return address or os.environ.get("RAY_ADDRESS") or _head_on_this_machine()
+
+
+def init_ray(address: str | None = None, num_cpus: int | None = None, say=None) -> bool:
+    """Joins the cluster that :func:`cluster_address` names, else starts an embedded local Ray
+    (``num_cpus``, default all). Inside a Ray job (``ray job submit``) the job's cluster is
+    joined. Joining one says so in one line, through ``say`` (default: standard error). Returns
+    whether this call connected (so the caller knows to disconnect)."""
     if ray.is_initialized():
         return False
-    kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
-    if address or os.environ.get("RAY_ADDRESS"):
-        ray.init(address=address or os.environ["RAY_ADDRESS"])
-    else:
-        ray.init(num_cpus=num_cpus, **kwargs)
+    target = cluster_address(address)
+    if target is None:
+        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=True)
+        return True
+    try:
+        ray.init(address=target)
+    except ConnectionError as err:
+        raise ConfigError(
+            f"no Ray cluster answers at {target} ({_source(address)}): start it, or run on an "
+            f"embedded Ray with --address local ({str(err).splitlines()[0] if str(err) else ''})"
+        ) from None
+    res = ray.cluster_resources()
+    gpus = f", {res['GPU']:g} GPUs" if res.get("GPU") else ""
+    line = (
+        f"qdray: joined the Ray cluster at {ray.get_runtime_context().gcs_address} "
+        f"({_source(address)}; {len(ray.nodes())} nodes, {res.get('CPU', 0):g} CPUs{gpus}); "
+        "--address local runs on an embedded Ray instead"
+    )
+    (say or (lambda text: print(text, file=sys.stderr, flush=True)))(line)
     return True
 
 
-def plan_resources(total_cpus: float, n_workers: int) -> dict[str, float]:
+def _source(address: str | None) -> str:
+    if address:
+        return "--address"
+    if os.environ.get("RAY_ADDRESS"):
+        return "RAY_ADDRESS"
+    return "the head ray start started on this machine"
+
+
+def plan_resources(
+    total_cpus: float, n_workers: int, learner_cpus: float = 1.0
+) -> dict[str, float]:
     """CPUs to ask for per actor, so that all of them fit in ``total_cpus`` at once.
 
-    The parameter server does most of the work on POINT-MAZE and gets one CPU where the cluster
-    has two or more; the archive is light; the workers share the rest. Asking for whole CPUs
-    everywhere deadlocks a 2-CPU Ray (the last actor never starts).
+    The parameter server does most of the work on POINT-MAZE and gets ``learner_cpus`` where the
+    cluster has that and one more, else half the cluster; the archive is light; the workers
+    share the rest. Asking for whole CPUs everywhere deadlocks a 2-CPU Ray (the last actor never
+    starts).
     """
-    ps = 1.0 if total_cpus >= 2 else total_cpus / 2
+    ps = learner_cpus if total_cpus >= learner_cpus + 1 else total_cpus / 2
     archive = min(0.25, (total_cpus - ps) / 4)
     worker = min(1.0, (total_cpus - ps - archive) / n_workers)
     if worker <= 0:
@@ -87,24 +164,49 @@ class RayParts:
     """
 
     def __init__(self, cfg: ExperimentConfig, seeds: RunSeeds):
-        n_workers = cfg.runtime.workers
+        rt = cfg.runtime
+        n_workers = rt.workers
         bounds = slice_bounds(cfg.qdrl.n_actors, n_workers)
         cluster = ray.cluster_resources()
-        cpus = plan_resources(cfg.runtime.cpus or cluster.get("CPU", 1.0), n_workers)
-        gpus = parameter_server_gpus(cfg.runtime.device, cluster.get("GPU", 0.0))
+        cpus = plan_resources(rt.cpus or cluster.get("CPU", 1.0), n_workers, rt.learner_cpus)
+        gpus = parameter_server_gpus(rt.device, cluster.get("GPU", 0.0))
+        threads = rt.torch_threads or max(1, int(cpus["parameter_server"]))
+        # Ray places each actor on a node with room for it: the parameter server where a GPU
+        # is, when it asks for one. The workers are spread over the nodes (SPREAD), so a run
+        # larger than a node spans several, and a smaller one still uses every node's cores;
+        # inside a placement group (a sweep's member) they stay in the group's CPUs.
+        from ray.util import get_current_placement_group
+
+        spread = {} if get_current_placement_group() else {"scheduling_strategy": "SPREAD"}
         self.learner = ParameterServer.options(
             num_cpus=cpus["parameter_server"], num_gpus=gpus
-        ).remote(cfg, seeds)
+        ).remote(cfg, seeds, threads)
         self.archive = ArchiveActor.options(num_cpus=cpus["archive"]).remote(cfg, seeds)
-        # A worker that dies is restarted and its unfinished rollouts run again on it.
+        # A worker that dies is restarted (at most runtime.max_worker_restarts times) and Ray
+        # runs its unfinished task again on it, with the same arguments: the same actors and
+        # the random state the worker started the phase with (see evaluate_from).
         self.evaluators = [
             PolicyWorker.options(
-                num_cpus=cpus["worker"], max_restarts=-1, max_task_retries=-1
+                num_cpus=cpus["worker"],
+                max_restarts=rt.max_worker_restarts,
+                max_task_retries=-1,
+                **spread,
             ).remote(cfg, int(b - a), seed)
             for a, b, seed in zip(bounds[:-1], bounds[1:], seeds.rollout(n_workers), strict=True)
         ]
         self.n_evaluators = n_workers
-        self.resources = {**cpus, "parameter_server_gpus": gpus}
+        self.max_worker_restarts = rt.max_worker_restarts
+        self.resources = {**cpus, "parameter_server_gpus": gpus, "learner_threads": threads}
+        # Per worker: its random state after its last phase (a ref, or a loaded state) and
+        # where it last ran; where it runs now, as refs not yet looked at.
+        self._states: list[Any] = [None] * n_workers
+        self._where: list[tuple[str, int] | None] = [None] * n_workers
+        self._where_pending: list[Any] = [w.where.remote() for w in self.evaluators]
+        self.worker_restarts = 0
+        self._names = {self.learner._actor_id.hex(): "the parameter server"}
+        self._names[self.archive._actor_id.hex()] = "the archive actor"
+        for i, w in enumerate(self.evaluators):
+            self._names[w._actor_id.hex()] = f"policy worker {i}"
 
     # The Parts interface (qdray.loop.Parts): each method runs in its actor and returns refs.
 
@@ -118,7 +220,36 @@ class RayParts:
         return self.learner.update.options(num_returns=2).remote(params, roles, n_steps, outcomes)
 
     def evaluate(self, worker, params, start, stop) -> tuple[ray.ObjectRef, ...]:
-        return self.evaluators[worker].evaluate.options(num_returns=3).remote(params, start, stop)
+        call = self.evaluators[worker].evaluate_from.options(num_returns=5)
+        transitions, scored, stats, state, where = call.remote(
+            params, start, stop, self._states[worker]
+        )
+        self._states[worker] = state
+        self._where_pending[worker] = where
+        return transitions, scored, stats
+
+    def restarts(self) -> list[int]:
+        """The workers found restarted since the last call (each one counted in
+        ``worker_restarts``): a worker's phase ran in another process than its previous one."""
+        restarted = []
+        for i, ref in enumerate(self._where_pending):
+            if ref is None:
+                continue
+            where = self.get(ref)
+            if self._where[i] is not None and where != self._where[i]:
+                restarted.append(i)
+            self._where[i], self._where_pending[i] = where, None
+        self.worker_restarts += len(restarted)
+        return restarted
+
+    def placement(self) -> dict[str, list[str]]:
+        """The node id of each actor: ``{"parameter_server": [...], "archive": [...],
+        "workers": [...]}``."""
+        return {
+            "parameter_server": [ray.get(self.learner.node_id.remote())],
+            "archive": [ray.get(self.archive.node_id.remote())],
+            "workers": self.get([w.node_id.remote() for w in self.evaluators]),
+        }
 
     def add_transitions(self, transitions: list) -> ray.ObjectRef:
         return self.learner.add.remote(*transitions)
@@ -142,10 +273,16 @@ class RayParts:
         return {
             "learner": self.learner.state_dict.remote(),
             "archive": self.archive.state_dict.remote(),
-            "evaluators": [w.state_dict.remote() for w in self.evaluators],
+            # The state each worker ended its last phase with, as the driver holds it (a worker
+            # restarted since would report its seed's state).
+            "evaluators": [
+                w.state_dict.remote() if s is None else s
+                for w, s in zip(self.evaluators, self._states, strict=True)
+            ],
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> list[ray.ObjectRef]:
+        self._states = list(state["evaluators"])
         return [
             self.learner.load_state_dict.remote(state["learner"]),
             self.archive.load_state_dict.remote(state["archive"]),
@@ -156,11 +293,28 @@ class RayParts:
         ]
 
     def get(self, value):
-        if isinstance(value, ray.ObjectRef):
-            return ray.get(value)
-        if isinstance(value, list) and value and isinstance(value[0], ray.ObjectRef):
-            return ray.get(value)
+        try:
+            if isinstance(value, ray.ObjectRef):
+                return ray.get(value)
+            if isinstance(value, list) and any(isinstance(v, ray.ObjectRef) for v in value):
+                at = [i for i, v in enumerate(value) if isinstance(v, ray.ObjectRef)]
+                out = list(value)
+                for i, fetched in zip(at, ray.get([value[i] for i in at]), strict=True):
+                    out[i] = fetched
+                return out
+        except ray.exceptions.RayActorError as err:
+            raise PartDied(self._death(err)) from err
         return value
+
+    def _death(self, err: ray.exceptions.RayActorError) -> str:
+        """One line: which actor died, and for a worker, how many restarts it had."""
+        name = self._names.get(getattr(err, "actor_id", None) or "", "a Ray actor of the run")
+        if name.startswith("policy worker"):
+            return (
+                f"{name} died and has no restart left (runtime.max_worker_restarts = "
+                f"{self.max_worker_restarts})"
+            )
+        return f"{name} died"
 
     def shutdown(self) -> None:
         for handle in [self.learner, self.archive, *self.evaluators]:

@@ -1,0 +1,157 @@
+"""A run over two Ray nodes started the way users start them (``ray start --head``, then
+``ray start --address=...`` with its own CPUs), on free ports: its workers on both nodes, its
+metrics those of the one-node run; ``qdray run`` joining that head, or not, and saying which;
+``qdray ray-stop`` stopping that cluster and nothing else."""
+
+from __future__ import annotations
+
+import re
+import socket
+import subprocess
+
+import pytest
+import ray
+from conftest import BIN, SMOKE, scrubbed_environ
+
+from qdray.config import load_config
+from qdray.distributed import RayParts
+from qdray.distributed.head import head_pids, stop_head
+from qdray.loop import QDRL, RunSeeds, train
+
+# Starts a Ray cluster or runs experiments end to end: `make test-fast` skips it.
+pytestmark = pytest.mark.slow
+
+CFG = [f"qdrl.max_env_steps={3600}", "runtime.workers=2", "tracking.enabled=false"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ray_start(*args: str) -> None:
+    out = subprocess.run(
+        [
+            BIN / "ray",
+            "start",
+            "--node-ip-address=127.0.0.1",
+            "--disable-usage-stats",
+            *args,
+            f"--dashboard-agent-listen-port={_free_port()}",
+            f"--metrics-export-port={_free_port()}",
+        ],
+        capture_output=True,
+        text=True,
+        env=scrubbed_environ(PATH=f"{BIN}:{scrubbed_environ()['PATH']}"),
+        timeout=180,
+    )
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+
+
+def _metrics(reports):
+    return [{k: v for k, v in r.metrics.items() if not k.startswith("time/")} for r in reports]
+
+
+def _train(cfg):
+    parts = RayParts(cfg, RunSeeds(cfg.seed))
+    reports = []
+    train(QDRL(cfg, parts), cfg.qdrl.max_env_steps, reports.append)
+    placement = parts.placement()
+    parts.shutdown()
+    return reports, placement
+
+
+@pytest.fixture(scope="module")
+def one_node_reports():
+    """The run on one node (an embedded Ray of 6 CPUs), before the two-node cluster starts.
+    (Logical CPUs: 3 a node leaves room for a worker beside the parameter server and the
+    archive, so that the workers can spread.)"""
+    if ray.is_initialized():
+        ray.shutdown()
+    ray.init(address="local", num_cpus=6, include_dashboard=False, log_to_driver=False)
+    reports, placement = _train(load_config(SMOKE, CFG))
+    ray.shutdown()
+    assert len(set(placement["workers"])) == 1
+    return reports
+
+
+@pytest.fixture(scope="module")
+def two_nodes(one_node_reports):
+    port = _free_port()
+    _ray_start("--head", f"--port={port}", "--num-cpus=3", "--include-dashboard=false")
+    try:
+        _ray_start(f"--address=127.0.0.1:{port}", "--num-cpus=3")
+        yield port
+    finally:
+        if ray.is_initialized():
+            ray.shutdown()
+        stop_head(port)
+
+
+def test_a_run_spans_both_nodes_and_computes_what_one_node_computes(two_nodes, one_node_reports):
+    ray.init(address=f"127.0.0.1:{two_nodes}", log_to_driver=False)
+    try:
+        assert len([n for n in ray.nodes() if n["Alive"]]) == 2
+        reports, placement = _train(load_config(SMOKE, CFG))
+    finally:
+        ray.shutdown()
+    assert len(set(placement["workers"])) == 2  # one policy worker on each node
+    assert len(reports) == len(one_node_reports) >= 3
+    assert _metrics(reports) == _metrics(one_node_reports)
+
+
+def _qdray_run(cwd, *args):
+    return subprocess.run(
+        [
+            BIN / "qdray",
+            "run",
+            SMOKE,
+            "--quiet",
+            "--max-env-steps",
+            "1200",
+            "--set",
+            "tracking.enabled=false",
+            *args,
+        ],
+        cwd=cwd,
+        env=scrubbed_environ(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_qdray_run_joins_the_head_started_here_and_says_so(two_nodes, tmp_path):
+    joined = _qdray_run(tmp_path)
+    assert joined.returncode == 0, joined.stderr[-3000:]
+    lines = [line for line in joined.stderr.splitlines() if "joined the Ray cluster" in line]
+    # The host is the address Ray gave the head's GCS (its node's IP on this machine).
+    assert len(lines) == 1 and re.fullmatch(
+        rf"qdray: joined the Ray cluster at [\d.]+:{two_nodes} \(the head ray start started on "
+        r"this machine; 2 nodes, 6 CPUs\); --address local runs on an embedded Ray instead",
+        lines[0],
+    ), joined.stderr[-3000:]
+
+    embedded = _qdray_run(tmp_path, "--address", "local")
+    assert embedded.returncode == 0, embedded.stderr[-3000:]
+    assert "joined the Ray cluster" not in embedded.stderr
+    assert "Started a local Ray instance" in embedded.stderr
+
+
+def test_ray_stop_stops_that_cluster_and_no_other(two_nodes):
+    # Another Ray on this machine: an embedded one, as a user's run or a sweep would start.
+    ray.init(address="local", num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        assert head_pids(two_nodes)
+        stopped = subprocess.run(
+            [BIN / "qdray", "ray-stop", "--port", str(two_nodes)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert stopped.returncode == 0, stopped.stderr
+        assert head_pids(two_nodes) == []  # the head and the second node
+        assert ray.get(ray.put(7)) == 7  # the embedded Ray still answers
+    finally:
+        ray.shutdown()
