@@ -106,8 +106,12 @@ def init_ray(address: str | None = None, num_cpus: int | None = None, say=None) 
         ) from None
     res = ray.cluster_resources()
     gpus = f", {res['GPU']:g} GPUs" if res.get("GPU") else ""
+    try:
+        where = ray.get_runtime_context().gcs_address
+    except Exception:  # a Ray Client connection (ray://) has no GCS address of its own
+        where = target
     line = (
-        f"qdray: joined the Ray cluster at {ray.get_runtime_context().gcs_address} "
+        f"qdray: joined the Ray cluster at {where} "
         f"({_source(address)}; {len(ray.nodes())} nodes, {res.get('CPU', 0):g} CPUs{gpus}); "
         "--address local runs on an embedded Ray instead"
     )
