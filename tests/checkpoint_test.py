@@ -142,29 +142,25 @@ def test_a_driver_killed_between_checkpoints_resumes_to_the_straight_run(tmp_pat
 
     from conftest import BIN, scrubbed_environ
 
+    def call(cwd, *args):
+        done = subprocess.run(
+            [str(a) for a in args],
+            cwd=cwd,
+            env=scrubbed_environ(),
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        return done.returncode, done.stderr[-3000:]
+
     run = [str(SMOKE), "--local", "--quiet", "--max-env-steps", "8000", *LOCAL[1:]]
-    env = scrubbed_environ()
     straight_dir, killed_dir = tmp_path / "straight", tmp_path / "killed"
     for d in (straight_dir, killed_dir):
         d.mkdir()
-    straight = subprocess.run(
-        [BIN / "qdray", "run", *run, "--summary", "s.json"],
-        cwd=straight_dir,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert straight.returncode == 0, straight.stderr[-3000:]
-    killed = subprocess.run(
-        [sys.executable, "-c", _DIE_AFTER_LOGGING, "run", *run],
-        cwd=killed_dir,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert killed.returncode == -9, killed.stderr[-3000:]
+    rc, err = call(straight_dir, BIN / "qdray", "run", *run, "--summary", "s.json")
+    assert rc == 0, err
+    rc, err = call(killed_dir, sys.executable, "-c", _DIE_AFTER_LOGGING, "run", *run)
+    assert rc == -9, err
     (stopped,) = mlflow_client(killed_dir).search_runs(
         [mlflow_client(killed_dir).get_experiment_by_name("qdray-smoke").experiment_id]
     )
@@ -172,15 +168,9 @@ def test_a_driver_killed_between_checkpoints_resumes_to_the_straight_run(tmp_pat
     # Logged past the checkpoint it will resume from (iteration 4): iteration 5 is played again.
     assert stopped.data.metrics["iteration"] == KILL_AT
 
-    resumed = subprocess.run(
-        [BIN / "qdray", "resume", stopped.info.run_id, "--quiet", "--summary", "r.json"],
-        cwd=killed_dir,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    resume = ["resume", stopped.info.run_id, "--quiet", "--summary", "r.json"]
+    rc, err = call(killed_dir, BIN / "qdray", *resume)
+    assert rc == 0, err
     a = json.loads((straight_dir / "s.json").read_text())
     b = json.loads((killed_dir / "r.json").read_text())
     assert b["mlflow_run_id"] == stopped.info.run_id
