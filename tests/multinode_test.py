@@ -11,7 +11,7 @@ import subprocess
 
 import pytest
 import ray
-from conftest import BIN, SMOKE, scrubbed_environ
+from conftest import BIN, ROOT, SMOKE, scrubbed_environ
 
 from qdray.config import load_config
 from qdray.distributed import RayParts
@@ -144,13 +144,16 @@ def test_ray_stop_stops_that_cluster_and_no_other(two_nodes):
     ray.init(address="local", num_cpus=1, include_dashboard=False, log_to_driver=False)
     try:
         assert head_pids(two_nodes)
+        # As users call it: make's own command line names the port too (RAY_PORT=...).
         stopped = subprocess.run(
-            [BIN / "qdray", "ray-stop", "--port", str(two_nodes)],
+            ["make", "-s", "ray-stop", f"RAY_PORT={two_nodes}"],
+            cwd=ROOT,
             capture_output=True,
             text=True,
             timeout=120,
         )
-        assert stopped.returncode == 0, stopped.stderr
+        assert stopped.returncode == 0, stopped.stdout + stopped.stderr
+        assert f"stopped the Ray head on port {two_nodes}" in stopped.stdout
         assert head_pids(two_nodes) == []  # the head and the second node
         assert ray.get(ray.put(7)) == 7  # the embedded Ray still answers
     finally:

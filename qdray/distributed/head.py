@@ -17,40 +17,91 @@ import time
 from pathlib import Path
 
 
+def _ancestors() -> set[int]:
+    """This process and the ones above it (the shell, ``make``), which may name the port too."""
+    pids, pid = set(), os.getpid()
+    while pid > 1:
+        pids.add(pid)
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+        except OSError:
+            break
+        pid = int(stat.rsplit(")", 1)[1].split()[1])  # the field after the name: the parent
+    return pids
+
+
 def head_pids(port: int) -> list[int]:
-    """The processes of the Ray cluster whose head listens on ``port`` (this machine's)."""
+    """The processes of the Ray cluster whose head listens on ``port`` (this machine's): Ray's
+    own programs (a path with ``/ray/`` in it) that name the port, not this process nor those
+    that started it."""
     proc = Path("/proc")
     if not proc.is_dir():
         raise OSError("qdray ray-stop reads /proc (Linux); elsewhere use `ray stop`")
     marker = re.compile(rb"[:=]" + str(port).encode() + rb"(\x00|$)")
+    mine = _ancestors()
     pids = []
     for entry in proc.iterdir():
-        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+        if not entry.name.isdigit() or int(entry.name) in mine:
             continue
         try:
             cmdline = (entry / "cmdline").read_bytes()
         except OSError:
             continue
-        if b"ray" in cmdline and marker.search(cmdline):
+        if b"/ray/" in cmdline and marker.search(cmdline):
             pids.append(int(entry.name))
-    return pids
+    return sorted(_with_descendants(pids) - mine)
+
+
+def _with_descendants(pids: list[int]) -> set[int]:
+    """``pids`` and the processes they started, at any depth: Ray's agents and workers rename
+    themselves (``ray::DashboardAgent``, ``ray::IDLE``) and name no port."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            parent = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+        children.setdefault(parent, []).append(int(entry.name))
+    found, todo = set(), list(pids)
+    while todo:
+        pid = todo.pop()
+        if pid not in found:
+            found.add(pid)
+            todo.extend(children.get(pid, []))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
 
 
 def stop_head(port: int, grace_s: float = 10.0) -> int:
-    """Stops the Ray cluster whose head listens on ``port``: SIGTERM, then SIGKILL for what is
-    left after ``grace_s``. Forgets it as this machine's current cluster (the file a plain
-    ``ray.init()`` reads), as ``ray stop`` does. Returns how many processes there were."""
-    found = head_pids(port)
+    """Stops the Ray cluster whose head listens on ``port``, and the processes it started:
+    SIGTERM, then SIGKILL for what is left after ``grace_s``. Forgets it as this machine's
+    current cluster (the file a plain ``ray.init()`` reads), as ``ray stop`` does. Returns how
+    many processes there were."""
+    # Found before anything is stopped: a child whose parent is gone names neither.
+    found = set(head_pids(port))
+
+    def left() -> set[int]:
+        return {pid for pid in found | set(head_pids(port)) if _alive(pid)}
+
     for sig, wait_s in ((signal.SIGTERM, grace_s), (signal.SIGKILL, 5.0)):
-        for pid in head_pids(port):
+        for pid in left():
             try:
                 os.kill(pid, sig)
             except ProcessLookupError:
                 pass
         deadline = time.monotonic() + wait_s
-        while head_pids(port) and time.monotonic() < deadline:
+        while left() and time.monotonic() < deadline:
             time.sleep(0.2)
-        if not head_pids(port):
+        if not left():
             break
     current = Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster"
     if current.is_file() and current.read_text().strip().endswith(f":{port}"):
