@@ -121,6 +121,8 @@ def _cmd_presets(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    # The benchmark's own default budget unless --max-env-steps gives one.
+    steps = {} if args.max_env_steps is None else {"max_env_steps": args.max_env_steps}
     if args.what == "learner":
         from qdray.bench.learner import bench_learner
 
@@ -132,7 +134,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     elif args.what == "ray":
         from qdray.bench.overhead import bench_ray
 
-        result = bench_ray(max_env_steps=args.max_env_steps or 40_000)
+        result = bench_ray(**steps)
     elif args.what == "rollout":
         from qdray.bench.rollout import bench_rollout
 
@@ -146,7 +148,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     elif args.what == "nodes":
         from qdray.bench.cluster import bench_nodes
 
-        result = bench_nodes(max_env_steps=args.max_env_steps or 36_000, workers=args.workers)
+        result = bench_nodes(workers=args.workers, **steps)
     else:
         from qdray.bench.cluster import bench_iteration, project_budget
 

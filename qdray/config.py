@@ -238,6 +238,11 @@ class RuntimeConfig:
         default="auto",
     )
 
+    def learner_threads(self, cpus: float = 1.0) -> int:
+        """The learner's torch threads when it holds ``cpus`` CPUs: ``torch_threads``, or with
+        0 as many as those CPUs (rounded down, at least 1)."""
+        return self.torch_threads or max(1, int(cpus))
+
 
 # Presets: named layers of values between the defaults and a config file. The defaults are the
 # paper's (Algorithm 2, Table 3, TD3's own exploration), so "paper" changes nothing; "qdray" holds

@@ -175,7 +175,7 @@ def run_experiment(
 
     options = options or RunOptions()
 
-    torch.set_num_threads(cfg.runtime.torch_threads or 1)
+    torch.set_num_threads(cfg.runtime.learner_threads())
     tracker = (
         Tracker(cfg, tags=options.tags, uri=options.tracking_uri) if cfg.tracking.enabled else None
     )

@@ -29,6 +29,15 @@ SCRUB = (
 REQUIRE_OFFSCREEN_GL = "QDRAY_REQUIRE_OFFSCREEN_GL"
 
 
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now (for a server a test starts)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def scrubbed_environ(**extra: str) -> dict[str, str]:
     """This process's environment without :data:`SCRUB`, plus ``extra``: for subprocesses."""
     return {**{k: v for k, v in os.environ.items() if k not in SCRUB}, **extra}

@@ -10,18 +10,12 @@ import sysconfig
 import time
 
 import pytest
-from conftest import BIN, ROOT, scrubbed_environ
+from conftest import BIN, ROOT, free_port, scrubbed_environ
 
 from qdray.distributed.head import stop_head
 
 # Starts a Ray cluster or runs experiments end to end: `make test-fast` skips it.
 pytestmark = pytest.mark.slow
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +46,7 @@ def cluster_python(tmp_path_factory) -> tuple[object, dict]:
 @pytest.fixture(scope="module")
 def head(cluster_python):
     venv, env = cluster_python
-    port, dashboard = _free_port(), _free_port()
+    port, dashboard = free_port(), free_port()
     subprocess.run(
         [
             venv / "bin" / "ray",
@@ -62,8 +56,8 @@ def head(cluster_python):
             "--node-ip-address=127.0.0.1",
             "--dashboard-host=127.0.0.1",
             f"--dashboard-port={dashboard}",
-            f"--dashboard-agent-listen-port={_free_port()}",
-            f"--metrics-export-port={_free_port()}",
+            f"--dashboard-agent-listen-port={free_port()}",
+            f"--metrics-export-port={free_port()}",
             "--num-cpus=2",
             "--disable-usage-stats",
         ],
@@ -83,7 +77,7 @@ def head(cluster_python):
 def tracking_server(tmp_path_factory):
     """``mlflow server`` on loopback, as ``make mlflow-server`` starts it."""
     where = tmp_path_factory.mktemp("tracking")
-    port = _free_port()
+    port = free_port()
     server = subprocess.Popen(
         [
             BIN / "mlflow",

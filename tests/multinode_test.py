@@ -6,12 +6,11 @@ metrics those of the one-node run; ``qdray run`` joining that head, or not, and 
 from __future__ import annotations
 
 import re
-import socket
 import subprocess
 
 import pytest
 import ray
-from conftest import BIN, ROOT, SMOKE, scrubbed_environ
+from conftest import BIN, ROOT, SMOKE, free_port, scrubbed_environ
 
 from qdray.config import load_config
 from qdray.distributed import RayParts
@@ -24,12 +23,6 @@ pytestmark = pytest.mark.slow
 CFG = [f"qdrl.max_env_steps={3600}", "runtime.workers=2", "tracking.enabled=false"]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _ray_start(*args: str) -> None:
     out = subprocess.run(
         [
@@ -38,8 +31,8 @@ def _ray_start(*args: str) -> None:
             "--node-ip-address=127.0.0.1",
             "--disable-usage-stats",
             *args,
-            f"--dashboard-agent-listen-port={_free_port()}",
-            f"--metrics-export-port={_free_port()}",
+            f"--dashboard-agent-listen-port={free_port()}",
+            f"--metrics-export-port={free_port()}",
         ],
         capture_output=True,
         text=True,
@@ -78,7 +71,7 @@ def one_node_reports():
 
 @pytest.fixture(scope="module")
 def two_nodes(one_node_reports):
-    port = _free_port()
+    port = free_port()
     _ray_start("--head", f"--port={port}", "--num-cpus=3", "--include-dashboard=false")
     try:
         _ray_start(f"--address=127.0.0.1:{port}", "--num-cpus=3")

@@ -21,12 +21,13 @@ PAPER_ENV_STEPS = int(next(row[4] for row in PAPER_TABLE2 if row[1] == QD_TD3))
 ANT_CONFIG = "experiments/ant_maze/qd-td3.toml"
 
 
-def _ant_config(overrides: list[str]):
+def _bench_config(overrides: list[str], config: str = ANT_CONFIG):
+    """``config`` (relative to the repository) without tracking or checkpoints."""
     from pathlib import Path
 
     from qdray.config import load_config
 
-    path = Path(__file__).resolve().parents[2] / ANT_CONFIG
+    path = Path(__file__).resolve().parents[2] / config
     return load_config(path, ["tracking.enabled=false", "checkpoint.every=0", *overrides])
 
 
@@ -54,7 +55,7 @@ def bench_workers(
         times: dict[int, list[float]] = {}
         steps = 0
         for workers in (1, 2):
-            cfg = _ant_config(
+            cfg = _bench_config(
                 [
                     f"seed={seed}",
                     f"qdrl.n_actors={n_actors}",
@@ -115,7 +116,7 @@ def bench_iteration(
     from qdray.distributed import RayParts, init_ray
     from qdray.loop import QDRL, RunSeeds, train
 
-    cfg = _ant_config(
+    cfg = _bench_config(
         [f"seed={seed}", f"qdrl.n_actors={n_actors}", f"runtime.workers={workers}", *overrides]
     )
     steps_per_iteration = n_actors * 3000
@@ -213,28 +214,14 @@ def bench_nodes(
         ``one_node_s``, ``two_nodes_s``, ``ratio`` (two over one), ``identical`` (the same
         metrics, time aside), and the nodes each layout's workers ran on.
     """
-    from pathlib import Path
-
     import ray
     from ray.cluster_utils import Cluster
 
-    from qdray.config import load_config
     from qdray.distributed import RayParts
     from qdray.loop import QDRL, RunSeeds, train
 
-    path = Path(config)
-    if not path.is_absolute():
-        path = Path(__file__).resolve().parents[2] / path
-    cfg = load_config(
-        path,
-        [
-            f"seed={seed}",
-            f"qdrl.max_env_steps={max_env_steps}",
-            f"runtime.workers={workers}",
-            "tracking.enabled=false",
-            "checkpoint.every=0",
-        ],
-    )
+    steps = [f"seed={seed}", f"qdrl.max_env_steps={max_env_steps}", f"runtime.workers={workers}"]
+    cfg = _bench_config(steps, config)
     if ray.is_initialized():
         raise RuntimeError("bench nodes starts its own clusters: run it outside any Ray")
     out: dict[str, Any] = {"config": config, "max_env_steps": max_env_steps, "workers": workers}

@@ -24,7 +24,7 @@ def bench_ray(max_env_steps: int = 40_000, seed: int = 0) -> dict:
     cfg = load_config(
         None, [f"qdrl.max_env_steps={max_env_steps}", f"seed={seed}", "tracking.enabled=false"]
     )
-    torch.set_num_threads(cfg.runtime.torch_threads or 1)
+    torch.set_num_threads(cfg.runtime.learner_threads())
 
     def timed(make_parts) -> tuple[float, list]:
         reports: list = []

@@ -17,16 +17,21 @@ import time
 from pathlib import Path
 
 
+def _stat(pid: int) -> tuple[str, int] | None:
+    """A process's state letter and parent pid (None: gone), from ``/proc/PID/stat``."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return fields[0], int(fields[1])  # the fields after the name: state, parent
+
+
 def _ancestors() -> set[int]:
     """This process and the ones above it (the shell, ``make``), which may name the port too."""
     pids, pid = set(), os.getpid()
-    while pid > 1:
+    while pid > 1 and (stat := _stat(pid)) is not None:
         pids.add(pid)
-        try:
-            stat = Path(f"/proc/{pid}/stat").read_text()
-        except OSError:
-            break
-        pid = int(stat.rsplit(")", 1)[1].split()[1])  # the field after the name: the parent
+        pid = stat[1]
     return pids
 
 
@@ -57,13 +62,8 @@ def _with_descendants(pids: list[int]) -> set[int]:
     themselves (``ray::DashboardAgent``, ``ray::IDLE``) and name no port."""
     children: dict[int, list[int]] = {}
     for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            parent = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-        except (OSError, ValueError, IndexError):
-            continue
-        children.setdefault(parent, []).append(int(entry.name))
+        if entry.name.isdigit() and (stat := _stat(int(entry.name))) is not None:
+            children.setdefault(stat[1], []).append(int(entry.name))
     found, todo = set(), list(pids)
     while todo:
         pid = todo.pop()
@@ -74,11 +74,8 @@ def _with_descendants(pids: list[int]) -> set[int]:
 
 
 def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (OSError, IndexError):
-        return False
-    return state != "Z"
+    stat = _stat(pid)
+    return stat is not None and stat[0] != "Z"
 
 
 def stop_head(port: int, grace_s: float = 10.0) -> int:

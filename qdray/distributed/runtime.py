@@ -26,9 +26,6 @@ class _ParameterServer(Learner):
         torch.set_num_threads(threads)
         super().__init__(cfg, seeds)
 
-    def threads(self) -> int:
-        return torch.get_num_threads()
-
 
 class _PolicyWorker(Evaluator):
     def __init__(self, cfg: ExperimentConfig, num_envs: int, seed: np.random.SeedSequence):
@@ -54,9 +51,6 @@ class _PolicyWorker(Evaluator):
         """The node and process of this incarnation of the worker."""
         return ray.get_runtime_context().get_node_id(), os.getpid()
 
-    def pid(self) -> int:
-        return os.getpid()
-
 
 class _ArchiveActor(ArchiveKeeper):
     node_id = _node_id
@@ -77,23 +71,28 @@ def _head_on_this_machine() -> str | None:
     return read_ray_address() or None
 
 
-def cluster_address(address: str | None = None) -> str | None:
-    """The Ray cluster a run joins, by Ray's own rule: ``address`` (``"local"``: none, an
-    embedded Ray), else ``RAY_ADDRESS``, else a head started with ``ray start`` on this
-    machine; None: start an embedded Ray. Another process's embedded Ray is never joined."""
+def cluster_address(address: str | None = None) -> tuple[str | None, str]:
+    """The Ray cluster a run joins, by Ray's own rule, and where that came from: ``address``
+    (``"local"``: none, an embedded Ray), else ``RAY_ADDRESS``, else a head started with ``ray
+    start`` on this machine; None: start an embedded Ray. Another process's embedded Ray is never
+    joined."""
     if address == "local":
-        return None
-    return address or os.environ.get("RAY_ADDRESS") or _head_on_this_machine()
+        return None, "--address local"
+    if address:
+        return address, "--address"
+    if os.environ.get("RAY_ADDRESS"):
+        return os.environ["RAY_ADDRESS"], "RAY_ADDRESS"
+    return _head_on_this_machine(), "the head ray start started on this machine"
 
 
-def init_ray(address: str | None = None, num_cpus: int | None = None, say=None) -> bool:
+def init_ray(address: str | None = None, num_cpus: int | None = None) -> bool:
     """Joins the cluster that :func:`cluster_address` names, else starts an embedded local Ray
     (``num_cpus``, default all). Inside a Ray job (``ray job submit``) the job's cluster is
-    joined. Joining one says so in one line, through ``say`` (default: standard error). Returns
-    whether this call connected (so the caller knows to disconnect)."""
+    joined. Joining one says so in one line on standard error. Returns whether this call
+    connected (so the caller knows to disconnect)."""
     if ray.is_initialized():
         return False
-    target = cluster_address(address)
+    target, source = cluster_address(address)
     if target is None:
         ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=True)
         return True
@@ -101,7 +100,7 @@ def init_ray(address: str | None = None, num_cpus: int | None = None, say=None) 
         ray.init(address=target)
     except ConnectionError as err:
         raise ConfigError(
-            f"no Ray cluster answers at {target} ({_source(address)}): start it, or run on an "
+            f"no Ray cluster answers at {target} ({source}): start it, or run on an "
             f"embedded Ray with --address local ({str(err).splitlines()[0] if str(err) else ''})"
         ) from None
     res = ray.cluster_resources()
@@ -110,21 +109,13 @@ def init_ray(address: str | None = None, num_cpus: int | None = None, say=None) 
         where = ray.get_runtime_context().gcs_address
     except Exception:  # a Ray Client connection (ray://) has no GCS address of its own
         where = target
-    line = (
-        f"qdray: joined the Ray cluster at {where} "
-        f"({_source(address)}; {len(ray.nodes())} nodes, {res.get('CPU', 0):g} CPUs{gpus}); "
-        "--address local runs on an embedded Ray instead"
+    print(
+        f"qdray: joined the Ray cluster at {where} ({source}; {len(ray.nodes())} nodes, "
+        f"{res.get('CPU', 0):g} CPUs{gpus}); --address local runs on an embedded Ray instead",
+        file=sys.stderr,
+        flush=True,
     )
-    (say or (lambda text: print(text, file=sys.stderr, flush=True)))(line)
     return True
-
-
-def _source(address: str | None) -> str:
-    if address:
-        return "--address"
-    if os.environ.get("RAY_ADDRESS"):
-        return "RAY_ADDRESS"
-    return "the head ray start started on this machine"
 
 
 def plan_resources(
@@ -174,7 +165,7 @@ class RayParts:
         cluster = ray.cluster_resources()
         cpus = plan_resources(rt.cpus or cluster.get("CPU", 1.0), n_workers, rt.learner_cpus)
         gpus = parameter_server_gpus(rt.device, cluster.get("GPU", 0.0))
-        threads = rt.torch_threads or max(1, int(cpus["parameter_server"]))
+        threads = rt.learner_threads(cpus["parameter_server"])
         # Ray places each actor on a node with room for it: the parameter server where a GPU
         # is, when it asks for one. The workers are spread over the nodes (SPREAD), so a run
         # larger than a node spans several, and a smaller one still uses every node's cores;
@@ -209,8 +200,7 @@ class RayParts:
         self.worker_restarts = 0
         self._names = {self.learner._actor_id.hex(): "the parameter server"}
         self._names[self.archive._actor_id.hex()] = "the archive actor"
-        for i, w in enumerate(self.evaluators):
-            self._names[w._actor_id.hex()] = f"policy worker {i}"
+        self._worker_ids = {w._actor_id.hex(): i for i, w in enumerate(self.evaluators)}
 
     # The Parts interface (qdray.loop.Parts): each method runs in its actor and returns refs.
 
@@ -312,13 +302,13 @@ class RayParts:
 
     def _death(self, err: ray.exceptions.RayActorError) -> str:
         """One line: which actor died, and for a worker, how many restarts it had."""
-        name = self._names.get(getattr(err, "actor_id", None) or "", "a Ray actor of the run")
-        if name.startswith("policy worker"):
+        actor = getattr(err, "actor_id", None) or ""
+        if actor in self._worker_ids:
             return (
-                f"{name} died and has no restart left (runtime.max_worker_restarts = "
-                f"{self.max_worker_restarts})"
+                f"policy worker {self._worker_ids[actor]} died and has no restart left "
+                f"(runtime.max_worker_restarts = {self.max_worker_restarts})"
             )
-        return f"{name} died"
+        return f"{self._names.get(actor, 'a Ray actor of the run')} died"
 
     def shutdown(self) -> None:
         for handle in [self.learner, self.archive, *self.evaluators]:
