@@ -65,6 +65,7 @@ PARTITION_RULES = ("random", "novelty_half")
 ROLE_ASSIGNMENTS = (*PARTITION_RULES, "by_novelty", "by_score")
 POINT_MAZE_REWARDS = ("distance", "squared")
 NOVELTY_REFERENCES = ("archive", "visited", "buffer")
+NOVELTY_TRANSFORMS = ("linear", "log")
 
 
 @dataclass
@@ -134,6 +135,13 @@ class QDRLConfig:
     novelty_scale: float = _help(
         "factor on the novelty reward the diversity critic learns (1: the paper's novelty score)",
         default=1.0,
+    )
+    novelty_transform: str = _help(
+        "how the diversity critic's reward follows from the scaled novelty s = novelty_scale x "
+        "novelty: 'linear' (s itself, the paper) or qdray's 'log' (log(1 + s): the same order "
+        "of states, over a range a critic can fit; the buffer's novelty spans four orders of "
+        "magnitude on POINT-MAZE, see docs/design.md)",
+        default="linear",
     )
 
 
@@ -396,6 +404,7 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     _check_positive("qdrl.visited_cell", cfg.qdrl.visited_cell)
     _check_positive("qdrl.reference_size", cfg.qdrl.reference_size)
     _check_positive("qdrl.novelty_scale", cfg.qdrl.novelty_scale)
+    _check_choice("qdrl.novelty_transform", cfg.qdrl.novelty_transform, NOVELTY_TRANSFORMS)
     _check_choice("td3.batch_mode", cfg.td3.batch_mode, BATCH_MODES)
     _check_positive("qdrl.n_actors", cfg.qdrl.n_actors)
     _check_positive("runtime.cpus", cfg.runtime.cpus, strict=False)

@@ -158,6 +158,8 @@ class Learner:
         rewards_d = self._novelty_of_outcomes(batch.outcomes, reference)
         if self.cfg.qdrl.novelty_scale != 1.0:
             rewards_d *= np.float32(self.cfg.qdrl.novelty_scale)
+        if self.cfg.qdrl.novelty_transform == "log":
+            np.log1p(rewards_d, out=rewards_d)
         self.learner.set_generation(params, roles)
         losses = self.learner.update(
             batch.obs, batch.actions, batch.rewards, rewards_d, batch.next_obs, batch.terminated

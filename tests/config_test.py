@@ -52,7 +52,8 @@ def test_variant_files_run_the_paper_preset_as_the_paper_defines_it(path):
     r = cfg.rollout
     assert (r.action_noise, r.noise_correlation, r.archive_episode) == (0.1, 0.0, "noisy")
     # Novelty against the archive's outcomes (eq. 1's NS(o, A)), unscaled.
-    assert (cfg.qdrl.novelty_reference, cfg.qdrl.novelty_scale) == ("archive", 1.0)
+    q = cfg.qdrl
+    assert (q.novelty_reference, q.novelty_scale, q.novelty_transform) == ("archive", 1.0, "linear")
 
 
 @pytest.mark.parametrize("path", ALL_FILES, ids=lambda p: f"{p.parent.name}/{p.stem}")
@@ -117,6 +118,7 @@ def test_overrides_apply_in_order_and_parse_toml_values():
         (["qdrl.role_assignment=first"], "qdrl.role_assignment: 'first' is not allowed"),
         (["td3.batch_mode=each"], "td3.batch_mode: 'each' is not allowed"),
         (["qdrl.novelty_reference=grid"], "qdrl.novelty_reference: 'grid' is not allowed"),
+        (["qdrl.novelty_transform=sqrt"], "qdrl.novelty_transform: 'sqrt' is not allowed"),
         (["qdrl.visited_cell=0"], "qdrl.visited_cell: must be > 0"),
         (["qdrl.novelty_scale=-1"], "qdrl.novelty_scale: must be > 0"),
         (["qdrl.reference_size=0"], "qdrl.reference_size: must be > 0"),

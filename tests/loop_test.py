@@ -122,16 +122,21 @@ def test_per_actor_batches_give_every_actor_its_own_indices():
                 assert len({tuple(row) for row in step.tolist()}) == 4
 
 
-@pytest.mark.parametrize("reference", ["archive", "visited", "buffer"])
-def test_novelty_rewards_are_scored_against_the_chosen_reference(reference):
-    """The diversity critic's reward is novelty_scale x the k-NN novelty of each sampled outcome,
-    against the archive's final outcomes (the paper), one outcome per visited cell, or a sample
-    of the replay buffer's outcomes drawn without replacement."""
+@pytest.mark.parametrize(
+    "reference, transform",
+    [("archive", "linear"), ("visited", "linear"), ("buffer", "linear"), ("buffer", "log")],
+)
+def test_novelty_rewards_are_scored_against_the_chosen_reference(reference, transform):
+    """The diversity critic's reward is novelty_scale x the k-NN novelty of each sampled outcome
+    (or log(1 + that) with the 'log' transform), against the archive's final outcomes (the
+    paper), one outcome per visited cell, or a sample of the replay buffer's outcomes drawn
+    without replacement."""
     scale, size = 7.0, 500
     algo, _ = run(
         f"qdrl.novelty_reference={reference}",
         f"qdrl.novelty_scale={scale}",
         f"qdrl.reference_size={size}",
+        f"qdrl.novelty_transform={transform}",
         steps=1_600,
     )
     learner, seen = algo.parts.learner, {}
@@ -171,8 +176,10 @@ def test_novelty_rewards_are_scored_against_the_chosen_reference(reference):
         assert learner.visited is None
         points = archive_outcomes
     np.testing.assert_array_equal(seen["reference"], points)
-    expected = novelty(outcomes, points, 10)
-    np.testing.assert_allclose(seen["novelty"].reshape(-1), scale * expected, rtol=1e-5, atol=1e-7)
+    expected = scale * novelty(outcomes, points, 10)
+    if transform == "log":
+        expected = np.log1p(expected)
+    np.testing.assert_allclose(seen["novelty"].reshape(-1), expected, rtol=1e-5, atol=1e-7)
 
 
 @pytest.mark.parametrize("assignment", ["by_score", "by_novelty", "random", "novelty_half"])
