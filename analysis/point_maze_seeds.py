@@ -6,6 +6,9 @@ Usage: python analysis/point_maze_seeds.py outputs/point_maze > results.md
        replay buffers lie: corridors, goal, piled on walls)
        python analysis/point_maze_seeds.py --critic CHECKPOINT   (the critics along the middle
        corridor against the novelty there)
+       python analysis/point_maze_seeds.py --critic-fit outputs/point_maze   (per run: whether
+       its diversity critic points the way out of the middle corridor, and the range of the
+       rewards it learns from)
 """
 
 from __future__ import annotations
@@ -124,9 +127,79 @@ def critic_profile(checkpoint: str | Path, y: float = -0.15) -> str:
     return f"y = {y}, {len(outcomes):,} archive members\n\n" + "\n".join(lines)
 
 
+def critic_fit(directory: Path, samples: int = 20_000) -> str:
+    """Per QD-TD3 run of ``directory`` (its final checkpoint): over a grid of the middle
+    corridor's left half (x in [-0.95, 0), y in [-0.45, 0.15]), the share of points where the
+    diversity critic's best of eight unit moves goes right (towards the way out) and the share
+    where that best Q is below 0 (the diversity reward is never negative, so a negative Q is a
+    misfit); the range of the best Q over the whole corridor; and percentiles of the rewards the
+    diversity critic learns from (``samples`` transitions of the buffer, scored as the learner
+    scores them: reference, novelty_scale and novelty_transform of the run's config; the buffer
+    reference is drawn afresh, so they are a sample of the last phase's, not the same draw)."""
+    import torch
+
+    from qdray.archive import novelty
+    from qdray.checkpoint import load_checkpoint
+    from qdray.config import load_config_text
+    from qdray.td3 import DIVERSITY, critic_forward
+
+    xs, ys = np.linspace(-0.95, 0.95, 20), np.linspace(-0.45, 0.15, 7)
+    grid = np.array([[x, y] for y in ys for x in xs])
+    left = grid[:, 0] < 0
+    angles = np.arange(8) * np.pi / 4
+    moves = torch.tensor(np.stack([np.cos(angles), np.sin(angles)], 1), dtype=torch.float32)
+    lines = [
+        "| run | best return | goal at | left half: best move right | left half: best Q < 0 "
+        "| best Q over the corridor | rewards: median, 90th, 99th percentile, max |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for path in sorted(directory.glob("*.json")):
+        summary = json.loads(path.read_text())
+        checkpoint = summary.get("checkpoint")
+        if summary.get("variant") != "qd-td3" or not checkpoint or not Path(checkpoint).is_file():
+            continue
+        saved = load_checkpoint(checkpoint)
+        cfg, state = load_config_text(saved["config"]), saved["state"]
+        learner = state["learner"]["learner"]
+        critic = [torch.as_tensor(t) for t in learner["critic"]]
+        twin = 2 * list(learner["kinds"]).index(DIVERSITY)  # the diversity critic's first twin
+        per = moves[:, None, :].expand(8, len(grid), 2).expand(critic[0].shape[0], -1, -1, -1)
+        with torch.no_grad():
+            q = critic_forward(critic, torch.tensor(grid, dtype=torch.float32), per.contiguous())
+        q = q[twin].numpy()  # (8 moves, grid)
+        best_q, best_move = q.max(0), q.argmax(0)
+        right = np.cos(angles[best_move]) > 0.1
+        outcomes = state["learner"]["buffer"]["outcomes"]
+        rng = np.random.default_rng(0)
+        how = cfg.qdrl.novelty_reference
+        if how == "buffer":
+            size = min(cfg.qdrl.reference_size, len(outcomes))
+            reference = outcomes[rng.choice(len(outcomes), size, replace=False)]
+        elif how == "archive":
+            reference = state["archive"]["archive"]["outcomes"]
+        else:
+            raise SystemExit(f"{path}: --critic-fit scores 'archive' and 'buffer' references only")
+        drawn = outcomes[rng.choice(len(outcomes), min(samples, len(outcomes)), replace=False)]
+        r = cfg.qdrl.novelty_scale * novelty(drawn, reference, cfg.archive.k)
+        if getattr(cfg.qdrl, "novelty_transform", "linear") == "log":
+            r = np.log1p(r)
+        goal = summary["goal_reached_at"]
+        lines.append(
+            f"| {path.stem} | {summary['best_return']:.1f} | "
+            + (f"{goal:,}" if goal is not None else "never")
+            + f" | {100 * right[left].mean():.0f}% | {100 * (best_q[left] < 0).mean():.0f}% | "
+            f"{best_q.min():.1f} to {best_q.max():.1f} | "
+            + ", ".join(f"{v:.1f}" for v in np.percentile(r, [50, 90, 99, 100]))
+            + " |"
+        )
+    return "\n".join(lines)
+
+
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "--regions":
         print(regions(Path(sys.argv[2])))
+    elif len(sys.argv) == 3 and sys.argv[1] == "--critic-fit":
+        print(critic_fit(Path(sys.argv[2])))
     elif len(sys.argv) == 3 and sys.argv[1] == "--critic":
         print(critic_profile(sys.argv[2]))
     else:
