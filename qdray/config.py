@@ -149,7 +149,7 @@ class QDRLConfig:
 class RolloutConfig:
     action_noise: float = _help(
         "std of the Gaussian noise added to the policy's [-1, 1] output in evaluation episodes "
-        "(TD3's exploration, 0.1; the paper adds none of its own; the qdray preset: 0.5)",
+        "(TD3's exploration, 0.1; the paper adds none of its own; the qdray preset: 0.7)",
         default=0.1,
     )
     noise_correlation: float = _help(
@@ -159,8 +159,9 @@ class RolloutConfig:
     )
     archive_episode: str = _help(
         "which episode gives the archive its return and outcome: 'noisy' (the episode that "
-        "collects the transitions) or 'noiseless' (a separate episode without noise, whose "
-        "transitions are stored as well and whose steps count)",
+        "collects the transitions, as the paper has it) or 'noiseless' (a separate episode "
+        "without noise, whose transitions are stored as well and whose steps count; the qdray "
+        "preset)",
         default="noisy",
     )
 
@@ -260,8 +261,14 @@ PRESETS: dict[str, dict[str, tuple[Any, str]]] = {
     "paper": {},
     "qdray": {
         "rollout.action_noise": (
-            0.5,
+            0.7,
             "wider exploration than TD3's 0.1: a POINT-MAZE step moves the point at most 0.1",
+        ),
+        "rollout.archive_episode": (
+            "noiseless",
+            "the noisy episode explores and fills the buffer; the archive scores each member by "
+            "what its policy does without noise, so a return or an outcome that noise alone "
+            "made does not steer the selection",
         ),
         "rollout.noise_correlation": (
             0.9,
