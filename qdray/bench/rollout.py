@@ -7,7 +7,8 @@ background load):
   nstep=FRAME_SKIP)`` for ``horizon`` env steps with random controls, the physics alone;
 - worker: what a policy worker does for one generation, ``qdray.rollout.rollout`` of an
   ``AntMazeVec(n_envs)`` driven by ``BatchedActors`` of ``n_envs`` fresh actors (256, 256 hidden
-  units), with the default exploration noise (std 0.5, correlation 0.9), torch on one thread.
+  units), with AR(1) exploration noise (std 0.5, correlation 0.9; what the noise costs does not
+  depend on its size), torch on one thread.
 
 Both are counted in env steps per second of the process's CPU time (``time.process_time``): the
 benchmark runs on one core, and CPU time is much less disturbed than wall time when other
