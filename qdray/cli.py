@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -298,14 +300,38 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill``, ``ray job stop``, a batch scheduler), raised where the driver is, so
+    that a run ends as Ctrl-C ends it: its MLflow run marked KILLED, its last checkpoint named.
+    Python's own SIGTERM exits at once, which leaves the MLflow run RUNNING for ever."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
+    try:
+        return _run(args)
+    finally:
+        if previous is not None:  # None: not ours to restore (a thread, or a handler set in C)
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _run(args: argparse.Namespace) -> int:
+    """The command, its failures turned into one line and an exit status."""
     try:
         return args.func(args)
     except (ConfigError, TrackingError) as err:
         print(f"qdray: error: {err}", file=sys.stderr)
         return 2
+    except Terminated:
+        print("qdray: terminated (SIGTERM)", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         print("qdray: interrupted", file=sys.stderr)
         return 130

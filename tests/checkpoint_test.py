@@ -187,3 +187,33 @@ def test_a_driver_killed_between_checkpoints_resumes_to_the_straight_run(tmp_pat
         assert steps == [s for s, _ in ha[key]], key
         if not key.startswith(("time/", "summary/wall_s")):
             assert [v for _, v in points] == pytest.approx([v for _, v in ha[key]]), key
+
+
+_TERMINATE_AFTER_LOGGING = _DIE_AFTER_LOGGING.replace("signal.SIGKILL", "signal.SIGTERM")
+
+
+@pytest.mark.slow
+def test_a_driver_sent_sigterm_ends_its_mlflow_run_as_killed_and_names_its_checkpoint(tmp_path):
+    """``kill`` (SIGTERM) ends a run as Ctrl-C does: the MLflow run KILLED, not left RUNNING,
+    and the line that says where its last checkpoint is; exit status 128 + 15."""
+    import subprocess
+    import sys
+
+    from conftest import scrubbed_environ
+
+    run = ["run", str(SMOKE), "--local", "--quiet", "--max-env-steps", "8000", *LOCAL[1:]]
+    done = subprocess.run(
+        [sys.executable, "-c", _TERMINATE_AFTER_LOGGING, *run],
+        cwd=tmp_path,
+        env=scrubbed_environ(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 143, done.stderr[-3000:]
+    assert "qdray: terminated (SIGTERM)" in done.stderr
+    assert "its last checkpoint is in" in done.stderr
+    client = mlflow_client(tmp_path)
+    (stopped,) = client.search_runs([client.get_experiment_by_name("qdray-smoke").experiment_id])
+    assert stopped.info.status == "KILLED"
+    assert stopped.data.metrics["iteration"] == KILL_AT
