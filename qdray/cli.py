@@ -301,7 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class Terminated(KeyboardInterrupt):
-    """SIGTERM (``kill``, ``ray job stop``, a batch scheduler), raised where the driver is, so
+    """SIGTERM (``kill``, a batch scheduler's stop), raised where the driver is, so
     that a run ends as Ctrl-C ends it: its MLflow run marked KILLED, its last checkpoint named.
     Python's own SIGTERM exits at once, which leaves the MLflow run RUNNING for ever."""
 
