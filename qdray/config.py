@@ -109,7 +109,7 @@ class QDRLConfig:
         "novel half to diversity, the rest to quality; chosen by measurement, docs/results.md), "
         "'random' (the selection shuffled and dealt). qdray's extensions, where a member may "
         "train in both roles and another in none: 'by_novelty' (diversity gets the most novel, "
-        "quality any of the selected at random; the qdray preset), 'by_score' (each role the "
+        "quality any of the selected at random), 'by_score' (each role the "
         "members best at it)",
         default="novelty_half",
     )
@@ -117,7 +117,7 @@ class QDRLConfig:
         "what a transition's novelty reward is measured against: 'archive' (the archive's final "
         "outcomes, as the paper does); qdray's own: 'buffer' (a uniform sample of "
         "qdrl.reference_size outcomes of the replay buffer, drawn afresh each update phase, so "
-        "that a place visited often is less novel; the qdray preset) or 'visited' (one outcome "
+        "that a place visited often is less novel) or 'visited' (one outcome "
         "per visited cell of side qdrl.visited_cell, from every evaluation episode's steps, "
         "each cell counted once however often it is visited); see docs/design.md",
         default="archive",
@@ -149,19 +149,18 @@ class QDRLConfig:
 class RolloutConfig:
     action_noise: float = _help(
         "std of the Gaussian noise added to the policy's [-1, 1] output in evaluation episodes "
-        "(TD3's exploration, 0.1; the paper adds none of its own; the qdray preset: 0.7)",
+        "(TD3's exploration, 0.1; the paper adds none of its own)",
         default=0.1,
     )
     noise_correlation: float = _help(
         "correlation in time of that noise, an AR(1) (Ornstein-Uhlenbeck) coefficient in [0, 1): "
-        "0 draws it afresh every step (TD3); its std stays action_noise (the qdray preset: 0.9)",
+        "0 draws it afresh every step (TD3); its std stays action_noise",
         default=0.0,
     )
     archive_episode: str = _help(
         "which episode gives the archive its return and outcome: 'noisy' (the episode that "
         "collects the transitions, as the paper has it) or 'noiseless' (a separate episode "
-        "without noise, whose transitions are stored as well and whose steps count; the qdray "
-        "preset)",
+        "without noise, whose transitions are stored as well and whose steps count)",
         default="noisy",
     )
 
@@ -599,7 +598,8 @@ def to_toml(cfg: ExperimentConfig) -> str:
 
 
 def describe_keys() -> list[tuple[str, str, str]]:
-    """(key, default, help) for every config key, for ``qdray keys``."""
+    """(key, default, help) for every config key, for ``qdray keys``; a key that a preset sets
+    says so at the end of its help, with the value from :data:`PRESETS`."""
     rows: list[tuple[str, str, str]] = []
 
     def walk(cls: type, prefix: str) -> None:
@@ -610,7 +610,13 @@ def describe_keys() -> list[tuple[str, str, str]]:
                 walk(tp, prefix + f.name + ".")
             else:
                 default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-                rows.append((prefix + f.name, repr(default), f.metadata.get("help", "")))
+                key, text = prefix + f.name, f.metadata.get("help", "")
+                text += "".join(
+                    f" [the {name} preset: {keys[key][0]!r}]"
+                    for name, keys in PRESETS.items()
+                    if key in keys
+                )
+                rows.append((key, repr(default), text))
 
     walk(ExperimentConfig, "")
     return rows

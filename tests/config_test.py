@@ -161,6 +161,10 @@ def test_flatten_and_keys_cover_every_field():
     assert sorted(flat) == sorted(keys)
     assert "td3.lr" in keys and "archive.threshold" in keys
     assert all(text for _, _, text in describe_keys())  # `qdray keys` explains every key
+    # ... and says what the qdray preset sets it to, from the preset itself.
+    helps = {k: text for k, _, text in describe_keys()}
+    for key, (value, _) in PRESETS["qdray"].items():
+        assert helps[key].endswith(f"[the qdray preset: {value!r}]"), key
 
 
 def test_parse_override():
