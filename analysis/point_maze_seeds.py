@@ -90,39 +90,54 @@ def regions(directory: Path) -> str:
     return "\n".join(lines)
 
 
+def _critics(checkpoint: str | Path):
+    """(config, state, stacked critic layers, kinds) of a run's checkpoint."""
+    import torch
+
+    from qdray.checkpoint import load_checkpoint
+    from qdray.config import load_config_text
+
+    saved = load_checkpoint(checkpoint)
+    cfg, state = load_config_text(saved["config"]), saved["state"]
+    learner = state["learner"]["learner"]
+    return cfg, state, [torch.as_tensor(t) for t in learner["critic"]], list(learner["kinds"])
+
+
+def _q_of_moves(critic: list, states: np.ndarray, moves: np.ndarray) -> np.ndarray:
+    """``(C, m, B)``: each stacked critic's Q at each of ``B`` states for each of ``m`` moves."""
+    import torch
+
+    from qdray.td3 import critic_forward
+
+    obs = torch.tensor(states, dtype=torch.float32)
+    actions = torch.tensor(moves, dtype=torch.float32)  # (m, a)
+    per = actions[:, None, :].expand(len(moves), len(obs), actions.shape[1])
+    with torch.no_grad():
+        q = critic_forward(critic, obs, per.expand(critic[0].shape[0], -1, -1, -1).contiguous())
+    return q.numpy()
+
+
 def critic_profile(checkpoint: str | Path, y: float = -0.15) -> str:
     """What a QD-TD3 run's critics say along the middle corridor (at height ``y``), from its
     checkpoint: for x from -0.9 to 0.9, the novelty of the position against the final archive
     (the diversity reward there), and the first twin of each critic at that state for a full
     step right, left and up. A diversity critic that is flat where the novelty is high has not
     learnt that region, and its actors get no gradient there."""
-    import torch
-
     from qdray.archive import novelty
-    from qdray.checkpoint import load_checkpoint
-    from qdray.config import load_config_text
-    from qdray.td3 import KIND_NAMES, critic_forward
+    from qdray.td3 import KIND_NAMES
 
-    saved = load_checkpoint(checkpoint)
-    cfg, state = load_config_text(saved["config"]), saved["state"]
-    learner = state["learner"]["learner"]
-    critic = [torch.as_tensor(t) for t in learner["critic"]]
-    kinds = list(learner["kinds"])
+    cfg, state, critic, kinds = _critics(checkpoint)
     xs = np.round(np.linspace(-0.9, 0.9, 10), 2)
-    obs = torch.tensor([[x, y] for x in xs], dtype=torch.float32)
+    states = np.array([[x, y] for x in xs])
     moves = {"right": (1.0, 0.0), "left": (-1.0, 0.0), "up": (0.0, 1.0)}
-    actions = torch.tensor(list(moves.values()), dtype=torch.float32)  # (m, a)
-    c = critic[0].shape[0]
-    per = actions[:, None, :].expand(len(moves), len(xs), 2).expand(c, -1, -1, -1)
-    with torch.no_grad():
-        q = critic_forward(critic, obs, per.contiguous())  # (C, m, B)
+    q = _q_of_moves(critic, states, np.array(list(moves.values())))  # (C, m, B)
     outcomes = state["archive"]["archive"]["outcomes"]
-    nov = novelty(obs.numpy().astype(np.float64), outcomes, cfg.archive.k)
+    nov = novelty(states.astype(np.float32).astype(np.float64), outcomes, cfg.archive.k)
     head = ["novelty"] + [f"Q_{KIND_NAMES[k][0].upper()} {m}" for k in kinds for m in moves]
     lines = ["| x | " + " | ".join(head) + " |", "|---" * (len(head) + 1) + "|"]
     for i, x in enumerate(xs):
         cells = [f"{nov[i]:.4f}"]
-        cells += [f"{q[2 * s, j, i].item():.2f}" for s in range(len(kinds)) for j in range(3)]
+        cells += [f"{q[2 * s, j, i]:.2f}" for s in range(len(kinds)) for j in range(3)]
         lines.append(f"| {x:+.2f} | " + " | ".join(cells) + " |")
     return f"y = {y}, {len(outcomes):,} archive members\n\n" + "\n".join(lines)
 
@@ -136,18 +151,15 @@ def critic_fit(directory: Path, samples: int = 20_000) -> str:
     diversity critic learns from (``samples`` transitions of the buffer, scored as the learner
     scores them: reference, novelty_scale and novelty_transform of the run's config; the buffer
     reference is drawn afresh, so they are a sample of the last phase's, not the same draw)."""
-    import torch
-
     from qdray.archive import novelty
-    from qdray.checkpoint import load_checkpoint
-    from qdray.config import load_config_text
-    from qdray.td3 import DIVERSITY, critic_forward
+    from qdray.loop import diversity_reward, reference_rows
+    from qdray.td3 import DIVERSITY
 
     xs, ys = np.linspace(-0.95, 0.95, 20), np.linspace(-0.45, 0.15, 7)
     grid = np.array([[x, y] for y in ys for x in xs])
     left = grid[:, 0] < 0
     angles = np.arange(8) * np.pi / 4
-    moves = torch.tensor(np.stack([np.cos(angles), np.sin(angles)], 1), dtype=torch.float32)
+    moves = np.stack([np.cos(angles), np.sin(angles)], 1)
     lines = [
         "| run | best return | goal at | left half: best move right | left half: best Q < 0 "
         "| best Q over the corridor | rewards: median, 90th, 99th percentile, max |",
@@ -158,31 +170,22 @@ def critic_fit(directory: Path, samples: int = 20_000) -> str:
         checkpoint = summary.get("checkpoint")
         if summary.get("variant") != "qd-td3" or not checkpoint or not Path(checkpoint).is_file():
             continue
-        saved = load_checkpoint(checkpoint)
-        cfg, state = load_config_text(saved["config"]), saved["state"]
-        learner = state["learner"]["learner"]
-        critic = [torch.as_tensor(t) for t in learner["critic"]]
-        twin = 2 * list(learner["kinds"]).index(DIVERSITY)  # the diversity critic's first twin
-        per = moves[:, None, :].expand(8, len(grid), 2).expand(critic[0].shape[0], -1, -1, -1)
-        with torch.no_grad():
-            q = critic_forward(critic, torch.tensor(grid, dtype=torch.float32), per.contiguous())
-        q = q[twin].numpy()  # (8 moves, grid)
+        cfg, state, critic, kinds = _critics(checkpoint)
+        twin = 2 * kinds.index(DIVERSITY)  # the diversity critic's first twin
+        q = _q_of_moves(critic, grid, moves)[twin]  # (8 moves, grid)
         best_q, best_move = q.max(0), q.argmax(0)
         right = np.cos(angles[best_move]) > 0.1
         outcomes = state["learner"]["buffer"]["outcomes"]
         rng = np.random.default_rng(0)
         how = cfg.qdrl.novelty_reference
         if how == "buffer":
-            size = min(cfg.qdrl.reference_size, len(outcomes))
-            reference = outcomes[rng.choice(len(outcomes), size, replace=False)]
+            reference = outcomes[reference_rows(rng, len(outcomes), cfg.qdrl.reference_size)]
         elif how == "archive":
             reference = state["archive"]["archive"]["outcomes"]
         else:
             raise SystemExit(f"{path}: --critic-fit scores 'archive' and 'buffer' references only")
         drawn = outcomes[rng.choice(len(outcomes), min(samples, len(outcomes)), replace=False)]
-        r = cfg.qdrl.novelty_scale * novelty(drawn, reference, cfg.archive.k)
-        if getattr(cfg.qdrl, "novelty_transform", "linear") == "log":
-            r = np.log1p(r)
+        r = diversity_reward(novelty(drawn, reference, cfg.archive.k).astype(np.float32), cfg.qdrl)
         goal = summary["goal_reached_at"]
         lines.append(
             f"| {path.stem} | {summary['best_return']:.1f} | "

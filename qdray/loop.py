@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from qdray.archive import AddStatus, Archive, VisitedCells, novelty
-from qdray.config import ConfigError, ExperimentConfig
+from qdray.config import ConfigError, ExperimentConfig, QDRLConfig
 from qdray.envs import ENVS, make_vec
 from qdray.replay import ReplayBuffer
 from qdray.rollout import Episodes, rollout
@@ -155,11 +155,9 @@ class Learner:
             idx = self.buffer.sample_indices(self.rng, n_steps, b)
         batch = self.buffer.get(idx)
         reference = self._novelty_reference(archive_outcomes)
-        rewards_d = self._novelty_of_outcomes(batch.outcomes, reference)
-        if self.cfg.qdrl.novelty_scale != 1.0:
-            rewards_d *= np.float32(self.cfg.qdrl.novelty_scale)
-        if self.cfg.qdrl.novelty_transform == "log":
-            np.log1p(rewards_d, out=rewards_d)
+        rewards_d = diversity_reward(
+            self._novelty_of_outcomes(batch.outcomes, reference), self.cfg.qdrl
+        )
         self.learner.set_generation(params, roles)
         losses = self.learner.update(
             batch.obs, batch.actions, batch.rewards, rewards_d, batch.next_obs, batch.terminated
@@ -173,11 +171,8 @@ class Learner:
         if how == "visited":
             return self.visited.points
         if how == "buffer":
-            size, wanted = len(self.buffer), self.cfg.qdrl.reference_size
-            rows = (
-                self.rng.choice(size, wanted, replace=False) if size > wanted else np.arange(size)
-            )
-            return self.buffer.outcomes(np.sort(rows))
+            rows = reference_rows(self.rng, len(self.buffer), self.cfg.qdrl.reference_size)
+            return self.buffer.outcomes(rows)
         return archive_outcomes
 
     def state_dict(self) -> dict:
@@ -214,6 +209,22 @@ class Learner:
         first, inverse = _unique_rows(flat)
         scores = novelty(flat[first], reference, self.cfg.archive.k)
         return scores[inverse].reshape(outcomes.shape[:-1]).astype(np.float32)
+
+
+def reference_rows(rng: np.random.Generator, size: int, wanted: int) -> np.ndarray:
+    """The buffer rows of a 'buffer' novelty reference: ``wanted`` of ``size`` drawn uniformly
+    without replacement, in order (all of them when the buffer holds no more)."""
+    return np.sort(rng.choice(size, wanted, replace=False)) if size > wanted else np.arange(size)
+
+
+def diversity_reward(novelty_scores: np.ndarray, qdrl: QDRLConfig) -> np.ndarray:
+    """The diversity critic's reward from float32 novelty scores, in place: times
+    ``qdrl.novelty_scale``, then ``log(1 + .)`` with ``qdrl.novelty_transform = "log"``."""
+    if qdrl.novelty_scale != 1.0:
+        novelty_scores *= np.float32(qdrl.novelty_scale)
+    if qdrl.novelty_transform == "log":
+        np.log1p(novelty_scores, out=novelty_scores)
+    return novelty_scores
 
 
 def _unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
