@@ -185,6 +185,14 @@ def actor_forward(layers: list[Tensor], obs: Tensor, out: list[Tensor] | None = 
     return h
 
 
+#: From how many activations a critic layer takes the large-layer paths (the first layer's one
+#: product, ``_ValueHead``). Below it their extra calls cost more than they save: on
+#: POINT-MAZE's learner step (4 critics of 512 rows, width 32) the value head alone made it 7%
+#: slower; on ANT-MAZE's (4 critics of 2,560 rows, width 256) the two made it 6.8% faster (one
+#: CPU thread, docs/benchmarks.md).
+_LARGE = 1 << 20
+
+
 def critic_forward(layers: list[Tensor], obs: Tensor, actions: Tensor) -> Tensor:
     """Q-values of ``C`` stacked critics, each on the same states and ``m`` action sets.
 
@@ -203,19 +211,70 @@ def critic_forward(layers: list[Tensor], obs: Tensor, actions: Tensor) -> Tensor
     """
     w_obs, w_act, b1 = layers[:3]
     c, m, batch, _ = actions.shape
-    h = torch.baddbmm(b1, obs if obs.dim() == 3 else obs.expand(c, *obs.shape), w_obs)  # (C, B, h1)
+    obs = obs if obs.dim() == 3 else obs.expand(c, *obs.shape)
+    if m == 1 and not actions.requires_grad and c * batch * w_obs.shape[2] >= _LARGE:
+        # One action set the loss does not differentiate (the critic's own update and its
+        # targets), on large layers: the first layer as one product of [s, a, 1] with
+        # [W_obs; W_act; b1]. The (C, B, h1) activations are then written once, instead of a
+        # bias copy, a product into it and a second product accumulated into it, and the
+        # backward reads their gradient once for the whole first layer's weights and bias.
+        ones = torch.ones(c, batch, 1, dtype=obs.dtype, device=obs.device)
+        x = torch.cat([obs, actions.reshape(c, batch, -1), ones], dim=2)
+        return _critic_rest(layers, torch.bmm(x, torch.cat([w_obs, w_act, b1], dim=1)).relu_(), m)
+    h = torch.baddbmm(b1, obs, w_obs)  # (C, B, h1)
     if m > 1:
         h = h.unsqueeze(1).expand(c, m, batch, -1).reshape(c, m * batch, -1)
     # The action part accumulates in place into the (copied) obs part: one pass over the
     # (C, m B, h1) activations fewer than a separate add. Not a view, so autograd needs no
-    # CopySlices, and baddbmm's backward does not need the overwritten values.
-    h = h.baddbmm_(actions.reshape(c, m * batch, -1), w_act).relu_()
-    last = len(layers) - 2
-    for i in range(3, len(layers), 2):
-        h = torch.baddbmm(layers[i + 1], h, layers[i])
-        if i < last:
-            h = h.relu_()
-    return h.view(c, m, batch)
+    # CopySlices, and baddbmm's backward does not need the overwritten values. (The actor loss
+    # comes this way: its gradient to the actions then costs a product with W_act alone.)
+    return _critic_rest(layers, h.baddbmm_(actions.reshape(c, m * batch, -1), w_act).relu_(), m)
+
+
+def _critic_rest(layers: list[Tensor], h: Tensor, m: int) -> Tensor:
+    """The critic's layers after the first, on its ``(C, m B, h1)`` activations -> ``(C, m, B)``."""
+    c, batch = h.shape[0], h.shape[1] // m
+    for i in range(3, len(layers) - 2, 2):
+        h = torch.baddbmm(layers[i + 1], h, layers[i]).relu_()
+    if h.numel() < _LARGE:
+        return torch.baddbmm(layers[-1], h, layers[-2]).view(c, m, batch)
+    return _ValueHead.apply(h, layers[-2], layers[-1]).view(c, m, batch)
+
+
+class _ValueHead(torch.autograd.Function):
+    """The critics' output layer ``h @ w + b`` with one output, ``(C, R, h) -> (C, R)``, as one
+    matrix-vector product per critic.
+
+    As a batched matrix product with one column (what ``baddbmm`` does) its forward and its two
+    gradients ran at a third of the memory speed on the ANT-MAZE shapes (4.4, 7.2 and 5.6 ms
+    against 1.6, 1.7 and 1.5 ms for 4 critics of 2,560 rows, one CPU thread): the weights'
+    gradient is a matrix-vector product too, and the input's an outer product, a broadcast
+    multiply. Same values as ``baddbmm`` up to the order of the sums.
+    """
+
+    @staticmethod
+    def forward(ctx, h: Tensor, w: Tensor, b: Tensor) -> Tensor:
+        """``h (C, R, k)``, ``w (C, k, 1)``, ``b (C, 1, 1)`` -> ``(C, R)``."""
+        out = h.new_empty(h.shape[:2])
+        for c in range(h.shape[0]):
+            torch.addmv(b[c, 0], h[c], w[c, :, 0], out=out[c])
+        ctx.save_for_backward(h, w)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
+        h, w = ctx.saved_tensors
+        grad = grad.contiguous()
+        grad_h = grad_w = grad_b = None
+        if ctx.needs_input_grad[0]:
+            grad_h = grad.unsqueeze(2) * w.transpose(1, 2)
+        if ctx.needs_input_grad[1]:
+            grad_w = w.new_empty(w.shape)
+            for c in range(h.shape[0]):
+                torch.mv(h[c].t(), grad[c], out=grad_w[c, :, 0])
+        if ctx.needs_input_grad[2]:
+            grad_b = grad.sum(dim=1).view(-1, 1, 1)
+        return grad_h, grad_w, grad_b
 
 
 def init_critic_layers(

@@ -9,6 +9,7 @@ import torch
 from conftest import no_gpu
 from torch import nn
 
+from qdray import td3
 from qdray.td3 import (
     DIVERSITY,
     QUALITY,
@@ -225,8 +226,11 @@ def _reference_step(actors, actor_targets, critics, critic_targets_, roles, kind
     return losses
 
 
+@pytest.mark.parametrize("large_paths", [False, True], ids=["small_layers", "large_layers"])
 @pytest.mark.parametrize("batch_mode", ["per_actor", "shared"])
-def test_vectorised_learner_matches_per_actor_reference(batch_mode):
+def test_vectorised_learner_matches_per_actor_reference(batch_mode, large_paths, monkeypatch):
+    if large_paths:  # the first layer as one product and the value head, as on ANT-MAZE
+        monkeypatch.setattr(td3, "_LARGE", 0)
     cfg = dict(target_noise=0.0, policy_delay=1, lr=1e-2)
     learner = _learner(seed=3, **cfg)
     params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(4))

@@ -7,8 +7,17 @@ times :meth:`qdray.td3.BatchedActors.act`, the per-env-step inference of a rollo
 
 Timing: the clock runs over ``update`` / ``train`` calls of two gradient steps each (so each call
 holds one delayed actor step, with policy_delay 2); ``ms_per_step`` is the median over calls of
-the call's time / 2. Batches are random and built before the clock starts (SB3 samples its own
-from its replay buffer inside ``train``, which is part of its time).
+the call's time / 2. The learners are timed in turn, round by round, so that a drift of the
+machine's speed during the run falls on all of them. Batches are random and built before the
+clock starts (SB3 samples its own from its replay buffer inside ``train``, which is part of its
+time).
+
+Work: besides the times, each row counts the floating-point operations of the matrix products
+in one gradient step (``gflop_per_step``, by torch's ``FlopCounterMode``, one untimed call after
+the clock stops) and times one large single-thread matrix product of the shape's widths
+(``sgemm_gflops``, the rate the machine reaches on that kind of work). Their quotient bounds what
+vectorisation can give: ``speedup_bound`` is the speedup the learner would reach if all its
+multiply-adds ran at that rate and nothing else cost time.
 """
 
 from __future__ import annotations
@@ -67,6 +76,46 @@ def _init_params(shape: Shape) -> np.ndarray:
     return init_actor_params(shape.n_actors, shape.obs_dim, shape.action_dim, shape.hidden, gen)
 
 
+def _matmul_gflop(call: Callable[[], object]) -> float:
+    """GFLOP (two per multiply-add) of the matrix products ``call`` runs. torch's FlopCounterMode
+    has no entry for the in-place ``baddbmm_`` (the critic's action part) nor for the
+    matrix-vector products (its value head on large layers), so they are added."""
+    from torch.utils.flop_counter import FlopCounterMode, bmm_flop
+
+    def baddbmm_inplace(_self, a, b, *_args, out_shape=None, **_kwargs) -> int:
+        return bmm_flop(a, b)
+
+    def mv(mat, _vec, *_args, out_shape=None, **_kwargs) -> int:
+        return 2 * mat[0] * mat[1]
+
+    def addmv(_self, mat, vec, *args, out_shape=None, **kwargs) -> int:
+        return mv(mat, vec)
+
+    extra = {torch.ops.aten.baddbmm_: baddbmm_inplace, torch.ops.aten.mv: mv}
+    with FlopCounterMode(
+        display=False, custom_mapping={**extra, torch.ops.aten.addmv: addmv}
+    ) as counter:
+        call()
+    return counter.get_total_flops() / 1e9
+
+
+def _sgemm_gflops(shape: Shape, repeats: int = 30) -> float:
+    """GFLOP/s of one large single-thread matrix product with the shape's hidden widths: the
+    critic's hidden layer over 10 batches of rows (the per-actor critic of 10 actors), best of 3."""
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(10 * shape.batch_size, shape.hidden[0], generator=gen)
+    b = torch.randn(shape.hidden[0], shape.hidden[-1], generator=gen)
+    flop = 2 * a.shape[0] * a.shape[1] * b.shape[1]
+    a @ b
+    best = float("inf")
+    for _ in range(3):
+        start = time.perf_counter()
+        for _ in range(repeats):
+            a @ b
+        best = min(best, (time.perf_counter() - start) / repeats)
+    return flop / best / 1e9
+
+
 def _random_batch(shape: Shape, lead: tuple[int, ...]) -> tuple[np.ndarray, ...]:
     """Random (obs, actions, rewards, novelty, next obs, terminated) of leading shape ``lead``, as
     the learner's ``update`` takes them: built before the clock starts."""
@@ -81,9 +130,8 @@ def _random_batch(shape: Shape, lead: tuple[int, ...]) -> tuple[np.ndarray, ...]
     )
 
 
-def _ours_ms_per_step(
-    shape: Shape, steps: int, warmup: int, device: str = "cpu", batch_mode: str = "per_actor"
-) -> float:
+def _ours_call(shape: Shape, device: str = "cpu", batch_mode: str = "per_actor") -> Callable:
+    """One ``update`` call of qdray's learner (two population gradient steps) on a fixed batch."""
     cfg = TD3Config(
         actor_hidden=shape.hidden,
         critic_hidden=shape.hidden,
@@ -105,12 +153,12 @@ def _ours_ms_per_step(
     g, b = _STEPS_PER_CALL, shape.batch_size
     # One batch per actor and step (Algorithm 2), or one a step shared by all.
     batch = _random_batch(shape, (g, shape.n_actors, b) if batch_mode == "per_actor" else (g, b))
-    calls, warmup_calls = max(1, steps // g), max(1, warmup // g)
-    return 1e3 * _median_seconds(lambda: learner.update(*batch), calls, warmup_calls) / g
+    return lambda: learner.update(*batch)
 
 
-def _sb3_ms_per_step(shape: Shape, steps: int, warmup: int) -> float:
-    """One SB3 TD3 agent (one actor, twin critic) with the same networks and batch size."""
+def _sb3_call(shape: Shape) -> Callable:
+    """One ``train`` call (two gradient steps) of an SB3 TD3 agent (one actor, twin critic) with
+    the same networks and batch size, on batches it samples from a filled replay buffer."""
     import gymnasium as gym
     from stable_baselines3 import TD3
     from stable_baselines3.common.logger import configure
@@ -144,13 +192,30 @@ def _sb3_ms_per_step(shape: Shape, steps: int, warmup: int) -> float:
     buffer.dones[:] = rng.random(buffer.dones.shape) < 0.01
     buffer.full = True
 
-    g = _STEPS_PER_CALL
-    calls, warmup_calls = max(1, steps // g), max(1, warmup // g)
-
     def train() -> None:
-        model.train(gradient_steps=g, batch_size=shape.batch_size)
+        model.train(gradient_steps=_STEPS_PER_CALL, batch_size=shape.batch_size)
 
-    return 1e3 * _median_seconds(train, calls, warmup_calls) / g
+    return train
+
+
+def _interleaved_ms_per_step(
+    calls: dict[str, Callable], steps: int, warmup: int, rounds: int
+) -> dict[str, float]:
+    """Median ms per gradient step of each call (two steps a call), timed in ``rounds`` rounds
+    that each time every call in turn, so that a machine that slows down or speeds up while the
+    benchmark runs moves them all alike; the median is over all the timed calls of each."""
+    per_round = max(1, steps // _STEPS_PER_CALL // rounds)
+    for call in calls.values():
+        for _ in range(max(1, warmup // _STEPS_PER_CALL)):
+            call()
+    times: dict[str, list[float]] = {name: [] for name in calls}
+    for _ in range(rounds):
+        for name, call in calls.items():
+            for _ in range(per_round):
+                start = time.perf_counter()
+                call()
+                times[name].append(time.perf_counter() - start)
+    return {name: 1e3 * statistics.median(t) / _STEPS_PER_CALL for name, t in times.items()}
 
 
 def _sb3_available() -> bool:
@@ -171,16 +236,18 @@ def _one_thread(run: Callable[[], dict]) -> dict:
 
 
 def bench_learner(
-    steps: int = 200, warmup: int = 20, baseline: bool = True, device: str = "cpu"
+    steps: int = 200, warmup: int = 20, baseline: bool = True, device: str = "cpu", rounds: int = 5
 ) -> dict:
     """Median ms per population gradient step (QD-TD3, roles half/half), one CPU thread.
 
     Args:
         device: where qdray's learner runs (``"cuda"`` on a GPU machine; each call's returned
             losses synchronise it, so the clock sees the GPU's work). SB3 stays on the CPU.
-        steps: timed gradient steps per shape (in calls of two steps).
+        steps: timed gradient steps per shape and learner (in calls of two steps).
         warmup: untimed gradient steps before the clock starts.
         baseline: also time SB3's TD3 (if stable_baselines3 is installed).
+        rounds: the timed calls are split into this many rounds, each timing qdray's learner in
+            both batch modes and SB3 in turn (:func:`_interleaved_ms_per_step`).
 
     Both batch modes are timed: ``per_actor`` (Algorithm 2, the default: each actor its own
     batch, like N independent SB3 agents each sampling its own) and ``shared`` (one batch a
@@ -197,11 +264,23 @@ def bench_learner(
     def run() -> dict:
         results = {}
         for name, shape in SHAPES.items():
-            ours = _ours_ms_per_step(shape, steps, warmup, device, "per_actor")
-            shared = _ours_ms_per_step(shape, steps, warmup, device, "shared")
+            calls = {
+                "per_actor": _ours_call(shape, device, "per_actor"),
+                "shared": _ours_call(shape, device, "shared"),
+            }
+            with_sb3 = baseline and _sb3_available()
+            if with_sb3:
+                calls["sb3"] = _sb3_call(shape)
+            ms = _interleaved_ms_per_step(calls, steps, warmup, rounds)
+            gflop = {k: _matmul_gflop(call) / _STEPS_PER_CALL for k, call in calls.items()}
+            ours, shared, sgemm = ms["per_actor"], ms["shared"], _sgemm_gflops(shape)
             row = {
                 "ms_per_step": ours,
                 "ms_per_step_shared": shared,
+                "gflop_per_step": gflop["per_actor"],
+                "gflop_per_step_shared": gflop["shared"],
+                "gflops": gflop["per_actor"] / ours * 1e3,
+                "sgemm_gflops": sgemm,
                 "device": device,
                 "n_actors": shape.n_actors,
                 "obs_dim": shape.obs_dim,
@@ -209,12 +288,15 @@ def bench_learner(
                 "hidden": list(shape.hidden),
                 "batch_size": shape.batch_size,
             }
-            if baseline and _sb3_available():
-                sb3 = _sb3_ms_per_step(shape, steps, warmup)
+            if with_sb3:
+                sb3, sb3_gflop = ms["sb3"], gflop["sb3"]
                 row["sb3_ms_per_step"] = sb3
                 row["sb3_population_ms_per_step"] = shape.n_actors * sb3
+                row["sb3_population_gflop_per_step"] = shape.n_actors * sb3_gflop
+                row["sb3_gflops"] = sb3_gflop / sb3 * 1e3
                 row["speedup"] = shape.n_actors * sb3 / ours
                 row["speedup_shared"] = shape.n_actors * sb3 / shared
+                row["speedup_bound"] = shape.n_actors * sb3 / (gflop["per_actor"] / sgemm * 1e3)
             results[name] = row
         return results
 

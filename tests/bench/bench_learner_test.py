@@ -1,11 +1,22 @@
-"""The optimiser benchmark runs every optimiser on both shapes, and its optimisers are the ones
-it names (the times themselves are not asserted)."""
+"""The optimiser benchmark runs every optimiser on both shapes, its optimisers are the ones
+it names, and the learner benchmark counts the learner's matrix work as TD3's (the times
+themselves are not asserted)."""
 
 import numpy as np
+import pytest
 import torch
 
 from qdray import td3
-from qdray.bench.learner import OPTIMISERS, SHAPES, _learner_with, bench_optimiser
+from qdray.bench import learner as learner_bench
+from qdray.bench.learner import (
+    OPTIMISERS,
+    SHAPES,
+    Shape,
+    _learner_with,
+    _matmul_gflop,
+    _ours_call,
+    bench_optimiser,
+)
 
 
 def test_bench_optimiser_reports_every_optimiser_for_both_shapes():
@@ -32,3 +43,41 @@ def test_each_benchmarked_learner_steps_with_its_own_optimiser():
         "adam_for_loop": {(None, False)},
     }
     assert td3._adam not in OPTIMISERS.values()  # the learner's own is put back
+
+
+def _td3_multiply_adds(n, o, a, h1, h2, batch):
+    """Multiply-adds of one critic step and half an actor step (policy delay 2) of ``n`` TD3
+    actors, each on its own batch, with twin critics (o + a -> h1 -> h2 -> 1) and actors
+    (o -> h1 -> h2 -> a), counted by hand. What it leaves out: gradients nobody needs (the
+    inputs' at the first layers, and the critic's weights' in the actor step)."""
+    rows = n * batch  # each actor's batch
+    actor_fwd = rows * (o * h1 + h1 * h2 + h2 * a)
+    critic_fwd = rows * (o * h1 + a * h1 + h1 * h2 + h2)  # one twin
+    # Backward of one twin: the last two layers' input and weight gradients, the first's weights.
+    critic_bwd = rows * (2 * h2 + 2 * h1 * h2 + (o + a) * h1)
+    # Target actor; both target twins; both twins forward and backward.
+    critic_step = actor_fwd + 2 * critic_fwd + 2 * critic_fwd + 2 * critic_bwd
+    # Policy forward, Q1 forward, Q1 backward to the actions only, policy backward.
+    q1_bwd = rows * (h2 + h1 * h2 + a * h1)
+    actor_bwd = rows * (2 * h2 * a + 2 * h1 * h2 + o * h1)
+    actor_step = actor_fwd + critic_fwd + q1_bwd + actor_bwd
+    return critic_step + actor_step / 2
+
+
+def test_bench_counts_the_learners_matrix_work_as_td3_by_hand():
+    # Per-actor batches do N TD3 agents' matrix work, no more: what the speedup bound rests on.
+    shape = Shape(n_actors=4, obs_dim=3, action_dim=2, hidden=(5, 7), batch_size=11)
+    # One call is two gradient steps.
+    gflop = _matmul_gflop(_ours_call(shape, batch_mode="per_actor")) / 2
+    expected = 2 * _td3_multiply_adds(4, 3, 2, 5, 7, 11)
+    assert gflop * 1e9 == pytest.approx(expected, rel=1e-12)
+    gflop_shared = _matmul_gflop(_ours_call(shape, batch_mode="shared")) / 2
+    assert gflop_shared * 1e9 < expected  # a shared batch lets the critics share their work
+
+
+def test_bench_learner_reports_both_batch_modes_and_the_work(monkeypatch):
+    monkeypatch.setattr(learner_bench, "SHAPES", {"tiny": Shape(4, 3, 2, (5, 7), batch_size=11)})
+    row = learner_bench.bench_learner(steps=4, warmup=2, baseline=False, rounds=2)["tiny"]
+    assert row["ms_per_step"] > 0 and row["ms_per_step_shared"] > 0
+    assert row["gflop_per_step"] * 1e9 == pytest.approx(2 * _td3_multiply_adds(4, 3, 2, 5, 7, 11))
+    assert row["sgemm_gflops"] > 0 and "speedup" not in row  # no baseline asked for
