@@ -196,9 +196,12 @@ _LARGE = 1 << 20
 def critic_forward(layers: list[Tensor], obs: Tensor, actions: Tensor) -> Tensor:
     """Q-values of ``C`` stacked critics, each on the same states and ``m`` action sets.
 
-    The first layer is split into an observation part and an action part, so ``obs @ W1_obs``
-    is computed once per critic and shared by the ``m`` action sets (no concatenation of
-    states with actions, and ``m`` times fewer multiply-adds in that part).
+    The first layer is stored split into an observation part and an action part, so that
+    ``obs @ W1_obs`` is computed once per critic and shared by the ``m`` action sets (no
+    concatenation of states with actions, and ``m`` times fewer multiply-adds in that part). On
+    large layers (``_LARGE``) one action set without gradient is judged by one product of the
+    concatenated ``[s, a, 1]`` instead, and the output layer is ``_ValueHead``: the same values
+    up to the order of the sums, at less memory traffic.
 
     Args:
         layers: ``[W1_obs (C, o, h1), W1_act (C, a, h1), b1 (C, 1, h1), W2 (C, h1, h2), b2, ...,
