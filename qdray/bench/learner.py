@@ -258,7 +258,11 @@ def bench_learner(
         ``ms_per_step_shared``, the shape, and, with the baseline, ``sb3_ms_per_step`` (one SB3
         agent), ``sb3_population_ms_per_step`` (N × that: the N actors' TD3 steps one after
         the other), ``speedup`` (= sb3_population / ours, per-actor batches) and
-        ``speedup_shared``.
+        ``speedup_shared``. The work (module docstring): ``gflop_per_step``,
+        ``gflop_per_step_shared``, ``gflops`` (per-actor, reached), ``sgemm_gflops``, and with the
+        baseline ``sb3_population_gflop_per_step``, ``sb3_gflops`` and, for a learner on the
+        CPU, ``speedup_bound`` (SB3 × N's time over the per-actor step's GFLOP at
+        ``sgemm_gflops``).
     """
 
     def run() -> dict:
@@ -296,7 +300,8 @@ def bench_learner(
                 row["sb3_gflops"] = sb3_gflop / sb3 * 1e3
                 row["speedup"] = shape.n_actors * sb3 / ours
                 row["speedup_shared"] = shape.n_actors * sb3 / shared
-                row["speedup_bound"] = shape.n_actors * sb3 / (gflop["per_actor"] / sgemm * 1e3)
+                if device == "cpu":  # the bound is the CPU matmul's, for a learner on the CPU
+                    row["speedup_bound"] = shape.n_actors * sb3 / (gflop["per_actor"] / sgemm * 1e3)
             results[name] = row
         return results
 
