@@ -599,7 +599,9 @@ class QDRL:
         self.generation = generation
         self.last_eval_steps = stats.env_steps
         self.env_steps += stats.env_steps
-        self.best_return = max(self.best_return, float(stats.returns.max()))
+        # The archive's episodes only: with a separate noiseless archive episode, the noisy
+        # episodes that fill the buffer are exploration, not what the population can do.
+        self.best_return = max(self.best_return, float(stats.scored_returns.max()))
         if self.goal_reached_at is None and stats.reached_goal.any():
             self.goal_reached_at = self.env_steps
         self.last_scores = self.scores(stats.scored_final_outcomes)
