@@ -63,8 +63,7 @@ def _roles_for(cfg: ExperimentConfig) -> np.ndarray:
 class EpisodeStats:
     """The few numbers of a rollout that the driver needs (the transitions stay where they are)."""
 
-    returns: np.ndarray  # (n,) undiscounted, of the episodes that fed the replay buffer
-    reached_goal: np.ndarray  # (n,) bool, of those episodes
+    reached_goal: np.ndarray  # (n,) bool, of the episodes that fed the replay buffer
     env_steps: int  # all steps played, noiseless archive episodes included
     scored_returns: np.ndarray  # (n_actors,) the returns that went to the archive
     scored_reached_goal: np.ndarray  # (n_actors,) bool
@@ -74,7 +73,6 @@ class EpisodeStats:
     @staticmethod
     def concatenate(parts: list[EpisodeStats]) -> EpisodeStats:
         return EpisodeStats(
-            returns=np.concatenate([p.returns for p in parts]),
             reached_goal=np.concatenate([p.reached_goal for p in parts]),
             env_steps=sum(p.env_steps for p in parts),
             scored_returns=np.concatenate([p.scored_returns for p in parts]),
@@ -279,7 +277,6 @@ class Evaluator:
             scored = rollout(self.env, actors, self.rng, 0.0, gamma)
             transitions = Episodes.concatenate([noisy, scored])
         stats = EpisodeStats(
-            transitions.returns,
             transitions.reached_goal,
             transitions.env_steps,
             scored.returns,
@@ -600,7 +597,8 @@ class QDRL:
         self.last_eval_steps = stats.env_steps
         self.env_steps += stats.env_steps
         # The archive's episodes only: with a separate noiseless archive episode, the noisy
-        # episodes that fill the buffer are exploration, not what the population can do.
+        # episodes that fill the buffer are exploration, not what the population can do (so
+        # EpisodeStats carries no returns of theirs).
         self.best_return = max(self.best_return, float(stats.scored_returns.max()))
         if self.goal_reached_at is None and stats.reached_goal.any():
             self.goal_reached_at = self.env_steps

@@ -247,8 +247,8 @@ def test_best_return_is_the_archives_episodes_not_the_noisy_ones():
     algo, _ = run("rollout.archive_episode=noiseless", steps=1_600)
     before = algo.best_return
     transitions, scored, stats = algo.evaluate(algo.generation)
-    for part in algo.parts.get(stats):
-        part.returns[:] = 1e6  # a noisy (buffer) episode far better than anything scored
+    for part in algo.parts.get(transitions):
+        part.returns[:] = 1e6  # the buffer's (noisy) episodes far better than anything scored
     _, stats = algo.store(algo.generation, transitions, scored, stats)
     assert algo.best_return == max(before, float(stats.scored_returns.max()))
     assert algo.best_return < 1e6
