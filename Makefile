@@ -30,12 +30,18 @@ run: install  ## the main job: QD-TD3 on POINT-MAZE, one seed, default budget (C
 smoke: install  ## a QD-TD3 run of a few seconds
 	$(BIN)/qdray run experiments/point_maze/smoke.toml
 
-test: install  ## the test suite (no test collected counts as a failure)
-	@$(BIN)/pytest -q $(PYTEST_ARGS); rc=$$?; \
+# The test files run side by side in TEST_WORKERS processes (pytest-xdist), each file whole in one
+# of them (its module fixtures, a Ray cluster or a sweep, made once): most of a slow test is spent
+# waiting on Ray, MLflow and subprocesses, not computing. TEST_WORKERS=0 runs them in one process.
+TEST_WORKERS ?= 2
+PYTEST_PARALLEL = -n $(TEST_WORKERS) --dist loadfile
+
+test: install  ## the test suite (no test collected counts as a failure; TEST_WORKERS=, PYTEST_ARGS=)
+	@$(BIN)/pytest -q $(PYTEST_PARALLEL) $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; exit $$rc
 
 test-fast: install  ## the tests without the slow ones (those that start Ray or run sweeps end to end)
-	@$(BIN)/pytest -q -m "not slow" $(PYTEST_ARGS); rc=$$?; \
+	@$(BIN)/pytest -q -m "not slow" $(PYTEST_PARALLEL) $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test-fast: pytest collected no tests" >&2; exit 1; fi; exit $$rc
 
 LINTED = qdray tests analysis

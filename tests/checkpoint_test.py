@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SMOKE, mlflow_client
+from conftest import SMOKE, mlflow_client, with_store
 
 from qdray.checkpoint import load_checkpoint, save_checkpoint
 from qdray.cli import main
@@ -13,7 +13,8 @@ from qdray.cli import main
 LOCAL = ["--local", "--set", "checkpoint.every=2"]
 
 
-def test_resumed_run_matches_the_uninterrupted_one(workdir):
+def test_resumed_run_matches_the_uninterrupted_one(workdir_with_store):
+    workdir = workdir_with_store
     assert (
         main(
             [
@@ -136,7 +137,7 @@ def _histories(folder: Path, run_id: str) -> dict[str, list[tuple[int, float]]]:
 
 
 @pytest.mark.slow
-def test_a_driver_killed_between_checkpoints_resumes_to_the_straight_run(tmp_path):
+def test_a_driver_killed_between_checkpoints_resumes_to_the_straight_run(tmp_path, _empty_store):
     import subprocess
     import sys
 
@@ -157,6 +158,7 @@ def test_a_driver_killed_between_checkpoints_resumes_to_the_straight_run(tmp_pat
     straight_dir, killed_dir = tmp_path / "straight", tmp_path / "killed"
     for d in (straight_dir, killed_dir):
         d.mkdir()
+        with_store(d, _empty_store)
     rc, err = call(straight_dir, BIN / "qdray", "run", *run, "--summary", "s.json")
     assert rc == 0, err
     rc, err = call(killed_dir, sys.executable, "-c", _DIE_AFTER_LOGGING, "run", *run)
@@ -193,6 +195,7 @@ _TERMINATE_AFTER_LOGGING = _DIE_AFTER_LOGGING.replace("signal.SIGKILL", "signal.
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("tmp_store")
 def test_a_driver_sent_sigterm_ends_its_mlflow_run_as_killed_and_names_its_checkpoint(tmp_path):
     """``kill`` (SIGTERM) ends a run as Ctrl-C does: the MLflow run KILLED, not left RUNNING,
     and the line that says where its last checkpoint is; exit status 128 + 15."""

@@ -134,7 +134,8 @@ def test_runs_started_together_on_a_fresh_store_all_succeed(tmp_path):
     assert len(client.search_runs([exp.experiment_id])) == 3
 
 
-def test_an_ant_maze_run_logs_a_picture_of_its_best_episode(workdir, capsys):
+def test_an_ant_maze_run_logs_a_picture_of_its_best_episode(workdir_with_store, capsys):
+    workdir = workdir_with_store
     ant = SMOKE.parents[1] / "ant_maze" / "quick.toml"
     rc = main(
         ["run", str(ant), "--local", "--quiet", "--max-env-steps", "200", "--summary", "s.json"]

@@ -1,10 +1,11 @@
 """What the tests share: the repository's paths and the smoke config, a working folder that no
 store, cluster or sweep from the environment reaches into, an MLflow client of a folder's
-store, and the rule for tests that need offscreen OpenGL."""
+store, a folder whose store is made already, and the rule for tests that need offscreen OpenGL."""
 
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -77,3 +78,38 @@ def workdir(tmp_path, monkeypatch) -> Path:
     for name in SCRUB:
         monkeypatch.delenv(name, raising=False)
     return tmp_path
+
+
+@pytest.fixture(scope="session")
+def _empty_store(tmp_path_factory) -> Path:
+    """An MLflow store with no run, its tables made once for the whole session: MLflow takes
+    3-4 s to make them (its migrations) in every new store."""
+    path = tmp_path_factory.mktemp("empty-store") / "mlflow.db"
+    here = os.getcwd()
+    os.chdir(path.parent)  # MLflow's Default experiment (unused) keeps its artifacts here
+    try:
+        mlflow_client(path.parent).search_experiments()
+    finally:
+        os.chdir(here)
+    return path
+
+
+def with_store(folder: Path, empty_store: Path) -> Path:
+    """``folder`` with a copy of ``empty_store`` as its ``mlflow.db``: the store a first run in
+    it would make, ready. Tests of what a run does to a folder with no store (its creation, or
+    nothing written on bad input) do not use it."""
+    shutil.copyfile(empty_store, Path(folder) / "mlflow.db")
+    return Path(folder)
+
+
+@pytest.fixture
+def tmp_store(tmp_path, _empty_store) -> Path:
+    """``tmp_path`` with an empty MLflow store in it (``mlflow.db``), for tests that log runs
+    there from a subprocess or through :func:`mlflow_client`."""
+    return with_store(tmp_path, _empty_store)
+
+
+@pytest.fixture
+def workdir_with_store(workdir, _empty_store) -> Path:
+    """:func:`workdir` with an empty MLflow store in it."""
+    return with_store(workdir, _empty_store)

@@ -139,6 +139,7 @@ def test_a_worker_past_its_restarts_ends_the_run_naming_it():
     assert "runtime.max_worker_restarts = 0" in str(err.value) and "\n" not in str(err.value)
 
 
+@pytest.mark.usefixtures("tmp_store")
 def test_a_restart_is_a_line_and_a_metric_of_the_run(tmp_path, monkeypatch, capsys):
     from conftest import mlflow_client
 
@@ -173,6 +174,7 @@ def _qdray_lines(err: str) -> list[str]:
     return [line for line in err.splitlines() if line.startswith("qdray:")]
 
 
+@pytest.mark.usefixtures("tmp_store")
 def test_a_dead_parameter_server_ends_the_run_with_a_clear_error(tmp_path, monkeypatch, capsys):
     from qdray.cli import main
 
@@ -193,6 +195,7 @@ def test_a_dead_parameter_server_ends_the_run_with_a_clear_error(tmp_path, monke
     assert _qdray_lines(err) == ["qdray: error: the parameter server died"], err
 
 
+@pytest.mark.usefixtures("tmp_store")
 def test_a_dead_archive_actor_ends_the_run_with_the_resume_command(tmp_path, monkeypatch, capsys):
     import re
 

@@ -8,7 +8,8 @@ from qdray.experiment import RunOptions, load_resume, run_experiment
 from qdray.tracking import TrackingError
 
 
-def test_an_experiment_runs_from_python_and_is_logged(workdir):
+def test_an_experiment_runs_from_python_and_is_logged(workdir_with_store):
+    workdir = workdir_with_store
     cfg = load_config(SMOKE, ["runtime.backend=local", "qdrl.max_env_steps=2000"], seed=3)
     client = mlflow_client(workdir)
     client.create_experiment(cfg.tracking.experiment)  # as an older qdray made it: no kind

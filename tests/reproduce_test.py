@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import BIN, ROOT, scrubbed_environ
+from conftest import BIN, ROOT, scrubbed_environ, with_store
 
 # Starts a Ray cluster or runs experiments end to end: `make test-fast` skips it.
 pytestmark = pytest.mark.slow
@@ -90,16 +90,16 @@ def _reproduce(tmp: Path, sweep_file: Path, sweep_id: str, notebooks: list[str])
 
 
 @pytest.fixture(scope="module")
-def point_maze(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("reproduce-point-maze")
+def point_maze(tmp_path_factory, _empty_store):
+    tmp = with_store(tmp_path_factory.mktemp("reproduce-point-maze"), _empty_store)
     return _reproduce(
         tmp, TABLE1_SWEEP, "table1-point-maze-quick", ["table1_point_maze", "figures"]
     )
 
 
 @pytest.fixture(scope="module")
-def ant_maze(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("reproduce-ant-maze")
+def ant_maze(tmp_path_factory, _empty_store):
+    tmp = with_store(tmp_path_factory.mktemp("reproduce-ant-maze"), _empty_store)
     return _reproduce(tmp, TABLE2_SWEEP, "table2-ant-maze-quick", ["table2_ant_maze", "figures"])
 
 

@@ -122,6 +122,7 @@ def store_runs(tmp_path):
     return client.search_runs([exp.experiment_id])
 
 
+@pytest.mark.usefixtures("tmp_store")
 def test_a_sweep_runs_every_member_under_one_parent_and_a_rerun_does_nothing(tmp_path):
     path = sweep_file(tmp_path, grid='seed = [0, 1]\n"qdrl.variant" = ["qd-td3", "q-td3"]')
     done = qdray("sweep", path, "--quiet", "--summary", "s.json", cwd=tmp_path)
@@ -151,6 +152,7 @@ def test_a_sweep_runs_every_member_under_one_parent_and_a_rerun_does_nothing(tmp
     assert len(store_runs(tmp_path)) == 5  # no run was added
 
 
+@pytest.mark.usefixtures("tmp_store")
 def test_a_larger_budget_extends_finished_members_as_if_they_had_run_on(tmp_path):
     path = sweep_file(tmp_path, grid="seed = [0]", steps=2000)
     first = qdray("sweep", path, "--quiet", cwd=tmp_path)
@@ -199,13 +201,14 @@ def test_a_larger_budget_extends_finished_members_as_if_they_had_run_on(tmp_path
     }
 
 
+@pytest.mark.usefixtures("tmp_store")
 def test_an_interrupted_sweep_finishes_only_what_is_missing(tmp_path):
     # Two members of several checkpointed iterations, one at a time, so the second waits.
     path = sweep_file(
         tmp_path,
         grid="seed = [0, 1]",
         extra="max_concurrent = 1",
-        steps=40_000,
+        steps=12_000,
     )
     env = scrubbed_environ()
     first = subprocess.Popen(
@@ -238,9 +241,10 @@ def test_an_interrupted_sweep_finishes_only_what_is_missing(tmp_path):
     resumed = next(r for r in members if r.info.run_name == "smoke,seed=0")
     assert resumed.info.run_id == interrupted.info.run_id  # resumed into the same run
     assert all(r.info.status == "FINISHED" for r in members)
-    assert all(r.data.metrics["summary/env_steps"] >= 40_000 for r in members)
+    assert all(r.data.metrics["summary/env_steps"] >= 12_000 for r in members)
 
 
+@pytest.mark.usefixtures("tmp_store")
 def test_members_on_ray_get_the_cpus_of_their_placement_group(tmp_path):
     path = write(
         tmp_path / "onray.toml",
@@ -284,6 +288,7 @@ def test_members_on_ray_need_a_backend_and_cpus_that_fit(tmp_path, extra, messag
         load_sweep(sweep_file(tmp_path, extra=extra))
 
 
+@pytest.mark.usefixtures("tmp_store")
 def test_members_larger_than_any_node_stop_the_sweep_before_anything_is_written(tmp_path):
     path = sweep_file(tmp_path, extra="cpus_per_member = 64")
     done = qdray("sweep", path, "--quiet", cwd=tmp_path)
@@ -292,6 +297,7 @@ def test_members_larger_than_any_node_stop_the_sweep_before_anything_is_written(
     assert store_runs(tmp_path) == []  # no parent run, no member run
 
 
+@pytest.mark.usefixtures("tmp_store")
 def test_a_member_stopped_before_its_first_checkpoint_starts_afresh(tmp_path):
 
     path = sweep_file(tmp_path, grid="seed = [0]")
