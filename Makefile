@@ -126,7 +126,7 @@ reproduce-ant-maze: install  ## Table 2 + figures: QD-TD3, Q-TD3 x 5 seeds at 6e
 	$(call SWEEP_CMD,experiments/ant_maze/table2.toml)
 	$(ANALYSIS) table2_ant_maze figures --sweep table2-ant-maze
 
-reproduce-ant-maze-quick: install  ## the same path in 1-2 minutes (36,000 steps a run; numbers mean nothing)
+reproduce-ant-maze-quick: install  ## the same path in 1-2 minutes (24,000 steps a run; numbers mean nothing)
 	$(call SWEEP_CMD,experiments/ant_maze/table2-quick.toml)
 	$(ANALYSIS) table2_ant_maze figures --sweep table2-ant-maze-quick
 

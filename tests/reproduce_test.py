@@ -4,9 +4,9 @@ subprocess, in a temporary working folder with its own MLflow store), then the a
 executed headless on each sweep's runs (`python -m qdray.analysis run-notebooks --sweep ...`), and
 the tables and figures they write.
 
-Each sweep runs once (a module-scoped fixture). Measured here (2 cores shared with other work):
-the POINT-MAZE sweep and its notebooks about 45 s, the ANT-MAZE ones (table2-quick.toml as it
-is: 4 members of 36,000 env steps) about 55 s; the file about 2 minutes.
+Each sweep runs once (a module-scoped fixture). Measured alone on a 2-core AMD EPYC (about 2 GHz):
+the POINT-MAZE sweep and its notebooks 145 s, the ANT-MAZE ones (table2-quick.toml as it is: 4
+members of 24,000 env steps) 193 s, of which the sweep 122 s; the file about 6 minutes.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ TABLE2_PAPER = [
     "Q-TD3",
 ]
 SEEDS = 2  # both quick sweeps run seeds 0 and 1
-ANT_STEPS = 36_000  # table2-quick.toml's budget (its [set] qdrl.max_env_steps)
+ANT_STEPS = 24_000  # table2-quick.toml's budget (its [set] qdrl.max_env_steps)
 MIN_PNG_BYTES = 10_000
 NUMBER_PM = re.compile(r"^-?\d+(\.\d+)? ± \d+(\.\d+)?$")
 

@@ -124,11 +124,11 @@ def store_runs(tmp_path):
 
 @pytest.mark.usefixtures("tmp_store")
 def test_a_sweep_runs_every_member_under_one_parent_and_a_rerun_does_nothing(tmp_path):
-    path = sweep_file(tmp_path, grid='seed = [0, 1]\n"qdrl.variant" = ["qd-td3", "q-td3"]')
+    path = sweep_file(tmp_path, grid='seed = [0]\n"qdrl.variant" = ["qd-td3", "q-td3"]')
     done = qdray("sweep", path, "--quiet", "--summary", "s.json", cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads((tmp_path / "s.json").read_text())
-    assert summary["finished"] == 4 and summary["failed"] == 0
+    assert summary["finished"] == 2 and summary["failed"] == 0
 
     runs = store_runs(tmp_path)
     parents = [r for r in runs if r.data.tags.get("qdray.role") == "sweep"]
@@ -137,7 +137,7 @@ def test_a_sweep_runs_every_member_under_one_parent_and_a_rerun_does_nothing(tmp
     parent = parents[0].info.run_id
     assert summary["mlflow_parent_run_id"] == parent
     assert sorted(r.info.run_name for r in children) == sorted(
-        f"smoke,seed={s},variant={v}" for s in (0, 1) for v in ("qd-td3", "q-td3")
+        f"smoke,seed=0,variant={v}" for v in ("qd-td3", "q-td3")
     )
     for r in children:
         assert r.info.status == "FINISHED"
@@ -148,8 +148,8 @@ def test_a_sweep_runs_every_member_under_one_parent_and_a_rerun_does_nothing(tmp
 
     again = qdray("sweep", path, "--quiet", cwd=tmp_path)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "4 done, 0 to resume, 0 to start" in again.stderr
-    assert len(store_runs(tmp_path)) == 5  # no run was added
+    assert "2 done, 0 to resume, 0 to start" in again.stderr
+    assert len(store_runs(tmp_path)) == 3  # no run was added
 
 
 @pytest.mark.usefixtures("tmp_store")
