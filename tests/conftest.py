@@ -1,12 +1,14 @@
 """What the tests share: the repository's paths and the smoke config, a working folder that no
 store, cluster or sweep from the environment reaches into, an MLflow client of a folder's
-store, a folder whose store is made already, and the rule for tests that need offscreen OpenGL."""
+store, a folder whose store is made already, Ray's temporary folder kept to each test process,
+and the rule for tests that need offscreen OpenGL."""
 
 from __future__ import annotations
 
 import os
 import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -25,6 +27,23 @@ SCRUB = (
     "QDRAY_EXPERIMENT",
     "QDRAY_ANALYSIS_OUT",
 )
+#: Ray's temporary folder for this test process alone (the tests' Ray sessions, and the file in
+#: which ``ray start`` names this machine's current head, which a run given no address joins): a
+#: head that one test starts is never joined by a test running beside it in another process
+#: (``make test`` runs two), nor is a head that the user started. Removed when the tests pass.
+RAY_TMPDIR = (
+    Path(tempfile.gettempdir())
+    / f"qdray-tests-{os.environ.get('PYTEST_XDIST_WORKER', 'main')}-{os.getpid()}"
+)
+os.environ["RAY_TMPDIR"] = str(RAY_TMPDIR)
+RAY_TMPDIR.mkdir(exist_ok=True)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if exitstatus == 0:
+        shutil.rmtree(RAY_TMPDIR, ignore_errors=True)
+
+
 #: Set to 1 where offscreen OpenGL must work (a CI machine with EGL): the tests that need it then
 #: fail instead of skipping.
 REQUIRE_OFFSCREEN_GL = "QDRAY_REQUIRE_OFFSCREEN_GL"

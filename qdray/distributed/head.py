@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import re
 import signal
-import tempfile
 import time
 from pathlib import Path
 
@@ -78,6 +77,13 @@ def _alive(pid: int) -> bool:
     return stat is not None and stat[0] != "Z"
 
 
+def ray_address_file() -> Path:
+    """The file where ``ray start`` records this machine's current head, by Ray's rule for its
+    temporary folder on Linux: ``$RAY_TMPDIR/ray``, else ``$TMPDIR/ray``, else ``/tmp/ray``."""
+    base = os.environ.get("RAY_TMPDIR") or os.environ.get("TMPDIR") or "/tmp"
+    return Path(base) / "ray" / "ray_current_cluster"
+
+
 def stop_head(port: int, grace_s: float = 10.0) -> int:
     """Stops the Ray cluster whose head listens on ``port``, and the processes it started:
     SIGTERM, then SIGKILL for what is left after ``grace_s``. Forgets it as this machine's
@@ -100,7 +106,7 @@ def stop_head(port: int, grace_s: float = 10.0) -> int:
             time.sleep(0.2)
         if not left():
             break
-    current = Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster"
+    current = ray_address_file()
     if current.is_file() and current.read_text().strip().endswith(f":{port}"):
         current.unlink()
     return len(found)
