@@ -31,8 +31,9 @@ smoke: install  ## a QD-TD3 run of a few seconds
 	$(BIN)/qdray run experiments/point_maze/smoke.toml
 
 # The test files run side by side in TEST_WORKERS processes (pytest-xdist), each file whole in one
-# of them (its module fixtures, a Ray cluster or a sweep, made once): most of a slow test is spent
-# waiting on Ray, MLflow and subprocesses, not computing. TEST_WORKERS=0 runs them in one process.
+# of them (its module fixtures, a Ray cluster or a sweep, made once): a slow test alone leaves part
+# of a 2-core machine idle while it waits on Ray, MLflow and its subprocesses (one sweep test keeps
+# 1.3 cores busy), and the other file fills it. TEST_WORKERS=0 runs them in one process.
 TEST_WORKERS ?= 2
 PYTEST_PARALLEL = -n $(TEST_WORKERS) --dist loadfile
 
