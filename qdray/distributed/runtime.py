@@ -11,6 +11,7 @@ import ray
 import torch
 
 from qdray.config import ConfigError, ExperimentConfig
+from qdray.distributed.head import ray_address_file
 from qdray.loop import ArchiveKeeper, Evaluator, Learner, PartDied, RunSeeds, slice_bounds
 
 
@@ -63,12 +64,12 @@ ArchiveActor = ray.remote(_ArchiveActor)
 
 def _head_on_this_machine() -> str | None:
     """The address of the head that ``ray start`` last started on this machine, if Ray recorded
-    one (the file Ray itself reads when ``ray.init()`` is given no address)."""
+    one: the file Ray itself reads when ``ray.init()`` is given no address, and the one that
+    ``qdray ray-stop`` forgets (:func:`qdray.distributed.head.ray_address_file`)."""
     try:
-        from ray._private.utils import read_ray_address
-    except ImportError:  # a Ray that keeps it elsewhere: only RAY_ADDRESS and --address then
+        return ray_address_file().read_text().strip() or None
+    except OSError:
         return None
-    return read_ray_address() or None
 
 
 def cluster_address(address: str | None = None) -> tuple[str | None, str]:
