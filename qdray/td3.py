@@ -402,18 +402,70 @@ class BatchedActors:
 
 
 @torch.no_grad()
-def _soft_update(targets: list[Tensor], sources: list[Tensor], tau: float) -> None:
-    """``target <- target + tau (source - target)`` for all tensors in one foreach call."""
-    torch._foreach_lerp_(targets, sources, tau)
+def _soft_update(target: Tensor, source: Tensor, tau: float) -> None:
+    """``target <- target + tau (source - target)`` on a network's flat buffer, in one call."""
+    target.lerp_(source, tau)
 
 
-def _adam(params: list[Tensor], lr: float) -> torch.optim.Adam:
-    """torch's fused Adam: one kernel updates all the stacked tensors (CPU support since torch
-    2.4). Measured against the other ways (``qdray bench optimiser``, docs/benchmarks.md): calling
-    torch's private fused kernel directly, without Adam's Python around it, was 5% faster on
-    POINT-MAZE and no faster on ANT-MAZE, so the public API stays; ``foreach`` is 1.22x slower on
-    POINT-MAZE."""
-    return torch.optim.Adam(params, lr=lr, fused=True)
+class _FlatParams:
+    """A network's stacked tensors as contiguous views of one flat buffer, their gradients views
+    of one flat gradient buffer.
+
+    The views are the leaves autograd differentiates: backward accumulates each view's gradient
+    in place into its slice of ``grad`` (``zero_grad`` zeroes the whole buffer in one call), and
+    the optimiser, the target update and a copy each work on the one flat tensor. On small
+    networks that is most of what Adam costs: its Python and its per-tensor step counters took
+    more time than its arithmetic on POINT-MAZE's 7-tensor critics (docs/benchmarks.md). Adam and
+    the target lerp work element by element, so the values are the same as with separate tensors.
+    """
+
+    def __init__(self, tensors: list[Tensor], device: torch.device) -> None:
+        self.shapes = [tuple(t.shape) for t in tensors]
+        self.flat = torch.cat([t.detach().reshape(-1) for t in tensors]).to(device)
+        self.flat.grad = torch.zeros_like(self.flat)
+        self.views = self.split(self.flat)
+        for view, grad in zip(self.views, self.split(self.flat.grad), strict=True):
+            view.requires_grad_()
+            view.grad = grad
+
+    def split(self, flat: Tensor) -> list[Tensor]:
+        """Views of a buffer laid out as ``flat`` in the shapes of the tensors."""
+        sizes = [int(np.prod(shape)) for shape in self.shapes]
+        return [
+            part.view(shape) for part, shape in zip(flat.split(sizes), self.shapes, strict=True)
+        ]
+
+    def zero_grad(self) -> None:
+        self.flat.grad.zero_()
+
+
+def _adam(params: _FlatParams, lr: float) -> torch.optim.Adam:
+    """torch's fused Adam on the flat buffer: one kernel updates the whole network (CPU support
+    since torch 2.4). Measured against the other ways (``qdray bench optimiser``,
+    docs/benchmarks.md): calling torch's private fused kernel directly, without Adam's Python
+    around it, was 5% faster on POINT-MAZE and no faster on ANT-MAZE, so the public API stays;
+    ``foreach`` is 1.22x slower on POINT-MAZE."""
+    return torch.optim.Adam([params.flat], lr=lr, fused=True)
+
+
+def _flat_adam_state(state: dict[str, Any]) -> dict[str, Any]:
+    """An Adam state saved over the network's separate tensors (checkpoints written before the
+    flat buffer) -> the same state over the flat buffer. A flat state comes back as it is."""
+    params = state["param_groups"][0]["params"]
+    if len(params) == 1:
+        return state
+    per_tensor = [state["state"][i] for i in params] if state["state"] else []
+    flat_state = {}
+    if per_tensor:
+        flat_state[0] = {
+            "step": per_tensor[0]["step"],
+            **{
+                key: torch.cat([s[key].reshape(-1) for s in per_tensor])
+                for key in ("exp_avg", "exp_avg_sq")
+            },
+        }
+    groups = [{**state["param_groups"][0], "params": [0]}]
+    return {"state": flat_state, "param_groups": groups}
 
 
 def _to_cpu(value: Any) -> Any:
@@ -475,17 +527,19 @@ class PopulationLearner:
         self.device = torch.device(device)
         self._generator = torch.Generator().manual_seed(int(seed))
 
-        self._critic = [
-            t.to(self.device).requires_grad_()
-            for t in init_critic_layers(
+        self._critic_flat = _FlatParams(
+            init_critic_layers(
                 2 * len(kinds), obs_dim, action_dim, tuple(config.critic_hidden), self._generator
-            )
-        ]
+            ),
+            self.device,
+        )
+        self._critic = self._critic_flat.views
         if self.device.type != "cpu":
             # Drawing the smoothing noise on the device: no host-to-device copy per step.
             self._generator = torch.Generator(device=self.device).manual_seed(int(seed))
-        self._critic_target = [t.detach().clone() for t in self._critic]
-        self._critic_opt = _adam(self._critic, config.lr)
+        self._critic_target_flat = self._critic_flat.flat.detach().clone()
+        self._critic_target = self._critic_flat.split(self._critic_target_flat)
+        self._critic_opt = _adam(self._critic_flat, config.lr)
         # Detached views of each kind's twin 1, for the actor step: its backward then computes
         # gradients for the actions only, none for the critic's weights. Views of the same
         # storage, so they follow the in-place optimiser steps and checkpoint loads.
@@ -493,6 +547,8 @@ class PopulationLearner:
         self._total_steps = 0  # critic steps over the learner's life (drives target updates)
 
         self._actors: list[Tensor] | None = None
+        self._actor_flat: _FlatParams | None = None
+        self._actor_target_flat: Tensor | None = None
         self._actor_target: list[Tensor] = []
         self._actor_opt: torch.optim.Adam | None = None
         self._order = np.arange(n_actors)  # row j of the stacks is input actor _order[j]
@@ -531,11 +587,14 @@ class PopulationLearner:
         self._order = np.argsort(slot, kind="stable")
         flat = torch.from_numpy(np.ascontiguousarray(actor_params[self._order], dtype=np.float32))
         flat = flat.to(self.device)
-        self._actors = [t.requires_grad_() for t in unflatten_layers(flat, self._actor_sizes)]
-        self._actor_target = (
-            [t.detach().clone() for t in self._actors] if self.config.use_target_actor else []
-        )
-        self._actor_opt = _adam(self._actors, self.config.lr)
+        self._actor_flat = _FlatParams(unflatten_layers(flat, self._actor_sizes), self.device)
+        self._actors = self._actor_flat.views
+        if self.config.use_target_actor:
+            self._actor_target_flat = self._actor_flat.flat.detach().clone()
+            self._actor_target = self._actor_flat.split(self._actor_target_flat)
+        else:
+            self._actor_target_flat, self._actor_target = None, []
+        self._actor_opt = _adam(self._actor_flat, self.config.lr)
         self._generation_steps = 0
 
     def actor_params(self) -> np.ndarray:
@@ -713,14 +772,14 @@ class PopulationLearner:
             batch_actions = actions.expand(2 * n_kinds, 1, batch, self.action_dim)
             q_pred = critic_forward(self._critic, obs, batch_actions).view(n_kinds, 2, 1, batch)
         losses = critic_loss(q_pred, targets)
-        self._critic_opt.zero_grad(set_to_none=True)
+        self._critic_flat.zero_grad()
         losses.sum().backward()
         self._critic_opt.step()
 
         self._total_steps += 1
         self._generation_steps += 1
         if self._total_steps % cfg.target_update_interval == 0:
-            _soft_update(self._critic_target, self._critic, cfg.tau)
+            _soft_update(self._critic_target_flat, self._critic_flat.flat, cfg.tau)
         return losses.detach(), q_pred.detach().mean(dim=(1, 2, 3))
 
     def _actor_step(self, obs: Tensor) -> Tensor:
@@ -747,12 +806,12 @@ class PopulationLearner:
                 self._critic_q1, obs, policy_actions.view(n_kinds, n_k, batch, self.action_dim)
             )
         losses = actor_loss(q.view(n_kinds, n_k, batch))  # (K, n_k)
-        self._actor_opt.zero_grad(set_to_none=True)
+        self._actor_flat.zero_grad()
         # Summed, not averaged, over actors: each actor gets exactly its own TD3 gradient.
         losses.sum().backward()
         self._actor_opt.step()
         if self.config.use_target_actor:
-            _soft_update(self._actor_target, self._actors, self.config.tau)
+            _soft_update(self._actor_target_flat, self._actor_flat.flat, self.config.tau)
         return losses.detach().mean(dim=1)
 
     # --- checkpoints --------------------------------------------------------------------------
@@ -789,8 +848,9 @@ class PopulationLearner:
             torch._foreach_copy_(
                 self._critic_target, [t.to(self.device) for t in state["critic_target"]]
             )
-        self._critic_opt.load_state_dict(copy.deepcopy(state["critic_optimizer"]))
+        self._critic_opt.load_state_dict(_flat_adam_state(copy.deepcopy(state["critic_optimizer"])))
         self._generator.set_state(state["generator"])
         self._total_steps = int(state["total_steps"])
         self._actors, self._actor_target, self._actor_opt = None, [], None
+        self._actor_flat, self._actor_target_flat = None, None
         self._generation_steps = 0

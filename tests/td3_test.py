@@ -1,6 +1,7 @@
 """Tests of qdray/td3.py: hand-computed losses, and the vectorised learner against a plain
 per-actor TD3 written with separate torch networks."""
 
+import copy
 import io
 
 import numpy as np
@@ -398,6 +399,44 @@ def test_state_dict_round_trip_continues_identically():
         assert torch.equal(x, y)
 
 
+def test_a_checkpoint_with_adam_state_per_tensor_loads_and_continues_identically():
+    # Checkpoints written before the flat parameter buffer hold one Adam state per critic tensor.
+    params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(0))
+    roles = np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY])
+    original = _learner(seed=1)
+    original.set_generation(params, roles)
+    original.update(*_phase(3))
+    saved = copy.deepcopy(original.state_dict())
+    state = copy.deepcopy(saved)
+    flat = state["critic_optimizer"]
+    sizes = [t.numel() for t in state["critic"]]
+    per_key = {key: flat["state"][0][key].split(sizes) for key in ("exp_avg", "exp_avg_sq")}
+    state["critic_optimizer"] = {
+        "state": {
+            i: {
+                "step": flat["state"][0]["step"].clone(),
+                **{key: per_key[key][i].view(t.shape).clone() for key in per_key},
+            }
+            for i, t in enumerate(state["critic"])
+        },
+        "param_groups": [{**flat["param_groups"][0], "params": list(range(len(sizes)))}],
+    }
+    restored = _learner(seed=99)
+    restored.load_state_dict(state)
+    outs = []
+    for learner in (original, restored):
+        learner.set_generation(params, roles)
+        outs.append((learner.update(*_phase(3, seed=2)), learner.actor_params()))
+    assert outs[0][0] == outs[1][0]
+    assert np.array_equal(outs[0][1], outs[1][1])
+    # The conversion is used: a fresh Adam state would have stepped differently.
+    saved["critic_optimizer"]["state"] = {}
+    fresh = _learner(seed=99)
+    fresh.load_state_dict(saved)
+    fresh.set_generation(params, roles)
+    assert fresh.update(*_phase(3, seed=2)) != outs[0][0]
+
+
 def test_without_target_actor_equals_a_target_actor_that_tracks_fully():
     # With tau = 1 the actor targets equal the actors after every actor step, so a learner that
     # uses the actors themselves for the target actions computes the same (critics too: tau = 1).
@@ -445,3 +484,17 @@ def test_the_learners_optimisers_are_torchs_fused_adam():
     optimisers = [v for v in vars(learner).values() if isinstance(v, torch.optim.Optimizer)]
     assert len(optimisers) == 2 and all(type(o) is torch.optim.Adam for o in optimisers)
     assert all(o.defaults["fused"] and o.defaults["lr"] == 3e-4 for o in optimisers)
+    # Each optimises one flat buffer, whose storage the network's layers are views of, and
+    # whose gradient buffer backward fills in place.
+    networks = ((learner._critic_opt, learner._critic), (learner._actor_opt, learner._actors))
+    for opt, layers in networks:
+        (flat,) = opt.param_groups[0]["params"]
+        assert sum(t.numel() for t in layers) == flat.numel()
+        storage = flat.untyped_storage().data_ptr()
+        assert all(t.untyped_storage().data_ptr() == storage for t in layers)
+    learner = _learner(seed=0)
+    learner.set_generation(init_actor_params(4, OBS, ACT, HIDDEN, _gen(0)), roles)
+    learner.update(*_phase(2))
+    critic_flat = learner._critic_opt.param_groups[0]["params"][0]
+    assert critic_flat.grad.abs().sum() > 0
+    assert torch.equal(torch.cat([t.grad.reshape(-1) for t in learner._critic]), critic_flat.grad)

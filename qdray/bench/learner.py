@@ -330,11 +330,12 @@ def bench_actors(calls: int = 2000, warmup: int = 200) -> dict:
 
 
 #: The optimisers ``bench_optimiser`` compares: torch's fused Adam (qdray's), the multi-tensor
-#: ``foreach`` one and the one-tensor-at-a-time loop.
+#: ``foreach`` one and the one-tensor-at-a-time loop, each on a network's flat buffer
+#: (``td3._FlatParams``).
 OPTIMISERS = {
-    "adam_fused": lambda params, lr: torch.optim.Adam(params, lr=lr, fused=True),
-    "adam_foreach": lambda params, lr: torch.optim.Adam(params, lr=lr, foreach=True),
-    "adam_for_loop": lambda params, lr: torch.optim.Adam(params, lr=lr, foreach=False),
+    "adam_fused": lambda params, lr: torch.optim.Adam([params.flat], lr=lr, fused=True),
+    "adam_foreach": lambda params, lr: torch.optim.Adam([params.flat], lr=lr, foreach=True),
+    "adam_for_loop": lambda params, lr: torch.optim.Adam([params.flat], lr=lr, foreach=False),
 }
 
 
