@@ -181,14 +181,22 @@ JOBS ?= 2
 OUT ?= outputs/point_maze
 # More flags for every run, e.g. RUN_ARGS="--preset qdray --max-env-steps 300000".
 RUN_ARGS ?=
-# Runs already summarised in $(OUT) are skipped, so an interrupted sweep picks up where it stopped.
+# Runs already summarised in $(OUT) are skipped, and a run stopped part-way (the session ended,
+# the machine rebooted) continues from its last checkpoint, kept in
+# $(OUT)/<variant>-seed<seed>/checkpoints: an interrupted sweep picks up where it stopped.
 # Each run is in-process (--local), JOBS at a time.
 point-maze-seeds: install  ## every variant x SEEDS at the default budget, JOBS at a time; table in $(OUT)/results.md
 	@mkdir -p $(OUT)
 	@for s in $(SEEDS); do for v in $(VARIANTS); do echo "$$v $$s"; done; done | \
-	  xargs -P $(JOBS) -n 2 sh -c 'test -f $(OUT)/$$0-seed$$1.json || \
-	    $(BIN)/qdray run experiments/point_maze/$$0.toml --seed $$1 --quiet --local $(RUN_ARGS) \
-	      --summary $(OUT)/$$0-seed$$1.json --out $(OUT)/$$0-seed$$1'
+	  xargs -P $(JOBS) -n 2 sh -c 'run=$(OUT)/$$0-seed$$1; test -f $$run.json && exit 0; \
+	    saved=$$(ls -t $$run/checkpoints/*/checkpoint.pt 2>/dev/null | head -n 1); \
+	    if [ -n "$$saved" ]; then \
+	      echo "$$0 seed $$1: continuing from $$saved"; \
+	      $(BIN)/qdray resume $$(dirname $$saved) --quiet --summary $$run.json --out $$run; \
+	    else \
+	      $(BIN)/qdray run experiments/point_maze/$$0.toml --seed $$1 --quiet --local $(RUN_ARGS) \
+	        --set checkpoint.dir=$$run/checkpoints --summary $$run.json --out $$run; \
+	    fi'
 	$(BIN)/python analysis/point_maze_seeds.py $(OUT) | tee $(OUT)/results.md
 
 clean:  ## remove the virtual environment and caches (keeps mlflow.db and mlruns/)

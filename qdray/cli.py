@@ -59,6 +59,7 @@ def _cmd_resume(args: argparse.Namespace) -> int:
     options = RunOptions(
         summary_path=Path(args.summary) if args.summary else None,
         quiet=args.quiet,
+        output_dir=Path(args.out) if args.out else None,
         address=args.address,
     )
     summary = run_experiment(cfg, options, resume)
@@ -214,6 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     resume.add_argument("--summary", metavar="FILE", help="also write the summary as JSON")
     resume.add_argument("--address", help=ADDRESS_HELP)
     resume.add_argument("--quiet", action="store_true", help="no progress lines")
+    resume.add_argument("--out", metavar="DIR", help="also write archive.csv and coverage.png here")
     resume.set_defaults(func=_cmd_resume)
 
     sweep = sub.add_parser(

@@ -220,3 +220,58 @@ def test_a_driver_sent_sigterm_ends_its_mlflow_run_as_killed_and_names_its_check
     (stopped,) = client.search_runs([client.get_experiment_by_name("qdray-smoke").experiment_id])
     assert stopped.info.status == "KILLED"
     assert stopped.data.metrics["iteration"] == KILL_AT
+
+
+@pytest.mark.slow  # runs through make, in subprocesses
+def test_make_point_maze_seeds_continues_a_killed_run_from_its_checkpoint(tmp_store):
+    """``make point-maze-seeds`` run again after a run of it was killed: that run continues
+    from its last checkpoint, in the same MLflow run, and the seeds not started start fresh."""
+    import subprocess
+    import sys
+
+    from conftest import BIN, ROOT, scrubbed_environ
+
+    for name in ("experiments", "analysis"):  # what the target reads, relative to its folder
+        (tmp_store / name).symlink_to(ROOT / name)
+    quick = ["--set", "qdrl.gradient_steps_ratio=0.1", "--set", "checkpoint.every=2"]
+    # Seed 0 as the target starts it, killed after iteration 5: its last checkpoint is at 4.
+    killed = subprocess.run(
+        [sys.executable, "-c", _DIE_AFTER_LOGGING, "run", "experiments/point_maze/qd-td3.toml"]
+        + ["--seed", "0", "--quiet", "--local", "--max-env-steps", "6400", *quick]
+        + ["--set", "checkpoint.dir=out/qd-td3-seed0/checkpoints"]
+        + ["--summary", "out/qd-td3-seed0.json", "--out", "out/qd-td3-seed0"],
+        cwd=tmp_store,
+        env=scrubbed_environ(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert killed.returncode == -9, killed.stderr[-3000:]
+    (stopped,) = mlflow_client(tmp_store).search_runs(
+        [mlflow_client(tmp_store).get_experiment_by_name("qdray-point-maze").experiment_id]
+    )
+    assert not (tmp_store / "out" / "qd-td3-seed0.json").exists()
+
+    make = ["make", "-s", "-f", ROOT / "Makefile", "-o", BIN / ".installed", "point-maze-seeds"]
+    make += [f"VENV={BIN.parent}", "VARIANTS=qd-td3", "SEEDS=0 1", "JOBS=1", "OUT=out"]
+    make += ["RUN_ARGS=--max-env-steps 800 " + " ".join(quick)]
+    done = subprocess.run(
+        [str(a) for a in make],
+        cwd=tmp_store,
+        env=scrubbed_environ(),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "qd-td3 seed 0: continuing from" in done.stdout
+    out = tmp_store / "out"
+    resumed = json.loads((out / "qd-td3-seed0.json").read_text())
+    assert resumed["mlflow_run_id"] == stopped.info.run_id  # the killed run, continued
+    assert resumed["env_steps"] >= 6400 and (out / "qd-td3-seed0" / "archive.csv").is_file()
+    fresh = json.loads((out / "qd-td3-seed1.json").read_text())
+    assert fresh["mlflow_run_id"] != stopped.info.run_id and 800 <= fresh["env_steps"] < 6400
+    # The fresh run keeps its checkpoints where a second call of the target looks for them.
+    checkpoints = (out / "qd-td3-seed1" / "checkpoints").resolve()
+    assert Path(fresh["checkpoint"]).resolve().parent.parent == checkpoints
+    assert "qd-td3" in (out / "results.md").read_text()
