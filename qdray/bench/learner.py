@@ -161,7 +161,7 @@ def _sb3_call(shape: Shape) -> Callable:
     the same networks and batch size, on batches it samples from a filled replay buffer."""
     import gymnasium as gym
     from stable_baselines3 import TD3
-    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.logger import Logger
 
     class _BoxEnv(gym.Env):
         observation_space = gym.spaces.Box(-1.0, 1.0, (shape.obs_dim,), np.float32)
@@ -183,7 +183,8 @@ def _sb3_call(shape: Shape) -> Callable:
         device="cpu",
         seed=0,
     )
-    model.set_logger(configure(None, []))
+    # A logger with no outputs and no folder (SB3's configure() makes a folder in /tmp each call).
+    model.set_logger(Logger(folder=None, output_formats=[]))
     buffer, rng = model.replay_buffer, np.random.default_rng(0)
     buffer.observations[:] = rng.normal(size=buffer.observations.shape)
     buffer.next_observations[:] = rng.normal(size=buffer.next_observations.shape)

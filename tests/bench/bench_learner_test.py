@@ -81,3 +81,14 @@ def test_bench_learner_reports_both_batch_modes_and_the_work(monkeypatch):
     assert row["ms_per_step"] > 0 and row["ms_per_step_shared"] > 0
     assert row["gflop_per_step"] * 1e9 == pytest.approx(2 * _td3_multiply_adds(4, 3, 2, 5, 7, 11))
     assert row["sgemm_gflops"] > 0 and "speedup" not in row  # no baseline asked for
+
+
+def test_the_sb3_baseline_trains_and_leaves_no_log_folder(tmp_path, monkeypatch):
+    pytest.importorskip("stable_baselines3")  # the bench extra
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where SB3 puts a default log folder
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    train = learner_bench._sb3_call(Shape(1, 3, 2, (5, 7), batch_size=11))
+    train()
+    assert not list(tmp_path.glob("SB3-*"))
