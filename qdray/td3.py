@@ -441,10 +441,10 @@ class _FlatParams:
 
 def _adam(params: _FlatParams, lr: float) -> torch.optim.Adam:
     """torch's fused Adam on the flat buffer: one kernel updates the whole network (CPU support
-    since torch 2.4). Measured against the other ways (``qdray bench optimiser``,
-    docs/benchmarks.md): calling torch's private fused kernel directly, without Adam's Python
-    around it, was 5% faster on POINT-MAZE and no faster on ANT-MAZE, so the public API stays;
-    ``foreach`` is 1.22x slower on POINT-MAZE."""
+    since torch 2.4). Measured against the other ways on the separate tensors, before the flat
+    buffer (``qdray bench optimiser``, docs/benchmarks.md): calling torch's private fused kernel
+    directly, without Adam's Python around it, was 5% faster on POINT-MAZE and no faster on
+    ANT-MAZE, so the public API stays; ``foreach`` was 1.22x slower on POINT-MAZE."""
     return torch.optim.Adam([params.flat], lr=lr, fused=True)
 
 
