@@ -224,8 +224,9 @@ class RuntimeConfig:
     )
     torch_threads: int = _help(
         "torch intra-op threads of the learner; 0: as many as the CPUs the parameter server "
-        "holds (runtime.learner_cpus on Ray, rounded down; 1 in process). 1 is fastest for the "
-        "POINT-MAZE networks",
+        "holds (runtime.learner_cpus on Ray, rounded down; 1 in process, so that runs side by "
+        "side do not share cores). A run alone on 2 cores steps its POINT-MAZE learner 1.3x "
+        "faster with 2",
         default=0,
     )
     learner_cpus: float = _help(
