@@ -128,6 +128,22 @@ sys.exit(main(sys.argv[1:]))
 _NOT_COMPARED = {"wall_s", "mlflow_run_id", "checkpoint"}
 
 
+def _subprocess(args: list, cwd: Path, timeout: int = 300):
+    """``args`` run in ``cwd`` with the tests' scrubbed environment, output captured."""
+    import subprocess
+
+    from conftest import scrubbed_environ
+
+    return subprocess.run(
+        [str(a) for a in args],
+        cwd=cwd,
+        env=scrubbed_environ(),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
 def _histories(folder: Path, run_id: str) -> dict[str, list[tuple[int, float]]]:
     client = mlflow_client(folder)
     keys = client.get_run(run_id).data.metrics
@@ -138,20 +154,12 @@ def _histories(folder: Path, run_id: str) -> dict[str, list[tuple[int, float]]]:
 
 @pytest.mark.slow
 def test_a_driver_killed_between_checkpoints_resumes_to_the_straight_run(tmp_path, _empty_store):
-    import subprocess
     import sys
 
-    from conftest import BIN, scrubbed_environ
+    from conftest import BIN
 
     def call(cwd, *args):
-        done = subprocess.run(
-            [str(a) for a in args],
-            cwd=cwd,
-            env=scrubbed_environ(),
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
+        done = _subprocess(args, cwd)
         return done.returncode, done.stderr[-3000:]
 
     run = [str(SMOKE), "--local", "--quiet", "--max-env-steps", "8000", *LOCAL[1:]]
@@ -226,25 +234,20 @@ def test_a_driver_sent_sigterm_ends_its_mlflow_run_as_killed_and_names_its_check
 def test_make_point_maze_seeds_continues_a_killed_run_from_its_checkpoint(tmp_store):
     """``make point-maze-seeds`` run again after a run of it was killed: that run continues
     from its last checkpoint, in the same MLflow run, and the seeds not started start fresh."""
-    import subprocess
     import sys
 
-    from conftest import BIN, ROOT, scrubbed_environ
+    from conftest import BIN, ROOT
 
     for name in ("experiments", "analysis"):  # what the target reads, relative to its folder
         (tmp_store / name).symlink_to(ROOT / name)
     quick = ["--set", "qdrl.gradient_steps_ratio=0.1", "--set", "checkpoint.every=2"]
     # Seed 0 as the target starts it, killed after iteration 5: its last checkpoint is at 4.
-    killed = subprocess.run(
+    killed = _subprocess(
         [sys.executable, "-c", _DIE_AFTER_LOGGING, "run", "experiments/point_maze/qd-td3.toml"]
         + ["--seed", "0", "--quiet", "--local", "--max-env-steps", "6400", *quick]
         + ["--set", "checkpoint.dir=out/qd-td3-seed0/checkpoints"]
         + ["--summary", "out/qd-td3-seed0.json", "--out", "out/qd-td3-seed0"],
-        cwd=tmp_store,
-        env=scrubbed_environ(),
-        capture_output=True,
-        text=True,
-        timeout=300,
+        tmp_store,
     )
     assert killed.returncode == -9, killed.stderr[-3000:]
     (stopped,) = mlflow_client(tmp_store).search_runs(
@@ -255,14 +258,7 @@ def test_make_point_maze_seeds_continues_a_killed_run_from_its_checkpoint(tmp_st
     make = ["make", "-s", "-f", ROOT / "Makefile", "-o", BIN / ".installed", "point-maze-seeds"]
     make += [f"VENV={BIN.parent}", "VARIANTS=qd-td3", "SEEDS=0 1", "JOBS=1", "OUT=out"]
     make += ["RUN_ARGS=--max-env-steps 800 " + " ".join(quick)]
-    done = subprocess.run(
-        [str(a) for a in make],
-        cwd=tmp_store,
-        env=scrubbed_environ(),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    done = _subprocess(make, tmp_store, timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert "qd-td3 seed 0: continuing from" in done.stdout
     out = tmp_store / "out"

@@ -374,12 +374,33 @@ def test_determinism_same_seed_same_results():
     assert not torch.equal(other, _learner(seed=7).state_dict()["critic"][0])
 
 
+#: The generation of the checkpoint tests.
+_PARAMS = init_actor_params(4, OBS, ACT, HIDDEN, _gen(0))
+_ROLES = np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY])
+
+
+def _trained_learner() -> PopulationLearner:
+    learner = _learner(seed=1)
+    learner.set_generation(_PARAMS, _ROLES)
+    learner.update(*_phase(3))
+    return learner
+
+
+def _go_on(learner: PopulationLearner) -> tuple[dict[str, float], np.ndarray]:
+    """A new generation (the same one) and three more steps: their losses and the actors."""
+    learner.set_generation(_PARAMS, _ROLES)
+    return learner.update(*_phase(3, seed=2)), learner.actor_params()
+
+
+def _assert_go_on_alike(a: PopulationLearner, b: PopulationLearner) -> dict[str, float]:
+    (loss_a, actors_a), (loss_b, actors_b) = _go_on(a), _go_on(b)
+    assert loss_a == loss_b
+    assert np.array_equal(actors_a, actors_b)
+    return loss_a
+
+
 def test_state_dict_round_trip_continues_identically():
-    params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(0))
-    roles = np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY])
-    original = _learner(seed=1)
-    original.set_generation(params, roles)
-    original.update(*_phase(3))
+    original = _trained_learner()
 
     buffer = io.BytesIO()
     torch.save(original.state_dict(), buffer)
@@ -389,23 +410,14 @@ def test_state_dict_round_trip_continues_identically():
     with pytest.raises(RuntimeError, match="set_generation"):
         restored.update(*_phase(1))  # the generation is not part of a checkpoint
 
-    outs = []
-    for learner in (original, restored):
-        learner.set_generation(params, roles)
-        outs.append((learner.update(*_phase(3, seed=2)), learner.actor_params()))
-    assert outs[0][0] == outs[1][0]
-    assert np.array_equal(outs[0][1], outs[1][1])
+    _assert_go_on_alike(original, restored)
     for x, y in zip(original.state_dict()["critic"], restored.state_dict()["critic"], strict=True):
         assert torch.equal(x, y)
 
 
 def test_a_checkpoint_with_adam_state_per_tensor_loads_and_continues_identically():
     # Checkpoints written before the flat parameter buffer hold one Adam state per critic tensor.
-    params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(0))
-    roles = np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY])
-    original = _learner(seed=1)
-    original.set_generation(params, roles)
-    original.update(*_phase(3))
+    original = _trained_learner()
     saved = copy.deepcopy(original.state_dict())
     state = copy.deepcopy(saved)
     flat = state["critic_optimizer"]
@@ -423,18 +435,12 @@ def test_a_checkpoint_with_adam_state_per_tensor_loads_and_continues_identically
     }
     restored = _learner(seed=99)
     restored.load_state_dict(state)
-    outs = []
-    for learner in (original, restored):
-        learner.set_generation(params, roles)
-        outs.append((learner.update(*_phase(3, seed=2)), learner.actor_params()))
-    assert outs[0][0] == outs[1][0]
-    assert np.array_equal(outs[0][1], outs[1][1])
+    losses = _assert_go_on_alike(original, restored)
     # The conversion is used: a fresh Adam state would have stepped differently.
     saved["critic_optimizer"]["state"] = {}
     fresh = _learner(seed=99)
     fresh.load_state_dict(saved)
-    fresh.set_generation(params, roles)
-    assert fresh.update(*_phase(3, seed=2)) != outs[0][0]
+    assert _go_on(fresh)[0] != losses
 
 
 def test_without_target_actor_equals_a_target_actor_that_tracks_fully():
