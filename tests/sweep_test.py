@@ -206,12 +206,8 @@ def test_an_interrupted_sweep_finishes_only_what_is_missing(tmp_path):
     # Two members of several checkpointed iterations, one at a time, so the second waits. Long
     # enough that the first is still running when Ctrl-C reaches it: at 12,000 steps it once
     # finished between its first checkpoint and the interrupt.
-    path = sweep_file(
-        tmp_path,
-        grid="seed = [0, 1]",
-        extra="max_concurrent = 1",
-        steps=30_000,
-    )
+    steps = 30_000
+    path = sweep_file(tmp_path, grid="seed = [0, 1]", extra="max_concurrent = 1", steps=steps)
     env = scrubbed_environ()
     first = subprocess.Popen(
         [BIN / "qdray", "sweep", path, "--quiet", "--set", "checkpoint.every=2"],
@@ -243,7 +239,7 @@ def test_an_interrupted_sweep_finishes_only_what_is_missing(tmp_path):
     resumed = next(r for r in members if r.info.run_name == "smoke,seed=0")
     assert resumed.info.run_id == interrupted.info.run_id  # resumed into the same run
     assert all(r.info.status == "FINISHED" for r in members)
-    assert all(r.data.metrics["summary/env_steps"] >= 30_000 for r in members)
+    assert all(r.data.metrics["summary/env_steps"] >= steps for r in members)
 
 
 @pytest.mark.usefixtures("tmp_store")
