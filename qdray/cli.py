@@ -129,7 +129,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "learner":
         from qdray.bench.learner import bench_learner
 
-        result = bench_learner(steps=args.steps, baseline=not args.no_baseline, device=args.device)
+        result = bench_learner(
+            steps=args.steps,
+            baseline=not args.no_baseline,
+            device=args.device,
+            keep_freed_memory=not args.malloc_defaults,
+        )
     elif args.what == "optimiser":
         from qdray.bench.learner import bench_optimiser
 
@@ -256,6 +261,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("--steps", type=int, default=200, help="gradient steps measured")
     bench.add_argument("--no-baseline", action="store_true", help="skip Stable-Baselines3")
+    bench.add_argument(
+        "--malloc-defaults",
+        action="store_true",
+        help="`bench learner`: glibc's own malloc settings, not the learner's "
+        "(runtime.keep_freed_memory; both learners are timed under the same settings)",
+    )
     bench.add_argument(
         "--device", default="cpu", help="device of qdray's learner in `bench learner` (cuda)"
     )

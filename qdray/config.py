@@ -234,6 +234,13 @@ class RuntimeConfig:
         "its torch threads follow them (runtime.torch_threads = 0)",
         default=1.0,
     )
+    keep_freed_memory: bool = _help(
+        "glibc's malloc in the learner's process keeps freed blocks up to 32 MiB for reuse "
+        "instead of handing them back to the OS and faulting them in again the next step "
+        "(qdray.memory): ANT-MAZE's learner step about 1.3x faster; its resident memory stays "
+        "at its peak. false: glibc's defaults",
+        default=True,
+    )
     max_worker_restarts: int = _help(
         "times a policy worker that dies is restarted (Ray backend); each restart replays the "
         "worker's unfinished episodes from the random state it had at the start of the phase, "

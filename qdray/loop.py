@@ -21,6 +21,7 @@ import torch
 from qdray.archive import AddStatus, Archive, VisitedCells, novelty
 from qdray.config import ConfigError, ExperimentConfig, QDRLConfig
 from qdray.envs import ENVS, make_vec
+from qdray.memory import keep_freed_memory
 from qdray.replay import ReplayBuffer
 from qdray.rollout import Episodes, rollout
 from qdray.selection import deal_roles, nondominated_fronts, select_generation, selection_scores
@@ -115,6 +116,8 @@ class Learner:
     def __init__(self, cfg: ExperimentConfig, seeds: RunSeeds):
         info = ENVS[cfg.env.id]
         self.cfg = cfg
+        if cfg.runtime.keep_freed_memory:
+            keep_freed_memory()  # this process's malloc: the learner's blocks stay for reuse
         kinds = tuple(sorted(set(_roles_for(cfg).tolist())))
         self.learner = PopulationLearner(
             cfg.td3,

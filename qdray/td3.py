@@ -240,7 +240,7 @@ def _critic_rest(layers: list[Tensor], h: Tensor, m: int) -> Tensor:
     for i in range(3, len(layers) - 2, 2):
         h = torch.baddbmm(layers[i + 1], h, layers[i]).relu_()
     if h.numel() < _LARGE:
-        return torch.baddbmm(layers[-1], h, layers[-2]).view(c, m, batch)
+        return _SmallValueHead.apply(h, layers[-2], layers[-1]).view(c, m, batch)
     return _ValueHead.apply(h, layers[-2], layers[-1]).view(c, m, batch)
 
 
@@ -275,6 +275,37 @@ class _ValueHead(torch.autograd.Function):
             grad_w = w.new_empty(w.shape)
             for c in range(h.shape[0]):
                 torch.mv(h[c].t(), grad[c], out=grad_w[c, :, 0])
+        if ctx.needs_input_grad[2]:
+            grad_b = grad.sum(dim=1).view(-1, 1, 1)
+        return grad_h, grad_w, grad_b
+
+
+class _SmallValueHead(torch.autograd.Function):
+    """The critics' output layer ``h @ w + b`` with one output, ``(C, R, h) -> (C, R)``, on small
+    layers: the products laid out with the one-row operand first.
+
+    As ``baddbmm(b, h, w)`` (a product with one column) it and its two gradients took about
+    twice as long on POINT-MAZE's shapes (4 critics of 512 rows, width 32, one CPU thread); this
+    way the learner step is about 5% faster (docs/benchmarks.md). The forward is the row
+    ``w^T`` times ``h^T``, the weights' gradient the row ``g^T`` times ``h``, and the input's
+    gradient the outer product ``g w^T`` (a broadcast multiply). Same values as ``baddbmm`` up to
+    the order of the sums.
+    """
+
+    @staticmethod
+    def forward(ctx, h: Tensor, w: Tensor, b: Tensor) -> Tensor:
+        """``h (C, R, k)``, ``w (C, k, 1)``, ``b (C, 1, 1)`` -> ``(C, R)``."""
+        ctx.save_for_backward(h, w)
+        return torch.baddbmm(b, w.transpose(1, 2), h.transpose(1, 2)).view(h.shape[:2])
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
+        h, w = ctx.saved_tensors
+        grad_h = grad_w = grad_b = None
+        if ctx.needs_input_grad[0]:
+            grad_h = grad.unsqueeze(2) * w.transpose(1, 2)
+        if ctx.needs_input_grad[1]:
+            grad_w = torch.bmm(grad.unsqueeze(1), h).transpose(1, 2)
         if ctx.needs_input_grad[2]:
             grad_b = grad.sum(dim=1).view(-1, 1, 1)
         return grad_h, grad_w, grad_b
@@ -441,11 +472,48 @@ class _FlatParams:
 
 def _adam(params: _FlatParams, lr: float) -> torch.optim.Adam:
     """torch's fused Adam on the flat buffer: one kernel updates the whole network (CPU support
-    since torch 2.4). Measured against the other ways on the separate tensors, before the flat
-    buffer (``qdray bench optimiser``, docs/benchmarks.md): calling torch's private fused kernel
-    directly, without Adam's Python around it, was 5% faster on POINT-MAZE and no faster on
-    ANT-MAZE, so the public API stays; ``foreach`` was 1.22x slower on POINT-MAZE."""
+    since torch 2.4); ``foreach`` was 1.22x slower on POINT-MAZE (``qdray bench optimiser``,
+    docs/benchmarks.md). The learner steps it with :func:`_adam_step`."""
     return torch.optim.Adam([params.flat], lr=lr, fused=True)
+
+
+def _adam_step(opt: torch.optim.Adam) -> None:
+    """``opt.step()`` of an Adam over one flat tensor, as torch's fused path computes it (the
+    same values bit for bit, tested), without the Python around the kernel.
+
+    ``Optimizer.step`` spends about 150 us in Python per call (hooks, grouping tensors by
+    device, state checks) around a kernel of 15 us on POINT-MAZE's networks: calling the kernel
+    directly made the POINT-MAZE learner step 0.91x as long, ANT-MAZE's 0.96x (interleaved, one
+    thread, docs/benchmarks.md). The first step goes through torch (it creates the state), and
+    so does every step where torch has no ``_fused_adam_``.
+    """
+    group = opt.param_groups[0]
+    param = group["params"][0]
+    state = opt.state.get(param)
+    if not state or _FUSED_ADAM is None:
+        opt.step()
+        return
+    step = state["step"]
+    step.add_(1)  # torch's _fused_adam counts the step before its kernel, as here
+    beta1, beta2 = group["betas"]
+    _FUSED_ADAM(
+        [param],
+        [param.grad],
+        [state["exp_avg"]],
+        [state["exp_avg_sq"]],
+        [],
+        [step],
+        amsgrad=False,
+        lr=group["lr"],
+        beta1=beta1,
+        beta2=beta2,
+        weight_decay=group["weight_decay"],
+        eps=group["eps"],
+        maximize=False,
+    )
+
+
+_FUSED_ADAM = getattr(torch, "_fused_adam_", None)
 
 
 def _flat_adam_state(state: dict[str, Any]) -> dict[str, Any]:
@@ -774,7 +842,7 @@ class PopulationLearner:
         losses = critic_loss(q_pred, targets)
         self._critic_flat.zero_grad()
         losses.sum().backward()
-        self._critic_opt.step()
+        _adam_step(self._critic_opt)
 
         self._total_steps += 1
         self._generation_steps += 1
@@ -809,7 +877,7 @@ class PopulationLearner:
         self._actor_flat.zero_grad()
         # Summed, not averaged, over actors: each actor gets exactly its own TD3 gradient.
         losses.sum().backward()
-        self._actor_opt.step()
+        _adam_step(self._actor_opt)
         if self.config.use_target_actor:
             _soft_update(self._actor_target_flat, self._actor_flat.flat, self.config.tau)
         return losses.detach().mean(dim=1)

@@ -504,3 +504,37 @@ def test_the_learners_optimisers_are_torchs_fused_adam():
     critic_flat = learner._critic_opt.param_groups[0]["params"][0]
     assert critic_flat.grad.abs().sum() > 0
     assert torch.equal(torch.cat([t.grad.reshape(-1) for t in learner._critic]), critic_flat.grad)
+
+
+def test_the_direct_adam_step_is_torchs_fused_adam_bit_for_bit():
+    # td3._adam_step calls torch's fused kernel without Optimizer.step's Python around it.
+    gen = _gen(5)
+    ours = torch.randn(300, generator=gen)
+    theirs = ours.clone()
+    opt_ours = torch.optim.Adam([ours], lr=1e-2, fused=True)
+    opt_theirs = torch.optim.Adam([theirs], lr=1e-2, fused=True)
+    for _ in range(5):
+        grad = torch.randn(300, generator=gen)
+        ours.grad, theirs.grad = grad.clone(), grad.clone()
+        td3._adam_step(opt_ours)
+        opt_theirs.step()
+        assert torch.equal(ours, theirs)
+    state_ours, state_theirs = opt_ours.state[ours], opt_theirs.state[theirs]
+    assert int(state_ours["step"]) == 5
+    assert all(torch.equal(state_ours[k], state_theirs[k]) for k in state_theirs)
+
+
+def test_the_small_value_head_matches_a_matrix_product_and_its_gradients():
+    gen = _gen(6)
+    h = torch.randn(3, 9, 5, generator=gen, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(3, 5, 1, generator=gen, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(3, 1, 1, generator=gen, dtype=torch.float64, requires_grad=True)
+    out = td3._SmallValueHead.apply(h, w, b)
+    expected = torch.baddbmm(b, h, w).view(3, 9)
+    torch.testing.assert_close(out, expected)
+    grad = torch.randn(3, 9, generator=gen, dtype=torch.float64)
+    got = torch.autograd.grad(out, (h, w, b), grad)
+    want = torch.autograd.grad(expected, (h, w, b), grad)
+    for g_got, g_want in zip(got, want, strict=True):
+        torch.testing.assert_close(g_got, g_want)
+    assert torch.autograd.gradcheck(td3._SmallValueHead.apply, (h, w, b))

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from qdray import td3
+from qdray import memory, td3
 from qdray.td3 import (
     DIVERSITY,
     QUALITY,
@@ -78,8 +78,9 @@ def _init_params(shape: Shape) -> np.ndarray:
 
 def _matmul_gflop(call: Callable[[], object]) -> float:
     """GFLOP (two per multiply-add) of the matrix products ``call`` runs. torch's FlopCounterMode
-    has no entry for the in-place ``baddbmm_`` (the critic's action part) nor for the
-    matrix-vector products (its value head on large layers), so they are added."""
+    has no entry for the in-place ``baddbmm_`` (the critic's action part), for the
+    matrix-vector products (its value head on large layers) nor for the outer products written
+    as broadcast multiplies (the value heads' input gradient), so they are added."""
     from torch.utils.flop_counter import FlopCounterMode, bmm_flop
 
     def baddbmm_inplace(_self, a, b, *_args, out_shape=None, **_kwargs) -> int:
@@ -91,7 +92,20 @@ def _matmul_gflop(call: Callable[[], object]) -> float:
     def addmv(_self, mat, vec, *args, out_shape=None, **kwargs) -> int:
         return mv(mat, vec)
 
-    extra = {torch.ops.aten.baddbmm_: baddbmm_inplace, torch.ops.aten.mv: mv}
+    def outer(a, b, *_args, out_shape=None, **_kwargs) -> int:
+        # The value heads' input gradient, an outer product (C, R, 1) x (C, 1, k) written as
+        # a broadcast multiply: a matrix product with one term per sum. Other multiplies are
+        # elementwise work and are not counted.
+        if isinstance(a, list | tuple) and isinstance(b, list | tuple) and len(a) == len(b) == 3:
+            if a[2] == 1 and b[1] == 1 and a[1] > 1 and b[2] > 1:
+                return 2 * a[0] * a[1] * b[2]
+        return 0
+
+    extra = {
+        torch.ops.aten.baddbmm_: baddbmm_inplace,
+        torch.ops.aten.mv: mv,
+        torch.ops.aten.mul: outer,
+    }
     with FlopCounterMode(
         display=False, custom_mapping={**extra, torch.ops.aten.addmv: addmv}
     ) as counter:
@@ -237,7 +251,12 @@ def _one_thread(run: Callable[[], dict]) -> dict:
 
 
 def bench_learner(
-    steps: int = 200, warmup: int = 20, baseline: bool = True, device: str = "cpu", rounds: int = 5
+    steps: int = 200,
+    warmup: int = 20,
+    baseline: bool = True,
+    device: str = "cpu",
+    rounds: int = 5,
+    keep_freed_memory: bool = True,
 ) -> dict:
     """Median ms per population gradient step (QD-TD3, roles half/half), one CPU thread.
 
@@ -249,6 +268,10 @@ def bench_learner(
         baseline: also time SB3's TD3 (if stable_baselines3 is installed).
         rounds: the timed calls are split into this many rounds, each timing qdray's learner in
             both batch modes and SB3 in turn (:func:`_interleaved_ms_per_step`).
+        keep_freed_memory: set this process's malloc as a run's learner has it
+            (:func:`qdray.memory.keep_freed_memory`, ``runtime.keep_freed_memory``); SB3, timed in
+            the same process, runs under the same settings. False leaves glibc's defaults (the
+            settings cannot be undone within a process: compare in two processes).
 
     Both batch modes are timed: ``per_actor`` (Algorithm 2, the default: each actor its own
     batch, like N independent SB3 agents each sampling its own) and ``shared`` (one batch a
@@ -256,7 +279,8 @@ def bench_learner(
 
     Returns:
         ``{"point_maze": {...}, "ant_maze": {...}}`` with ``ms_per_step`` (per-actor batches),
-        ``ms_per_step_shared``, the shape, and, with the baseline, ``sb3_ms_per_step`` (one SB3
+        ``ms_per_step_shared``, the shape, ``keep_freed_memory`` (whether the malloc settings
+        were in force), and, with the baseline, ``sb3_ms_per_step`` (one SB3
         agent), ``sb3_population_ms_per_step`` (N × that: the N actors' TD3 steps one after
         the other), ``speedup`` (= sb3_population / ours, per-actor batches) and
         ``speedup_shared``. The work (module docstring): ``gflop_per_step``,
@@ -265,6 +289,8 @@ def bench_learner(
         CPU, ``speedup_bound`` (SB3 × N's time over the per-actor step's GFLOP at
         ``sgemm_gflops``).
     """
+
+    malloc_kept = keep_freed_memory and memory.keep_freed_memory()
 
     def run() -> dict:
         results = {}
@@ -292,6 +318,7 @@ def bench_learner(
                 "action_dim": shape.action_dim,
                 "hidden": list(shape.hidden),
                 "batch_size": shape.batch_size,
+                "keep_freed_memory": malloc_kept,
             }
             if with_sb3:
                 sb3, sb3_gflop = ms["sb3"], gflop["sb3"]

@@ -2,6 +2,8 @@
 it names, and the learner benchmark counts the learner's matrix work as TD3's (the times
 themselves are not asserted)."""
 
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -81,6 +83,8 @@ def test_bench_learner_reports_both_batch_modes_and_the_work(monkeypatch):
     assert row["ms_per_step"] > 0 and row["ms_per_step_shared"] > 0
     assert row["gflop_per_step"] * 1e9 == pytest.approx(2 * _td3_multiply_adds(4, 3, 2, 5, 7, 11))
     assert row["sgemm_gflops"] > 0 and "speedup" not in row  # no baseline asked for
+    # Timed under the learner's malloc settings, as a run's learner is (glibc on Linux).
+    assert row["keep_freed_memory"] is sys.platform.startswith("linux")
 
 
 def test_the_sb3_baseline_trains_and_leaves_no_log_folder(tmp_path, monkeypatch):
