@@ -186,10 +186,10 @@ def actor_forward(layers: list[Tensor], obs: Tensor, out: list[Tensor] | None = 
 
 
 #: From how many activations a critic layer takes the large-layer paths (the first layer's one
-#: product, ``_ValueHead``). Below it their extra calls cost more than they save: on
-#: POINT-MAZE's learner step (4 critics of 512 rows, width 32) the value head alone made it 7%
-#: slower; on ANT-MAZE's (4 critics of 2,560 rows, width 256) the two made it 6.8% faster (one
-#: CPU thread, docs/benchmarks.md).
+#: product, ``_ValueHead``); below it, the split first layer and ``_SmallValueHead``. On
+#: POINT-MAZE's learner step (4 critics of 512 rows, width 32) ``_ValueHead`` made it 7% slower
+#: and the one product gained nothing; on ANT-MAZE's (4 critics of 2,560 rows, width 256) the
+#: two made it 6.8% faster (one CPU thread, docs/benchmarks.md).
 _LARGE = 1 << 20
 
 
@@ -200,8 +200,8 @@ def critic_forward(layers: list[Tensor], obs: Tensor, actions: Tensor) -> Tensor
     ``obs @ W1_obs`` is computed once per critic and shared by the ``m`` action sets (no
     concatenation of states with actions, and ``m`` times fewer multiply-adds in that part). On
     large layers (``_LARGE``) one action set without gradient is judged by one product of the
-    concatenated ``[s, a, 1]`` instead, and the output layer is ``_ValueHead``: the same values
-    up to the order of the sums, at less memory traffic.
+    concatenated ``[s, a, 1]`` instead, and the output layer is ``_ValueHead`` (on small ones
+    ``_SmallValueHead``): the same values up to the order of the sums, at less memory traffic.
 
     Args:
         layers: ``[W1_obs (C, o, h1), W1_act (C, a, h1), b1 (C, 1, h1), W2 (C, h1, h2), b2, ...,
@@ -485,12 +485,20 @@ def _adam_step(opt: torch.optim.Adam) -> None:
     device, state checks) around a kernel of 15 us on POINT-MAZE's networks: calling the kernel
     directly made the POINT-MAZE learner step 0.91x as long, ANT-MAZE's 0.96x (interleaved, one
     thread, docs/benchmarks.md). The first step goes through torch (it creates the state), and
-    so does every step where torch has no ``_fused_adam_``.
+    so does every step of an optimiser that is not a plain fused Adam of one tensor, or where
+    torch has no ``_fused_adam_``.
     """
     group = opt.param_groups[0]
     param = group["params"][0]
     state = opt.state.get(param)
-    if not state or _FUSED_ADAM is None:
+    direct = (
+        _FUSED_ADAM is not None
+        and type(opt) is torch.optim.Adam  # a subclass may step differently
+        and group["fused"]
+        and not (group["amsgrad"] or group["maximize"] or group["decoupled_weight_decay"])
+        and len(group["params"]) == 1
+    )
+    if not (direct and state):
         opt.step()
         return
     step = state["step"]

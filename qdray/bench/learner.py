@@ -360,8 +360,15 @@ def bench_actors(calls: int = 2000, warmup: int = 200) -> dict:
 #: The optimisers ``bench_optimiser`` compares: torch's fused Adam (qdray's), the multi-tensor
 #: ``foreach`` one and the one-tensor-at-a-time loop, each on a network's flat buffer
 #: (``td3._FlatParams``).
+class _SteppedAdam(torch.optim.Adam):
+    """torch's fused Adam stepped through ``Optimizer.step``: the learner calls the kernel directly
+    only for a plain ``torch.optim.Adam`` (``td3._adam_step``)."""
+
+
 OPTIMISERS = {
+    # qdray's: the fused kernel, called by td3._adam_step without Optimizer.step's Python.
     "adam_fused": lambda params, lr: torch.optim.Adam([params.flat], lr=lr, fused=True),
+    "adam_fused_step": lambda params, lr: _SteppedAdam([params.flat], lr=lr, fused=True),
     "adam_foreach": lambda params, lr: torch.optim.Adam([params.flat], lr=lr, foreach=True),
     "adam_for_loop": lambda params, lr: torch.optim.Adam([params.flat], lr=lr, foreach=False),
 }

@@ -41,10 +41,27 @@ def test_each_benchmarked_learner_steps_with_its_own_optimiser():
         assert np.isfinite(learner.actor_params()).all()
     assert settings == {
         "adam_fused": {(True, None)},
+        "adam_fused_step": {(True, None)},
         "adam_foreach": {(None, True)},
         "adam_for_loop": {(None, False)},
     }
     assert td3._adam not in OPTIMISERS.values()  # the learner's own is put back
+
+
+def test_the_direct_kernel_call_and_optimizer_step_train_the_learner_identically():
+    shape = SHAPES["point_maze"]
+    (direct, batch), (stepped, _) = (
+        _learner_with(shape, OPTIMISERS[k]) for k in ("adam_fused", "adam_fused_step")
+    )
+    for _ in range(3):
+        direct.update(*batch)
+        stepped.update(*batch)
+    assert np.array_equal(direct.actor_params(), stepped.actor_params())
+    critics = direct.state_dict()["critic"], stepped.state_dict()["critic"]
+    assert all(torch.equal(x, y) for x, y in zip(*critics, strict=True))
+    assert not np.array_equal(
+        direct.actor_params(), _learner_with(shape, OPTIMISERS["adam_fused"])[0].actor_params()
+    )
 
 
 def _td3_multiply_adds(n, o, a, h1, h2, batch):
