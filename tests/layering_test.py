@@ -14,6 +14,7 @@ CORE = (
     "checkpoint",
     "config",
     "envs",
+    "memory",
     "paper",
     "plots",
     "render",
