@@ -237,8 +237,9 @@ class RuntimeConfig:
     keep_freed_memory: bool = _help(
         "glibc's malloc in the learner's process keeps freed blocks up to 32 MiB for reuse "
         "instead of handing them back to the OS and faulting them in again the next step "
-        "(qdray.memory): ANT-MAZE's learner step about 1.3x faster; its resident memory stays "
-        "at its peak. false: glibc's defaults",
+        "(qdray.memory): 2-3x fewer page faults, ANT-MAZE's learner step 1.3x faster with a "
+        "shared batch, about 5% with per-actor batches; its resident memory stays at its "
+        "peak. false: glibc's defaults",
         default=True,
     )
     max_worker_restarts: int = _help(

@@ -5,8 +5,10 @@ on ANT-MAZE's shapes each is several MB (four critics of 2,560 rows of width 256
 glibc's default settings a block that large is mapped fresh from the operating system
 (``mmap``), handed back when freed (``munmap``) and faulted in again, page by page, on the next
 step; the heap is also trimmed back when its free top grows past a limit. Measured on the
-2-core machine of docs/benchmarks.md, the ANT-MAZE learner took about 30,000 page faults a
-step this way and its step was 1.3x slower.
+2-core AMD machine of docs/benchmarks.md, one process each way: ANT-MAZE's learner with a
+shared batch made 1.65 M page faults over the same calls against 86,000 with the settings below
+(124.8 against 95.6 ms a step); with per-actor batches 194,000-324,000 against 104,000-111,000,
+and 0.95 of the time, within the spread between processes.
 
 :func:`keep_freed_memory` sets two of malloc's parameters (``mallopt``) so that freed blocks
 stay in the process and the next step reuses them: blocks up to 32 MiB come from the heap

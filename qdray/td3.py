@@ -483,10 +483,10 @@ def _adam_step(opt: torch.optim.Adam) -> None:
 
     ``Optimizer.step`` spends about 150 us in Python per call (hooks, grouping tensors by
     device, state checks) around a kernel of 15 us on POINT-MAZE's networks: calling the kernel
-    directly made the POINT-MAZE learner step 0.91x as long, ANT-MAZE's 0.96x (interleaved, one
-    thread, docs/benchmarks.md). The first step goes through torch (it creates the state), and
-    so does every step of an optimiser that is not a plain fused Adam of one tensor, or where
-    torch has no ``_fused_adam_``.
+    directly made the POINT-MAZE learner step 0.90x as long, ANT-MAZE's 0.99x (per-actor
+    batches, interleaved, one thread, docs/benchmarks.md). The first step goes through torch
+    (it creates the state), and so does every step of an optimiser that is not a plain fused
+    Adam of one tensor, or where torch has no ``_fused_adam_``.
     """
     group = opt.param_groups[0]
     param = group["params"][0]
