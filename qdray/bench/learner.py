@@ -357,14 +357,14 @@ def bench_actors(calls: int = 2000, warmup: int = 200) -> dict:
     return _one_thread(run)
 
 
-#: The optimisers ``bench_optimiser`` compares: torch's fused Adam (qdray's), the multi-tensor
-#: ``foreach`` one and the one-tensor-at-a-time loop, each on a network's flat buffer
-#: (``td3._FlatParams``).
 class _SteppedAdam(torch.optim.Adam):
     """torch's fused Adam stepped through ``Optimizer.step``: the learner calls the kernel directly
     only for a plain ``torch.optim.Adam`` (``td3._adam_step``)."""
 
 
+#: The optimisers ``bench_optimiser`` compares: torch's fused Adam with its kernel called directly
+#: (qdray's), the same through ``Optimizer.step``, the multi-tensor ``foreach`` one and the
+#: one-tensor-at-a-time loop, each on a network's flat buffer (``td3._FlatParams``).
 OPTIMISERS = {
     # qdray's: the fused kernel, called by td3._adam_step without Optimizer.step's Python.
     "adam_fused": lambda params, lr: torch.optim.Adam([params.flat], lr=lr, fused=True),
