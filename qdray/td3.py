@@ -186,10 +186,11 @@ def actor_forward(layers: list[Tensor], obs: Tensor, out: list[Tensor] | None = 
 
 
 #: From how many activations a critic layer takes the large-layer paths (the first layer's one
-#: product, ``_ValueHead``); below it, the split first layer and ``_SmallValueHead``. On
-#: POINT-MAZE's learner step (4 critics of 512 rows, width 32) ``_ValueHead`` made it 7% slower
-#: and the one product gained nothing; on ANT-MAZE's (4 critics of 2,560 rows, width 256) the
-#: two made it 6.8% faster (one CPU thread, docs/benchmarks.md).
+#: product, ``_ValueHead``'s per-critic products); below it, the split first layer and one
+#: batched product in ``_ValueHead``. On POINT-MAZE's learner step (4 critics of 512 rows,
+#: width 32) the per-critic value head made it 7% slower and the one product gained nothing; on
+#: ANT-MAZE's (4 critics of 2,560 rows, width 256) the two made it 6.8% faster (one CPU
+#: thread, docs/benchmarks.md).
 _LARGE = 1 << 20
 
 
@@ -200,8 +201,8 @@ def critic_forward(layers: list[Tensor], obs: Tensor, actions: Tensor) -> Tensor
     ``obs @ W1_obs`` is computed once per critic and shared by the ``m`` action sets (no
     concatenation of states with actions, and ``m`` times fewer multiply-adds in that part). On
     large layers (``_LARGE``) one action set without gradient is judged by one product of the
-    concatenated ``[s, a, 1]`` instead, and the output layer is ``_ValueHead`` (on small ones
-    ``_SmallValueHead``): the same values up to the order of the sums, at less memory traffic.
+    concatenated ``[s, a, 1]`` instead. The output layer is ``_ValueHead``, whose products
+    follow the layer's size too: the same values up to the order of the sums.
 
     Args:
         layers: ``[W1_obs (C, o, h1), W1_act (C, a, h1), b1 (C, 1, h1), W2 (C, h1, h2), b2, ...,
@@ -239,29 +240,34 @@ def _critic_rest(layers: list[Tensor], h: Tensor, m: int) -> Tensor:
     c, batch = h.shape[0], h.shape[1] // m
     for i in range(3, len(layers) - 2, 2):
         h = torch.baddbmm(layers[i + 1], h, layers[i]).relu_()
-    if h.numel() < _LARGE:
-        return _SmallValueHead.apply(h, layers[-2], layers[-1]).view(c, m, batch)
     return _ValueHead.apply(h, layers[-2], layers[-1]).view(c, m, batch)
 
 
 class _ValueHead(torch.autograd.Function):
-    """The critics' output layer ``h @ w + b`` with one output, ``(C, R, h) -> (C, R)``, as one
-    matrix-vector product per critic.
+    """The critics' output layer ``h @ w + b`` with one output, ``(C, R, k) -> (C, R)``, without
+    a batched matrix product of one column (what ``baddbmm(b, h, w)`` is).
 
-    As a batched matrix product with one column (what ``baddbmm`` does) its forward and its two
-    gradients ran at a third of the memory speed on the ANT-MAZE shapes (4.4, 7.2 and 5.6 ms
-    against 1.6, 1.7 and 1.5 ms for 4 critics of 2,560 rows, one CPU thread): the weights'
-    gradient is a matrix-vector product too, and the input's an outer product, a broadcast
-    multiply. Same values as ``baddbmm`` up to the order of the sums.
+    As such a product its forward and its two gradients ran slowly on both mazes' shapes: on
+    ANT-MAZE's (4 critics of 2,560 rows, width 256) at a third of the memory speed (4.4, 7.2 and
+    5.6 ms against 1.6, 1.7 and 1.5 ms), on POINT-MAZE's (4 critics of 512 rows, width 32) about
+    twice as long as below (one CPU thread, docs/benchmarks.md). Instead, on large layers
+    (``_LARGE``), the forward and the weights' gradient are one matrix-vector product per
+    critic; on small ones, where those per-critic calls cost more than they save, one batched
+    product each with the one-row operand first (``w^T h^T``, ``g^T h``): 5% off POINT-MAZE's
+    learner step. The input's gradient is the outer product ``g w^T``, a broadcast multiply.
+    Same values as ``baddbmm`` up to the order of the sums.
     """
 
     @staticmethod
     def forward(ctx, h: Tensor, w: Tensor, b: Tensor) -> Tensor:
         """``h (C, R, k)``, ``w (C, k, 1)``, ``b (C, 1, 1)`` -> ``(C, R)``."""
+        ctx.save_for_backward(h, w)
+        ctx.per_critic = h.numel() >= _LARGE
+        if not ctx.per_critic:
+            return torch.baddbmm(b, w.transpose(1, 2), h.transpose(1, 2)).view(h.shape[:2])
         out = h.new_empty(h.shape[:2])
         for c in range(h.shape[0]):
             torch.addmv(b[c, 0], h[c], w[c, :, 0], out=out[c])
-        ctx.save_for_backward(h, w)
         return out
 
     @staticmethod
@@ -271,41 +277,12 @@ class _ValueHead(torch.autograd.Function):
         grad_h = grad_w = grad_b = None
         if ctx.needs_input_grad[0]:
             grad_h = grad.unsqueeze(2) * w.transpose(1, 2)
-        if ctx.needs_input_grad[1]:
+        if ctx.needs_input_grad[1] and not ctx.per_critic:
+            grad_w = torch.bmm(grad.unsqueeze(1), h).transpose(1, 2)
+        elif ctx.needs_input_grad[1]:
             grad_w = w.new_empty(w.shape)
             for c in range(h.shape[0]):
                 torch.mv(h[c].t(), grad[c], out=grad_w[c, :, 0])
-        if ctx.needs_input_grad[2]:
-            grad_b = grad.sum(dim=1).view(-1, 1, 1)
-        return grad_h, grad_w, grad_b
-
-
-class _SmallValueHead(torch.autograd.Function):
-    """The critics' output layer ``h @ w + b`` with one output, ``(C, R, h) -> (C, R)``, on small
-    layers: the products laid out with the one-row operand first.
-
-    As ``baddbmm(b, h, w)`` (a product with one column) it and its two gradients took about
-    twice as long on POINT-MAZE's shapes (4 critics of 512 rows, width 32, one CPU thread); this
-    way the learner step is about 5% faster (docs/benchmarks.md). The forward is the row
-    ``w^T`` times ``h^T``, the weights' gradient the row ``g^T`` times ``h``, and the input's
-    gradient the outer product ``g w^T`` (a broadcast multiply). Same values as ``baddbmm`` up to
-    the order of the sums.
-    """
-
-    @staticmethod
-    def forward(ctx, h: Tensor, w: Tensor, b: Tensor) -> Tensor:
-        """``h (C, R, k)``, ``w (C, k, 1)``, ``b (C, 1, 1)`` -> ``(C, R)``."""
-        ctx.save_for_backward(h, w)
-        return torch.baddbmm(b, w.transpose(1, 2), h.transpose(1, 2)).view(h.shape[:2])
-
-    @staticmethod
-    def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
-        h, w = ctx.saved_tensors
-        grad_h = grad_w = grad_b = None
-        if ctx.needs_input_grad[0]:
-            grad_h = grad.unsqueeze(2) * w.transpose(1, 2)
-        if ctx.needs_input_grad[1]:
-            grad_w = torch.bmm(grad.unsqueeze(1), h).transpose(1, 2)
         if ctx.needs_input_grad[2]:
             grad_b = grad.sum(dim=1).view(-1, 1, 1)
         return grad_h, grad_w, grad_b

@@ -524,12 +524,15 @@ def test_the_direct_adam_step_is_torchs_fused_adam_bit_for_bit():
     assert all(torch.equal(state_ours[k], state_theirs[k]) for k in state_theirs)
 
 
-def test_the_small_value_head_matches_a_matrix_product_and_its_gradients():
+@pytest.mark.parametrize("large_paths", [False, True], ids=["small_layers", "large_layers"])
+def test_the_value_head_matches_a_matrix_product_and_its_gradients(large_paths, monkeypatch):
+    if large_paths:  # one matrix-vector product per critic, as on ANT-MAZE
+        monkeypatch.setattr(td3, "_LARGE", 0)
     gen = _gen(6)
     h = torch.randn(3, 9, 5, generator=gen, dtype=torch.float64, requires_grad=True)
     w = torch.randn(3, 5, 1, generator=gen, dtype=torch.float64, requires_grad=True)
     b = torch.randn(3, 1, 1, generator=gen, dtype=torch.float64, requires_grad=True)
-    out = td3._SmallValueHead.apply(h, w, b)
+    out = td3._ValueHead.apply(h, w, b)
     expected = torch.baddbmm(b, h, w).view(3, 9)
     torch.testing.assert_close(out, expected)
     grad = torch.randn(3, 9, generator=gen, dtype=torch.float64)
@@ -537,4 +540,4 @@ def test_the_small_value_head_matches_a_matrix_product_and_its_gradients():
     want = torch.autograd.grad(expected, (h, w, b), grad)
     for g_got, g_want in zip(got, want, strict=True):
         torch.testing.assert_close(g_got, g_want)
-    assert torch.autograd.gradcheck(td3._SmallValueHead.apply, (h, w, b))
+    assert torch.autograd.gradcheck(td3._ValueHead.apply, (h, w, b))
