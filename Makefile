@@ -112,7 +112,8 @@ ANALYSIS := $(BIN)/python -m qdray.analysis run-notebooks
 SWEEP_CMD = $(BIN)/qdray sweep $(1) $(if $(RAY_ADDRESS),--address $(RAY_ADDRESS)) $(SWEEP_ARGS)
 
 # TABLE1 picks the sweep file: table1 (the paper's algorithm, tuning seeds 0-4), table1-confirmation
-# (seeds 100-104), table1-qdray-tuning and table1-qdray (qdray's preset on 0-4 and 100-104).
+# (seeds 100-104), table1-qdray-tuning and table1-qdray (qdray's preset on 0-4 and 100-104),
+# table1-qdray-fast-tuning and table1-qdray-fast (the qdray-fast preset, the same seeds).
 TABLE1 ?= table1
 TABLE1_SWEEP = $(shell sed -n 's/^name = "\(.*\)"/\1/p' experiments/point_maze/$(TABLE1).toml)
 reproduce-point-maze: install  ## Table 1 + Figures 3/5: the five variants x 5 seeds at 300,000 steps (TABLE1= picks the sweep)

@@ -117,9 +117,17 @@ def _cmd_presets(args: argparse.Namespace) -> int:
         if not keys:
             print(f"{name}: the defaults (`qdray keys`), everything as the paper defines it")
             continue
-        print(f"{name}: the paper's defaults except")
+        # A preset that holds an earlier one whole is printed as that one and its other keys.
+        bases = [
+            other
+            for other, theirs in PRESETS.items()
+            if other != name and theirs and theirs.items() <= keys.items()
+        ]
+        base = max(bases, key=lambda other: len(PRESETS[other]), default=None)
+        print(f"{name}: the {base} preset and" if base else f"{name}: the paper's defaults except")
         for key, (value, why) in keys.items():
-            print(f"  {key + ' = ' + toml_value(value):40s} {why}")
+            if base is None or key not in PRESETS[base]:
+                print(f"  {key + ' = ' + toml_value(value):40s} {why}")
     return 0
 
 

@@ -299,14 +299,26 @@ PRESETS: dict[str, dict[str, tuple[Any, str]]] = {
         ),
     },
 }
+# qdray's preset with half of Table 3's gradient steps: a value the paper sets, so a preset of its
+# own beside "qdray" rather than part of it. A config file that sets the key itself keeps its own
+# (ANT-MAZE's files set Table 3's 0.005).
+PRESETS["qdray-fast"] = {
+    **PRESETS["qdray"],
+    "qdrl.gradient_steps_ratio": (
+        0.5,
+        "half of Table 3's one gradient step per env step: the update phase is 96-97% of a "
+        "POINT-MAZE run's time, so a run takes about half as long; what it costs in results, "
+        "on the tuning and the confirmation seeds: docs/results.md",
+    ),
+}
 
 
 @dataclass
 class ExperimentConfig:
     preset: str = _help(
-        "'paper' (the defaults: everything as the paper defines it) or 'qdray' (qdray's own "
-        "choices where the paper is silent: `qdray presets` lists them); the file's own keys "
-        "and --set win over it",
+        "'paper' (the defaults: everything as the paper defines it), 'qdray' (qdray's own "
+        "choices where the paper is silent) or 'qdray-fast' (qdray's with half the gradient "
+        "steps); `qdray presets` lists them; the file's own keys and --set win over it",
         default="paper",
     )
     seed: int = _help("root seed; every component gets its own child seed", default=0)

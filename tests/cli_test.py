@@ -152,3 +152,16 @@ def test_an_ant_maze_run_logs_a_picture_of_its_best_episode(workdir_with_store, 
     assert summary["steps_to_threshold"] is None and -62 < summary["best_score"] < -58
     if no_gl:
         no_offscreen_gl("the run logged no episode.gif")
+
+
+def test_presets_lists_each_preset_with_its_reasons(capsys):
+    assert main(["presets"]) == 0
+    out = capsys.readouterr().out
+    blocks = {b.split(":", 1)[0]: b for b in out.split("\n") if b and not b.startswith(" ")}
+    assert set(blocks) == {"paper", "qdray", "qdray-fast"}
+    fast = out[out.index("qdray-fast:") :].splitlines()
+    # A preset that holds another whole names it and lists only its own keys.
+    assert fast[0] == "qdray-fast: the qdray preset and"
+    assert [line.split()[0] for line in fast[1:]] == ["qdrl.gradient_steps_ratio"]
+    qdray = out[out.index("qdray:") : out.index("qdray-fast:")].splitlines()
+    assert len(qdray) == 1 + 6 and "rollout.action_noise = 0.7" in qdray[1]

@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import pytest
+import tomllib
 
 from qdray.config import (
     PARTITION_RULES,
@@ -56,15 +57,32 @@ def test_variant_files_run_the_paper_preset_as_the_paper_defines_it(path):
     assert (q.novelty_reference, q.novelty_scale, q.novelty_transform) == ("archive", 1.0, "linear")
 
 
+@pytest.mark.parametrize("name", [name for name, keys in PRESETS.items() if keys])
 @pytest.mark.parametrize("path", ALL_FILES, ids=lambda p: f"{p.parent.name}/{p.stem}")
-def test_presets_differ_only_in_the_keys_they_document(path):
+def test_presets_differ_only_in_the_keys_they_document(path, name):
     paper = flatten(to_dict(load_config(path)))
     assert paper == flatten(to_dict(load_config(path, ["preset=paper"])))
-    qdray = flatten(to_dict(load_config(path, ["preset=qdray"])))
-    differ = {k for k in paper if paper[k] != qdray[k]}
-    assert differ == {"preset", *PRESETS["qdray"]}
-    assert all(qdray[k] == value for k, (value, _) in PRESETS["qdray"].items())
-    assert all(why for _, why in PRESETS["qdray"].values())  # each key says why
+    # A key the file sets itself wins over the preset (ANT-MAZE's files set Table 3's ratio).
+    own = flatten(tomllib.loads(path.read_text()))
+    preset = flatten(to_dict(load_config(path, [f"preset={name}"])))
+    differ = {k for k in paper if paper[k] != preset[k]}
+    assert differ == {"preset", *(k for k in PRESETS[name] if k not in own)}
+    assert all(preset[k] == value for k, (value, _) in PRESETS[name].items() if k not in own)
+    assert all(why for _, why in PRESETS[name].values())  # each key says why
+
+
+def test_point_maze_files_leave_every_preset_key_to_the_preset():
+    for variant in VARIANTS:
+        own = flatten(tomllib.loads((EXPERIMENTS / f"{variant}.toml").read_text()))
+        assert not own.keys() & {k for keys in PRESETS.values() for k in keys}, variant
+
+
+def test_qdray_fast_is_the_qdray_preset_with_half_the_gradient_steps():
+    fast, qdray = PRESETS["qdray-fast"], PRESETS["qdray"]
+    assert {k: v for k, v in fast.items() if k != "qdrl.gradient_steps_ratio"} == qdray
+    cfg = load_config(EXPERIMENTS / "qd-td3.toml", ["preset=qdray-fast"])
+    assert cfg.qdrl.gradient_steps_ratio == 0.5
+    assert load_config(EXPERIMENTS / "qd-td3.toml").qdrl.gradient_steps_ratio == 1.0  # Table 3
 
 
 def test_a_files_keys_and_overrides_win_over_its_preset(tmp_path):
@@ -163,11 +181,32 @@ def test_flatten_and_keys_cover_every_field():
     assert all(text for _, _, text in describe_keys())  # `qdray keys` explains every key
     # ... and says what the qdray preset sets it to, from the preset itself.
     helps = {k: text for k, _, text in describe_keys()}
-    for key, (value, _) in PRESETS["qdray"].items():
-        assert helps[key].endswith(f"[the qdray preset: {value!r}]"), key
+    for name, keys in PRESETS.items():
+        for key, (value, _) in keys.items():
+            assert f"[the {name} preset: {value!r}]" in helps[key], (name, key)
 
 
 def test_parse_override():
     assert parse_override("a.b=3") == (["a", "b"], 3)
     assert parse_override("a=[1, 2]") == (["a"], [1, 2])
     assert parse_override("a=hello world") == (["a"], "hello world")
+
+
+SWEEPS = sorted((EXPERIMENTS.parent).glob("*/table*.toml"))
+
+
+@pytest.mark.parametrize("path", SWEEPS, ids=lambda p: f"{p.parent.name}/{p.stem}")
+def test_every_table_sweep_loads_with_the_preset_its_name_says(path):
+    from qdray.sweep import load_sweep
+
+    sweep = load_sweep(path)
+    stem = path.stem.removesuffix("-tuning").removesuffix("-confirmation")
+    preset = next((p for p in ("qdray-fast", "qdray") if stem.endswith(p)), "paper")
+    assert sweep.members and {m.cfg.preset for m in sweep.members} == {preset}
+    seeds = {m.cfg.seed for m in sweep.members}
+    if path.stem.endswith("-tuning"):
+        assert seeds == {0, 1, 2, 3, 4}
+    elif path.stem.endswith(("-confirmation", "qdray", "qdray-fast")):
+        assert seeds == {100, 101, 102, 103, 104}
+    if preset == "qdray-fast":
+        assert {m.cfg.qdrl.gradient_steps_ratio for m in sweep.members} == {0.5}
