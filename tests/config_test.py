@@ -192,7 +192,7 @@ def test_parse_override():
     assert parse_override("a=hello world") == (["a"], "hello world")
 
 
-SWEEPS = sorted((EXPERIMENTS.parent).glob("*/table*.toml"))
+SWEEPS = sorted(EXPERIMENTS.parent.glob("*/table*.toml"))
 
 
 @pytest.mark.parametrize("path", SWEEPS, ids=lambda p: f"{p.parent.name}/{p.stem}")

@@ -144,8 +144,8 @@ def load_runs(
     :func:`member_setting`), ``tracking_uri``, the params ``archive_episode`` (which episode gave
     the archive its returns: ``noisy`` or ``noiseless``) and ``role_assignment`` (how QD-TD3's
     roles were dealt; ``random`` for runs older than the knob), ``batch_mode`` (``per_actor`` or
-    ``shared``; ``shared`` for runs older than the knob), ``preset`` (``paper``, ``qdray``; none
-    for runs older than presets), and one column per metric holding
+    ``shared``; ``shared`` for runs older than the knob), ``preset`` (``paper``, ``qdray``,
+    ``qdray-fast``; none for runs older than presets), and one column per metric holding
     its last value (``summary/best_return``, ``archive/best_return``, ``score/best``, ...).
 
     Args:
