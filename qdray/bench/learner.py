@@ -366,7 +366,6 @@ class _SteppedAdam(torch.optim.Adam):
 #: (qdray's), the same through ``Optimizer.step``, the multi-tensor ``foreach`` one and the
 #: one-tensor-at-a-time loop, each on a network's flat buffer (``td3._FlatParams``).
 OPTIMISERS = {
-    # qdray's: the fused kernel, called by td3._adam_step without Optimizer.step's Python.
     "adam_fused": lambda params, lr: torch.optim.Adam([params.flat], lr=lr, fused=True),
     "adam_fused_step": lambda params, lr: _SteppedAdam([params.flat], lr=lr, fused=True),
     "adam_foreach": lambda params, lr: torch.optim.Adam([params.flat], lr=lr, foreach=True),
