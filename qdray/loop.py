@@ -154,11 +154,9 @@ class Learner:
             idx = self.buffer.sample_indices(self.rng, n_steps, n * b).reshape(n_steps, n, b)
         else:
             idx = self.buffer.sample_indices(self.rng, n_steps, b)
-        batch = self.buffer.get(idx)
+        batch = self.buffer.get(idx, outcomes=False)
         reference = self._novelty_reference(archive_outcomes)
-        rewards_d = diversity_reward(
-            self._novelty_of_outcomes(batch.outcomes, reference), self.cfg.qdrl
-        )
+        rewards_d = diversity_reward(self._novelty_at(idx, reference), self.cfg.qdrl)
         self.learner.set_generation(params, roles)
         losses = self.learner.update(
             batch.obs, batch.actions, batch.rewards, rewards_d, batch.next_obs, batch.terminated
@@ -204,12 +202,16 @@ class Learner:
                 self.visited.add(ep.outcomes)
         return len(self.buffer)
 
-    def _novelty_of_outcomes(self, outcomes: np.ndarray, reference: np.ndarray) -> np.ndarray:
-        """Novelty of ``(G, B, d)`` outcomes, each distinct row queried once."""
-        flat = np.ascontiguousarray(outcomes.reshape(-1, outcomes.shape[-1]))
-        first, inverse = _unique_rows(flat)
-        scores = novelty(flat[first], reference, self.cfg.archive.k)
-        return scores[inverse].reshape(outcomes.shape[:-1]).astype(np.float32)
+    def _novelty_at(self, idx: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """float32 novelty of the outcomes stored at buffer rows ``idx`` (any shape), each
+        distinct outcome queried once: first the distinct rows drawn, then the distinct
+        outcomes among them (many episodes end on the same point of a wall)."""
+        rows = drawn_rows(idx, len(self.buffer))
+        outcomes = np.ascontiguousarray(self.buffer.outcomes(rows))
+        first, inverse = _unique_rows(outcomes)
+        scores = np.empty(len(self.buffer), np.float32)  # filled at the drawn rows only
+        scores[rows] = novelty(outcomes[first], reference, self.cfg.archive.k)[inverse]
+        return scores[idx]
 
 
 def reference_rows(rng: np.random.Generator, size: int, wanted: int) -> np.ndarray:
@@ -228,14 +230,27 @@ def diversity_reward(novelty_scores: np.ndarray, qdrl: QDRLConfig) -> np.ndarray
     return novelty_scores
 
 
+def drawn_rows(indices: np.ndarray, size: int) -> np.ndarray:
+    """The distinct values of ``indices`` (any shape, each in [0, size)), in order.
+
+    A mask over the ``size`` rows rather than a sort of the indices: an update phase draws
+    several times more indices than the buffer holds (POINT-MAZE: up to 1.6 M for at most
+    200,000 rows), and sorting every drawn outcome, as the phase did before, took longer than
+    the novelty query itself (docs/benchmarks.md).
+    """
+    drawn = np.zeros(size, bool)
+    drawn[indices.reshape(-1)] = True
+    return np.flatnonzero(drawn)
+
+
 def _unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Indices of one copy of each distinct row of a C-contiguous ``(n, d)`` array, and for each
     row the position of its copy: ``rows[first][inverse] == rows``.
 
     Rows are compared as raw bytes, each row one scalar (an int64 when a row is 8 bytes, as two
-    float32 outcomes are), which sorts about 14 times faster than ``np.unique(axis=0)`` on the
-    400,000 sampled outcomes of a POINT-MAZE update phase. The novelty of each row is the same:
-    only the order of the distinct rows differs, and 0.0 and -0.0 count as two rows.
+    float32 outcomes are), which sorts about 14 times faster than ``np.unique(axis=0)``. The
+    novelty of each row is the same: only the order of the distinct rows differs, and 0.0 and
+    -0.0 count as two rows.
     """
     width = rows.dtype.itemsize * rows.shape[1]
     as_scalar = np.int64 if width == 8 else np.dtype((np.void, width))

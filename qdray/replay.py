@@ -18,7 +18,8 @@ class Batch(NamedTuple):
     Attributes:
         obs: `(..., obs_dim)` float32.
         actions: `(..., action_dim)` float32.
-        outcomes: `(..., outcome_dim)` float32, the outcome after the transition.
+        outcomes: `(..., outcome_dim)` float32, the outcome after the transition (None from
+            `ReplayBuffer.get(..., outcomes=False)`).
         rewards: `(...,)` float32.
         next_obs: `(..., obs_dim)` float32.
         terminated: `(...,)` bool.
@@ -125,10 +126,17 @@ class ReplayBuffer:
             raise ValueError("cannot sample from an empty replay buffer")
         return rng.integers(0, self._size, size=(n_batches, batch_size), dtype=np.int64)
 
-    def get(self, indices: np.ndarray) -> Batch:
-        """The transitions at `indices` (any shape, each in [0, len)), as copies."""
+    def get(self, indices: np.ndarray, outcomes: bool = True) -> Batch:
+        """The transitions at `indices` (any shape, each in [0, len)), as copies; with
+        ``outcomes=False`` the batch's `outcomes` is None (the learner scores novelty by row,
+        :meth:`outcomes`, and does not gather them)."""
         indices = np.asarray(indices, dtype=np.int64)
-        return Batch(**{name: data[: self._size][indices] for name, data in self._data.items()})
+        return Batch(
+            **{
+                name: data[: self._size][indices] if outcomes or name != "outcomes" else None
+                for name, data in self._data.items()
+            }
+        )
 
     def outcomes(self, indices: np.ndarray) -> np.ndarray:
         """The outcomes at `indices` alone (a copy), without gathering the other fields."""

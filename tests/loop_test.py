@@ -6,7 +6,7 @@ from conftest import SMOKE
 
 from qdray.archive import novelty
 from qdray.config import PARTITION_RULES, ROLE_ASSIGNMENTS, load_config
-from qdray.loop import QDRL, _unique_rows, train
+from qdray.loop import QDRL, _unique_rows, drawn_rows, train
 from qdray.selection import deal_roles
 from qdray.td3 import DIVERSITY, QUALITY, BatchedActors
 
@@ -113,7 +113,9 @@ def test_per_actor_batches_give_every_actor_its_own_indices():
         algo, _ = run(f"td3.batch_mode={mode}", steps=1_600)
         learner, seen = algo.parts.learner, []
         get = learner.buffer.get
-        learner.buffer.get = lambda idx, seen=seen, get=get: seen.append(idx) or get(idx)
+        learner.buffer.get = lambda idx, seen=seen, get=get, **kw: (
+            seen.append(idx) or get(idx, **kw)
+        )
         algo.update(algo.select())
         (idx,) = seen
         assert idx.shape[1:] == shape and idx.shape[0] == int(algo.last_eval_steps * 0.25)
@@ -140,21 +142,22 @@ def test_novelty_rewards_are_scored_against_the_chosen_reference(reference, tran
         steps=1_600,
     )
     learner, seen = algo.parts.learner, {}
-    get, update, score = learner.buffer.get, learner.learner.update, learner._novelty_of_outcomes
+    get, update, score = learner.buffer.get, learner.learner.update, learner._novelty_at
 
     def record(name, function, value_of):
-        def wrapped(*args):
+        def wrapped(*args, **kwargs):
             seen.setdefault(name, value_of(args))
-            return function(*args)
+            return function(*args, **kwargs)
 
         return wrapped
 
-    learner.buffer.get = record("batch", get, lambda args: get(args[0]))
+    learner.buffer.get = record("indices", get, lambda args: args[0])
     learner.learner.update = record("novelty", update, lambda args: args[3])
-    learner._novelty_of_outcomes = record("reference", score, lambda args: args[1])
+    learner._novelty_at = record("reference", score, lambda args: args[1])
     archive_outcomes = algo.parts.archive.outcomes()
     algo.update(algo.select())
-    outcomes = seen["batch"].outcomes.reshape(-1, 2)
+    # The sampled rows' outcomes, which the learner scores by row without gathering them.
+    outcomes = get(seen["indices"]).outcomes.reshape(-1, 2)
     stored = get(np.arange(len(learner.buffer))).outcomes
     if reference == "visited":
         cells = np.unique(np.floor(stored / 0.02).astype(np.int64), axis=0)
@@ -326,6 +329,16 @@ def test_ant_maze_runs_with_short_episodes(quality):
         assert (algo.archive.quality < 10 * final_scores).all()
 
 
+def test_drawn_rows_are_each_drawn_row_once():
+    """The update phase queries novelty once for each buffer row its batches drew: the distinct
+    indices, in order, whatever the indices' shape and however often a row was drawn."""
+    rng = np.random.default_rng(0)
+    for size, shape in ((50, (40, 4, 25)), (5_000, (3, 7)), (1, (2, 2))):
+        indices = rng.integers(0, size, shape)
+        np.testing.assert_array_equal(drawn_rows(indices, size), np.unique(indices))
+    assert drawn_rows(np.array([3, 3, 0]), 10).tolist() == [0, 3]
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 def test_unique_rows_give_every_row_its_own_novelty(dim):
     rng = np.random.default_rng(0)
@@ -338,3 +351,22 @@ def test_unique_rows_give_every_row_its_own_novelty(dim):
     np.testing.assert_array_equal(
         novelty(rows[first], reference, 10)[inverse], novelty(rows, reference, 10)
     )
+
+
+def test_phase_novelty_is_each_drawn_outcome_scored_alone():
+    """Scoring each distinct drawn row, then each distinct outcome among them, gives every draw
+    the novelty a query of its own outcome gives, bit for bit, with repeated rows and repeated
+    outcomes at different rows (episodes pinned on a wall)."""
+    algo, _ = run(steps=1_600)
+    learner = algo.parts.learner
+    rng = np.random.default_rng(1)
+    size = len(learner.buffer)
+    # A buffer whose rows repeat a few outcomes, as pinned episodes make them.
+    outcomes = learner.buffer._data["outcomes"]
+    outcomes[: size // 2] = outcomes[rng.integers(0, 5, size // 2)]
+    idx = rng.integers(0, size, (30, 4, 16))
+    reference = rng.uniform(-1, 1, (40, 2))
+    expected = novelty(learner.buffer.outcomes(idx).reshape(-1, 2), reference, 10)
+    scores = learner._novelty_at(idx, reference)
+    assert scores.shape == idx.shape and scores.dtype == np.float32
+    np.testing.assert_array_equal(scores.reshape(-1), expected.astype(np.float32))

@@ -64,6 +64,11 @@ def test_get_shapes_and_dtypes():
     np.testing.assert_array_equal(batch.outcomes[1, 0], [3, 6])
     with pytest.raises(IndexError):
         buffer.get(np.array([4]))  # slot 4 holds nothing yet
+    # Without outcomes: the same rows, outcomes left out (the learner scores them by row).
+    lean = buffer.get(np.array([[0, 1, 2], [3, 3, 0]]), outcomes=False)
+    assert lean.outcomes is None
+    for name in ("obs", "actions", "rewards", "next_obs", "terminated"):
+        np.testing.assert_array_equal(getattr(lean, name), getattr(batch, name))
 
 
 def test_sample_indices_cover_only_stored_rows():
