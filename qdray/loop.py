@@ -207,7 +207,7 @@ class Learner:
         distinct outcome queried once: first the distinct rows drawn, then the distinct
         outcomes among them (many episodes end on the same point of a wall)."""
         rows = drawn_rows(idx, len(self.buffer))
-        outcomes = np.ascontiguousarray(self.buffer.outcomes(rows))
+        outcomes = self.buffer.outcomes(rows)  # a fresh C-contiguous copy, as _unique_rows needs
         first, inverse = _unique_rows(outcomes)
         scores = np.empty(len(self.buffer), np.float32)  # filled at the drawn rows only
         scores[rows] = novelty(outcomes[first], reference, self.cfg.archive.k)[inverse]

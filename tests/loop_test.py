@@ -157,7 +157,7 @@ def test_novelty_rewards_are_scored_against_the_chosen_reference(reference, tran
     archive_outcomes = algo.parts.archive.outcomes()
     algo.update(algo.select())
     # The sampled rows' outcomes, which the learner scores by row without gathering them.
-    outcomes = get(seen["indices"]).outcomes.reshape(-1, 2)
+    outcomes = learner.buffer.outcomes(seen["indices"]).reshape(-1, 2)
     stored = get(np.arange(len(learner.buffer))).outcomes
     if reference == "visited":
         cells = np.unique(np.floor(stored / 0.02).astype(np.int64), axis=0)
