@@ -9,6 +9,9 @@ Usage: python analysis/point_maze_seeds.py outputs/point_maze > results.md
        python analysis/point_maze_seeds.py --critic-fit outputs/point_maze   (per run: whether
        its diversity critic points the way out of the middle corridor, and the range of the
        rewards it learns from)
+       python analysis/point_maze_seeds.py --curves curves.png outputs/point_maze [MORE ...]
+       (each run's best return and archive coverage against env steps, from its MLflow run; a
+       resumed run is one curve; the numbers go to curves.csv beside the figure)
 """
 
 from __future__ import annotations
@@ -198,8 +201,79 @@ def critic_fit(directory: Path, samples: int = 20_000) -> str:
     return "\n".join(lines)
 
 
+#: The histories :func:`curves` reads: the archive's highest return and its coverage.
+CURVE_KEYS = ("archive/best_return", "archive/coverage")
+
+
+def curves(directory: Path, keys=CURVE_KEYS, tracking_uri: str | None = None):
+    """The MLflow histories of the runs summarised in ``directory`` (each summary names its run):
+    a DataFrame with columns ``run`` (the summary's name), ``variant``, ``seed``, ``key``,
+    ``step`` (env steps) and ``value``. A run resumed from its checkpoint logs into the same
+    MLflow run, so it is one curve; where it logged a step twice, the later value counts. A
+    summary without a run id, or whose run has no history of a key in the store (MLflow's
+    database is not committed; the summaries are), is an error that names it."""
+    import pandas as pd
+
+    from qdray.analysis.runs import default_tracking_uri, metric_history
+
+    uri = tracking_uri or default_tracking_uri()
+    frames = []
+    for path in sorted(directory.glob("*.json")):
+        summary = json.loads(path.read_text())
+        run_id = summary.get("mlflow_run_id")
+        if not run_id:
+            raise SystemExit(f"{path}: the summary names no MLflow run")
+        for key in keys:
+            try:
+                history = metric_history({"tracking_uri": uri, "run_id": run_id}, key)
+            except Exception as err:  # mlflow raises its own exception types
+                raise SystemExit(f"{path}: run {run_id} not read from {uri}: {err}") from err
+            if history.empty:
+                raise SystemExit(f"{path}: run {run_id} has no {key!r} history in {uri}")
+            frames.append(
+                history.assign(
+                    run=path.stem, variant=summary["variant"], seed=summary["seed"], key=key
+                )
+            )
+    if not frames:
+        raise SystemExit(f"{directory}: no summary files (*.json)")
+    return pd.concat(frames, ignore_index=True)[["run", "variant", "seed", "key", "step", "value"]]
+
+
+def pd_concat(frames):
+    import pandas as pd
+
+    return pd.concat(frames, ignore_index=True)
+
+
+def plot_curves(data, path: str | Path, threshold: float = -40.0) -> Path:
+    """One panel per key of :func:`curves`'s ``data``, a line per run; the return panel shows
+    ``threshold`` (the mark of a run at the goal). Writes a PNG; returns its path."""
+    from matplotlib.figure import Figure
+
+    keys = list(dict.fromkeys(data["key"]))
+    fig = Figure(figsize=(5.5 * len(keys), 4.0), layout="constrained")
+    axes = fig.subplots(1, len(keys), squeeze=False)[0]
+    for ax, key in zip(axes, keys, strict=True):
+        for run, rows in data[data["key"] == key].groupby("run", sort=True):
+            ax.plot(rows["step"], rows["value"], label=run, drawstyle="steps-post")
+        if key == "archive/best_return":
+            ax.axhline(threshold, color="grey", linestyle=":", label=f"{threshold:g}")
+        ax.set_xlabel("env steps")
+        ax.set_title(key)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    fig.savefig(path, dpi=110)
+    return Path(path)
+
+
 if __name__ == "__main__":
-    if len(sys.argv) == 3 and sys.argv[1] == "--regions":
+    if len(sys.argv) >= 4 and sys.argv[1] == "--curves":
+        data = pd_concat([curves(Path(d)) for d in sys.argv[3:]])
+        png = plot_curves(data, sys.argv[2])
+        data.to_csv(png.with_suffix(".csv"), index=False)  # the numbers behind the figure
+        print(png, png.with_suffix(".csv"))
+    elif len(sys.argv) == 3 and sys.argv[1] == "--regions":
         print(regions(Path(sys.argv[2])))
     elif len(sys.argv) == 3 and sys.argv[1] == "--critic-fit":
         print(critic_fit(Path(sys.argv[2])))

@@ -421,3 +421,42 @@ def test_plot_coverage_still_writes_a_png(tmp_path):
     outcomes = np.array([[0.0, -0.9], [-0.5, 0.8], [0.5, 0.0]])
     path = plot_coverage(ENVS[POINT], outcomes, np.arange(3), tmp_path / "c" / "coverage.png")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _point_maze_seeds():
+    """``analysis/point_maze_seeds.py``, the script, as a module."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "analysis" / "point_maze_seeds.py"
+    spec = importlib.util.spec_from_file_location("point_maze_seeds", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_seed_curves_read_each_summarys_mlflow_run(store, point_runs, tmp_path):
+    script = _point_maze_seeds()
+    rows = point_runs[point_runs["variant"] == "d-td3-pareto"]
+    for _, run in rows.iterrows():
+        summary = {
+            "variant": run["variant"],
+            "seed": int(run["seed"]),
+            "mlflow_run_id": run["run_id"],
+        }
+        (tmp_path / f"d-td3-pareto-seed{run['seed']}.json").write_text(json.dumps(summary))
+    data = script.curves(tmp_path, keys=("archive/best_return",), tracking_uri=store)
+    assert sorted(set(data["run"])) == ["d-td3-pareto-seed0", "d-td3-pareto-seed1"]
+    for seed, final in POINT_FINAL["d-td3-pareto"].items():  # the curve _make_run logged
+        curve = data[data["seed"] == seed].sort_values("step")
+        assert curve["step"].tolist() == STEPS
+        assert curve["value"].tolist() == [final - 10.0 * (4 - i) for i in range(len(STEPS))]
+    png = script.plot_curves(data, tmp_path / "curves.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_seed_curves_of_a_run_the_store_lacks_name_the_summary(store, tmp_path):
+    script = _point_maze_seeds()
+    summary = {"variant": "qd-td3", "seed": 0, "mlflow_run_id": "0" * 32}
+    (tmp_path / "qd-td3-seed0.json").write_text(json.dumps(summary))
+    with pytest.raises(SystemExit, match="qd-td3-seed0.json"):
+        script.curves(tmp_path, tracking_uri=store)
