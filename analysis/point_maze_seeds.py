@@ -209,9 +209,11 @@ def curves(directory: Path, keys=CURVE_KEYS, tracking_uri: str | None = None):
     """The MLflow histories of the runs summarised in ``directory`` (each summary names its run):
     a DataFrame with columns ``run`` (the summary's name), ``variant``, ``seed``, ``key``,
     ``step`` (env steps) and ``value``. A run resumed from its checkpoint logs into the same
-    MLflow run, so it is one curve; where it logged a step twice, the later value counts. A
-    summary without a run id, or whose run has no history of a key in the store (MLflow's
-    database is not committed; the summaries are), is an error that names it."""
+    MLflow run, so it is one curve; where it logged a step twice, the later value counts. The
+    curves are step functions, so a row whose value equals the one before is left out (the
+    first and last rows stay). A summary without a run id, or whose run has no history of a key
+    in the store (MLflow's database is not committed; the summaries are), is an error that names
+    it."""
     import pandas as pd
 
     from qdray.analysis.runs import default_tracking_uri, metric_history
@@ -230,6 +232,10 @@ def curves(directory: Path, keys=CURVE_KEYS, tracking_uri: str | None = None):
                 raise SystemExit(f"{path}: run {run_id} not read from {uri}: {err}") from err
             if history.empty:
                 raise SystemExit(f"{path}: run {run_id} has no {key!r} history in {uri}")
+            # A step curve: a value equal to the one before says nothing new (first, last stay).
+            changed = history["value"].diff().ne(0)
+            changed.iloc[-1] = True
+            history = history[changed]
             frames.append(
                 history.assign(
                     run=path.stem, variant=summary["variant"], seed=summary["seed"], key=key

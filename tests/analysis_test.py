@@ -450,6 +450,12 @@ def test_seed_curves_read_each_summarys_mlflow_run(store, point_runs, tmp_path):
         curve = data[data["seed"] == seed].sort_values("step")
         assert curve["step"].tolist() == STEPS
         assert curve["value"].tolist() == [final - 10.0 * (4 - i) for i in range(len(STEPS))]
+    # return/best is flat (final - 20 at every step): its first and last steps are the curve.
+    flat = script.curves(tmp_path, keys=("return/best",), tracking_uri=store)
+    assert flat["step"].tolist() == [STEPS[0], STEPS[-1]] * 2
+    assert flat["value"].tolist() == [
+        f - 20.0 for f in POINT_FINAL["d-td3-pareto"].values() for _ in "ab"
+    ]
     png = script.plot_curves(data, tmp_path / "curves.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
