@@ -4,8 +4,8 @@
 Usage: python analysis/point_maze_seeds.py outputs/point_maze > results.md
        python analysis/point_maze_seeds.py --regions outputs/point_maze   (where the archives and
        replay buffers lie: corridors, goal, piled on walls)
-       python analysis/point_maze_seeds.py --critic CHECKPOINT   (the critics along the middle
-       corridor against the novelty there)
+       python analysis/point_maze_seeds.py --critic CHECKPOINT [Y]   (the critics along the
+       middle corridor, or at height Y, against the novelty there)
        python analysis/point_maze_seeds.py --critic-fit outputs/point_maze   (per run: whether
        its diversity critic points the way out of the middle corridor, and the range of the
        rewards it learns from)
@@ -121,11 +121,11 @@ def _q_of_moves(critic: list, states: np.ndarray, moves: np.ndarray) -> np.ndarr
 
 
 def critic_profile(checkpoint: str | Path, y: float = -0.15) -> str:
-    """What a QD-TD3 run's critics say along the middle corridor (at height ``y``), from its
-    checkpoint: for x from -0.9 to 0.9, the novelty of the position against the final archive
-    (the diversity reward there), and the first twin of each critic at that state for a full
-    step right, left and up. A diversity critic that is flat where the novelty is high has not
-    learnt that region, and its actors get no gradient there."""
+    """What a QD-TD3 run's critics say along a corridor (at height ``y``; -0.15: the middle one,
+    0.6: the top one), from its checkpoint: for x from -0.9 to 0.9, the novelty of the position
+    against the final archive (the diversity reward there), and the first twin of each critic at
+    that state for a full step right, left and up. A diversity critic that is flat where the
+    novelty is high has not learnt that region, and its actors get no gradient there."""
     from qdray.archive import novelty
     from qdray.td3 import KIND_NAMES
 
@@ -283,7 +283,7 @@ if __name__ == "__main__":
         print(regions(Path(sys.argv[2])))
     elif len(sys.argv) == 3 and sys.argv[1] == "--critic-fit":
         print(critic_fit(Path(sys.argv[2])))
-    elif len(sys.argv) == 3 and sys.argv[1] == "--critic":
-        print(critic_profile(sys.argv[2]))
+    elif len(sys.argv) in (3, 4) and sys.argv[1] == "--critic":
+        print(critic_profile(sys.argv[2], *map(float, sys.argv[3:])))
     else:
         print(table(load(Path(sys.argv[1]))))
