@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -205,9 +206,9 @@ def critic_fit(directory: Path, samples: int = 20_000) -> str:
 CURVE_KEYS = ("archive/best_return", "archive/coverage")
 
 
-def curves(directory: Path, keys=CURVE_KEYS, tracking_uri: str | None = None):
-    """The MLflow histories of the runs summarised in ``directory`` (each summary names its run):
-    a DataFrame with columns ``run`` (the summary's name), ``variant``, ``seed``, ``key``,
+def curves(directories: Sequence[Path], keys=CURVE_KEYS, tracking_uri: str | None = None):
+    """The MLflow histories of the runs summarised in ``directories`` (each summary names its
+    run): a DataFrame with columns ``run`` (the summary's name), ``variant``, ``seed``, ``key``,
     ``step`` (env steps) and ``value``. A run resumed from its checkpoint logs into the same
     MLflow run, so it is one curve; where it logged a step twice, the later value counts. The
     curves are step functions, so a row whose value equals the one before is left out (the
@@ -220,7 +221,7 @@ def curves(directory: Path, keys=CURVE_KEYS, tracking_uri: str | None = None):
 
     uri = tracking_uri or default_tracking_uri()
     frames = []
-    for path in sorted(directory.glob("*.json")):
+    for path in [p for d in directories for p in sorted(Path(d).glob("*.json"))]:
         summary = json.loads(path.read_text())
         run_id = summary.get("mlflow_run_id")
         if not run_id:
@@ -242,14 +243,8 @@ def curves(directory: Path, keys=CURVE_KEYS, tracking_uri: str | None = None):
                 )
             )
     if not frames:
-        raise SystemExit(f"{directory}: no summary files (*.json)")
+        raise SystemExit(f"{', '.join(map(str, directories))}: no summary files (*.json)")
     return pd.concat(frames, ignore_index=True)[["run", "variant", "seed", "key", "step", "value"]]
-
-
-def pd_concat(frames):
-    import pandas as pd
-
-    return pd.concat(frames, ignore_index=True)
 
 
 def plot_curves(data, path: str | Path, threshold: float = -40.0) -> Path:
@@ -275,7 +270,7 @@ def plot_curves(data, path: str | Path, threshold: float = -40.0) -> Path:
 
 if __name__ == "__main__":
     if len(sys.argv) >= 4 and sys.argv[1] == "--curves":
-        data = pd_concat([curves(Path(d)) for d in sys.argv[3:]])
+        data = curves([Path(d) for d in sys.argv[3:]])
         png = plot_curves(data, sys.argv[2])
         data.to_csv(png.with_suffix(".csv"), index=False)  # the numbers behind the figure
         print(png, png.with_suffix(".csv"))

@@ -444,14 +444,14 @@ def test_seed_curves_read_each_summarys_mlflow_run(store, point_runs, tmp_path):
             "mlflow_run_id": run["run_id"],
         }
         (tmp_path / f"d-td3-pareto-seed{run['seed']}.json").write_text(json.dumps(summary))
-    data = script.curves(tmp_path, keys=("archive/best_return",), tracking_uri=store)
+    data = script.curves([tmp_path], keys=("archive/best_return",), tracking_uri=store)
     assert sorted(set(data["run"])) == ["d-td3-pareto-seed0", "d-td3-pareto-seed1"]
     for seed, final in POINT_FINAL["d-td3-pareto"].items():  # the curve _make_run logged
         curve = data[data["seed"] == seed].sort_values("step")
         assert curve["step"].tolist() == STEPS
         assert curve["value"].tolist() == [final - 10.0 * (4 - i) for i in range(len(STEPS))]
     # return/best is flat (final - 20 at every step): its first and last steps are the curve.
-    flat = script.curves(tmp_path, keys=("return/best",), tracking_uri=store)
+    flat = script.curves([tmp_path], keys=("return/best",), tracking_uri=store)
     assert flat["step"].tolist() == [STEPS[0], STEPS[-1]] * 2
     assert flat["value"].tolist() == [
         f - 20.0 for f in POINT_FINAL["d-td3-pareto"].values() for _ in "ab"
@@ -465,4 +465,4 @@ def test_seed_curves_of_a_run_the_store_lacks_name_the_summary(store, tmp_path):
     summary = {"variant": "qd-td3", "seed": 0, "mlflow_run_id": "0" * 32}
     (tmp_path / "qd-td3-seed0.json").write_text(json.dumps(summary))
     with pytest.raises(SystemExit, match="qd-td3-seed0.json"):
-        script.curves(tmp_path, tracking_uri=store)
+        script.curves([tmp_path], tracking_uri=store)
