@@ -10,21 +10,41 @@
   two Ray nodes against one (``nodes``).
 
 Each returns a dict of numbers that the CLI prints as JSON; none asserts a time.
+
+The names below are imported on first use (``qdray.bench.bench_learner`` imports
+:mod:`~qdray.bench.learner` alone): one benchmark does not load another's libraries (MuJoCo for
+the rollouts, Ray for the cluster), and Ray and MLflow are imported only inside the functions
+that use them, so ``make gpu-check`` runs in a Python that has neither.
 """
 
-from qdray.bench.cluster import bench_iteration, bench_nodes, bench_workers, project_budget
-from qdray.bench.learner import bench_actors, bench_learner, bench_optimiser
-from qdray.bench.overhead import bench_ray
-from qdray.bench.rollout import bench_rollout
+from __future__ import annotations
 
-__all__ = [
-    "bench_actors",
-    "bench_iteration",
-    "bench_nodes",
-    "bench_learner",
-    "bench_optimiser",
-    "bench_ray",
-    "bench_rollout",
-    "bench_workers",
-    "project_budget",
-]
+import importlib
+from typing import Any
+
+#: Each public name and the submodule that defines it.
+_WHERE = {
+    "bench_actors": "learner",
+    "bench_iteration": "cluster",
+    "bench_nodes": "cluster",
+    "bench_learner": "learner",
+    "bench_optimiser": "learner",
+    "bench_ray": "overhead",
+    "bench_rollout": "rollout",
+    "bench_workers": "cluster",
+    "project_budget": "cluster",
+}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _WHERE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_WHERE})
