@@ -2,8 +2,9 @@
 
 ``bench_workers`` times the evaluation phase (step 3) of a 20-actor ANT-MAZE generation with 1
 and with 2 policy workers on the same Ray. ``bench_iteration`` runs a few whole iterations of
-ANT-MAZE QD-TD3 on Ray and splits each one into update, rollouts, archive and the rest (transfers
-and the driver), the split that ``project_budget`` scales up to the paper's 6e8 env steps.
+ANT-MAZE QD-TD3 on Ray (or in process, rollouts on one core: a machine without Ray) and splits
+each one into update, rollouts, archive and the rest (transfers and the driver), the split that
+``project_budget`` scales up to the paper's 6e8 env steps. Ray is imported only where it is used.
 """
 
 from __future__ import annotations
@@ -92,6 +93,15 @@ def bench_workers(
     }
 
 
+def ray_importable() -> bool:
+    """Whether this Python has Ray (a GPU machine's own Python may not)."""
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def bench_iteration(
     workers: int = 2,
     iterations: int = 2,
@@ -99,57 +109,101 @@ def bench_iteration(
     seed: int = 0,
     overrides: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """A few iterations of ANT-MAZE QD-TD3 on Ray (Table 3's settings, full episodes), each split
-    into the phases the run itself reports (``time/*``).
+    """A few iterations of ANT-MAZE QD-TD3 (Table 3's settings, full episodes), each split into
+    the phases the run itself reports (``time/*``).
+
+    Where they run follows ``runtime.backend``: on Ray (the default) with ``workers`` policy
+    workers; in this process (``runtime.backend=local`` among ``overrides``, or where Ray cannot
+    be imported, which a line on stderr says) with one evaluator, whose rollouts run on one core
+    (torch on ``runtime.torch_threads`` threads, 1 by default, as a run in process has it), the
+    per-core speed that :func:`project_budget` spreads over a machine's cores.
 
     Returns:
         The mean over the iterations after the first one (whose update has no batches yet) of
         ``update_s``, ``rollout_s``, ``archive_s``, ``overhead_s`` (transfers and the driver) and
-        ``iteration_s``; with ``env_steps_per_iteration``, ``gradient_steps_per_iteration`` and
-        what they give per unit: ``update_ms_per_gradient_step`` and
-        ``rollout_core_s_per_env_step`` (the rollout time times the workers: the CPU time an env
-        step costs). ``overrides`` are ``key=value`` config overrides (e.g.
-        ``td3.batch_mode=shared``), applied after the benchmark's own.
+        ``iteration_s`` (the learner's compile time, paid once at its first update, left out of
+        both and given as ``compile_s``); with ``env_steps_per_iteration``,
+        ``gradient_steps_per_iteration`` and what they give per unit:
+        ``update_ms_per_gradient_step`` and ``rollout_core_s_per_env_step`` (the rollout time
+        times the evaluators: the CPU time an env step costs); ``backend`` and ``workers`` say
+        where they ran. ``overrides`` are ``key=value`` config overrides (e.g.
+        ``td3.batch_mode=shared``, or ``env.max_episode_steps=20`` for a toy run), applied after
+        the benchmark's own.
     """
-    import ray
+    import sys
 
-    from qdray.distributed import RayParts, init_ray
+    import torch
+
     from qdray.loop import QDRL, RunSeeds, train
 
     cfg = _bench_config(
         [f"seed={seed}", f"qdrl.n_actors={n_actors}", f"runtime.workers={workers}", *overrides]
     )
-    steps_per_iteration = n_actors * 3000
-    cfg.qdrl.max_env_steps = steps_per_iteration * (iterations + 1)
-    connected = init_ray()
+    if cfg.runtime.backend == "ray" and not ray_importable():
+        print("bench iteration: Ray is not importable here: in process instead", file=sys.stderr)
+        cfg.runtime.backend = "local"
+    # The iterations are counted, not the steps: the budget only has to outlast them.
+    cfg.qdrl.max_env_steps = 10**15
     reports: list = []
-    try:
-        parts = RayParts(cfg, RunSeeds(cfg.seed))
+
+    def on_report(report) -> bool:
+        reports.append(report)
+        return len(reports) > iterations  # iteration 0 only evaluates the initial population
+
+    if cfg.runtime.backend == "local":
+        threads = torch.get_num_threads()
+        torch.set_num_threads(cfg.runtime.learner_threads())
         try:
-            train(QDRL(cfg, parts), cfg.qdrl.max_env_steps, reports.append)
+            algo = QDRL(cfg)
+            evaluators = algo.parts.n_evaluators
+            train(algo, cfg.qdrl.max_env_steps, on_report)
         finally:
-            parts.shutdown()
-    finally:
-        if connected:
-            ray.shutdown()
-    measured = reports[1:]  # iteration 0 only evaluates the initial population
-    mean = {
-        key: sum(r.metrics[f"time/{key}"] for r in measured) / len(measured)
-        for key in ("update_s", "rollout_s", "archive_s", "overhead_s", "iteration_s")
-    }
+            torch.set_num_threads(threads)
+    else:
+        import ray
+
+        from qdray.distributed import RayParts, init_ray
+
+        connected = init_ray()
+        try:
+            parts = RayParts(cfg, RunSeeds(cfg.seed))
+            evaluators = parts.n_evaluators
+            try:
+                train(QDRL(cfg, parts), cfg.qdrl.max_env_steps, on_report)
+            finally:
+                parts.shutdown()
+        finally:
+            if connected:
+                ray.shutdown()
+    measured = reports[1:]
+    # The learner's compile time (cumulative, paid at its first update) is no iteration's cost.
+    compiled = [r.metrics.get("time/compile_s", 0.0) for r in reports]
+    paid = [after - before for before, after in zip(compiled, compiled[1:], strict=False)]
+    times = [
+        {
+            key: r.metrics[f"time/{key}"] - (paid[i] if key in ("update_s", "iteration_s") else 0)
+            for key in ("update_s", "rollout_s", "archive_s", "overhead_s", "iteration_s")
+        }
+        for i, r in enumerate(measured)
+    ]
+    mean = {key: sum(t[key] for t in times) / len(times) for key in times[0]}
+    steps_per_iteration = (reports[-1].env_steps - reports[0].env_steps) // len(measured)
     gradient_steps = (reports[-1].gradient_steps - reports[0].gradient_steps) / len(measured)
     return {
-        "workers": workers,
+        "backend": cfg.runtime.backend,
+        "workers": evaluators,
+        "device": cfg.runtime.device,
         "n_actors": n_actors,
         "iterations": len(measured),
         "env_steps_per_iteration": steps_per_iteration,
         "gradient_steps_per_iteration": gradient_steps,
         **{k: round(v, 3) for k, v in mean.items()},
+        "compile_s": round(compiled[-1], 3),
         "env_steps_per_s": round(steps_per_iteration / mean["iteration_s"], 1),
         "gradient_steps_per_s": round(gradient_steps / mean["update_s"], 1),
         "update_ms_per_gradient_step": round(1e3 * mean["update_s"] / gradient_steps, 3),
         "rollout_core_s_per_env_step": mean["rollout_s"]
-        * min(workers, n_actors)
+        * min(evaluators, n_actors)
         / steps_per_iteration,
     }
 
