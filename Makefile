@@ -10,7 +10,7 @@ SEED ?= 0
 
 .PHONY: help install run smoke test test-fast lint format bench point-maze-seeds ray-start ray-stop submit \
   submit-sweep reproduce-point-maze reproduce-point-maze-quick reproduce-ant-maze \
-  reproduce-ant-maze-quick tables mlflow-ui mlflow-server gpu-check clean
+  reproduce-ant-maze-quick tables mlflow-ui mlflow-server gpu-check gpu-wheels clean
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-28s %s\n", $$1, $$2}'
@@ -88,20 +88,73 @@ SWEEP ?= experiments/point_maze/table1-quick.toml
 submit-sweep: install  ## a sweep through `ray job submit` to RAY_JOBS, logged to TRACKING_URI (SWEEP=, default the quick Table 1)
 	$(SUBMIT) python -m qdray.cli sweep $(SWEEP) $(SWEEP_ARGS) $(SUBMIT_ARGS)
 
-# The GPU learner, measured: one script for a machine with a CUDA GPU and 16 cores (about 8
-# minutes), with torch's CUDA build (make install TORCH_SPEC=torch, or the machine's own). It
-# runs the CPU-against-CUDA learner equality test, the learner benchmark on CUDA (both network
-# shapes, both batch modes) and a few ANT-MAZE QD-TD3 iterations with the parameter server on the
-# GPU and 15 policy workers, with the paper's budget projected from them onto 16 cores; the JSON
-# and the test's output go to GPU_OUT.
+# The GPU learner, measured, on the GPU machine qdray is measured on (one H100 or H200, 16 cores,
+# no network): in that machine's own Python (GPU_PYTHON, which has torch's CUDA build, numpy,
+# scipy and pytest) with PYTHONPATH=. -- no install, no venv, and neither Ray nor MLflow, which
+# nothing on the check's path imports. MuJoCo and gymnasium travel as wheels: `make gpu-wheels`
+# here (where PyPI is reachable) downloads them and their dependencies for CPython 3.12,
+# manylinux x86_64, numpy left out (the machine has its own), into GPU_WHEELS (ignored by git,
+# about 25 MiB); carry that folder with the working tree (the device tool carries an ignored path
+# that its call names: carry ["gpu-wheels"]), and gpu-check installs the wheels with pip
+# --no-index into GPU_WHEELS/site and puts that on PYTHONPATH. The check, designed for under 8
+# minutes of that machine: torch must see a CUDA GPU and every module must import (else it stops
+# with one "gpu-check: ..." line a reason and exit status 1), then the CPU-against-CUDA learner
+# equality test (QDRAY_REQUIRE_GPU=1: it fails instead of skipping), the learner benchmark on
+# CUDA (both network shapes, both batch modes), GPU_ITERATIONS ANT-MAZE QD-TD3 iterations (N=20)
+# in process with the learner on the GPU (runtime.backend=local: the rollouts on one core), and
+# the paper's Table 2 budget projected from those onto GPU_CORES cores. The JSON, the test's
+# output and the projection go to GPU_OUT.
+GPU_PYTHON ?= python3
 GPU_OUT ?= outputs/gpu-check
-gpu-check: install  ## on a CUDA machine: learner equality, learner speed, an ANT-MAZE run with the learner on the GPU (GPU_OUT=)
-	@mkdir -p $(GPU_OUT)
-	$(BIN)/python -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 'gpu-check: torch sees no CUDA GPU')"
-	QDRAY_REQUIRE_GPU=1 $(BIN)/pytest -q -p no:cacheprovider tests/td3_test.py -k gpu 2>&1 | tee $(GPU_OUT)/equality.txt
-	$(BIN)/qdray bench learner --device cuda --no-baseline | tee $(GPU_OUT)/learner.json
-	$(BIN)/qdray bench iteration --workers 15 --actors 20 --iterations 4 --cores 16 \
-	  --set runtime.device=cuda | tee $(GPU_OUT)/iteration.json
+GPU_ITERATIONS ?= 2
+GPU_CORES ?= 16
+# More flags of the two benchmarks (e.g. GPU_LEARNER_ARGS="--steps 100").
+GPU_LEARNER_ARGS ?=
+GPU_ITERATION_ARGS ?=
+GPU_WHEELS ?= gpu-wheels
+GPU_SITE = $(GPU_WHEELS)/site
+GPU_ENV = PYTHONPATH=$(CURDIR):$(abspath $(GPU_SITE))$${PYTHONPATH:+:$$PYTHONPATH}
+GPU_RUN = $(GPU_ENV) $(GPU_PYTHON)
+# A step's output into a file, shown after it; a step that fails stops the check, named.
+GPU_STEP = > $(GPU_OUT)/$(1) $(3); rc=$$?; cat $(GPU_OUT)/$(1); \
+  if [ $$rc -ne 0 ]; then echo "gpu-check: $(2) failed (exit status $$rc)" >&2; exit 1; fi
+gpu-check:  ## on the CUDA machine, in its own python3 (no install): learner equality, learner speed, ANT-MAZE iterations, the Table 2 projection (GPU_OUT=)
+	@mkdir -p $(GPU_OUT) && date +%s > $(GPU_OUT)/started
+	@PYTHONPATH=$(CURDIR) $(GPU_PYTHON) -m qdray.bench.gpu_check cuda
+	@if ls $(GPU_WHEELS)/*.whl >/dev/null 2>&1; then \
+	  echo "gpu-check: installing $(GPU_WHEELS)/*.whl into $(GPU_SITE)"; \
+	  $(GPU_PYTHON) -m pip install -q --no-index --no-deps --no-cache-dir --upgrade \
+	    --target $(GPU_SITE) $(GPU_WHEELS)/*.whl || exit 1; \
+	else echo "gpu-check: no wheels in $(GPU_WHEELS)/ (make gpu-wheels): MuJoCo and gymnasium must be $(GPU_PYTHON)'s own"; fi
+	@$(GPU_RUN) -m qdray.bench.gpu_check modules $(GPU_OUT)
+	QDRAY_REQUIRE_GPU=1 $(GPU_RUN) -m pytest -q -p no:cacheprovider tests/td3_test.py -k gpu \
+	  $(call GPU_STEP,equality.txt,the CPU-against-CUDA learner test,2>&1)
+	$(GPU_RUN) -m qdray.cli bench learner --device cuda --no-baseline $(GPU_LEARNER_ARGS) \
+	  $(call GPU_STEP,learner.json,bench learner)
+	$(GPU_RUN) -m qdray.cli bench iteration --iterations $(GPU_ITERATIONS) --cores $(GPU_CORES) \
+	  --set runtime.backend=local --set runtime.device=cuda $(GPU_ITERATION_ARGS) \
+	  $(call GPU_STEP,iteration.json,bench iteration)
+	@$(GPU_RUN) -m qdray.bench.gpu_check table $(GPU_OUT) --cores $(GPU_CORES)
+
+# The wheels that gpu-check carries (above): MuJoCo and gymnasium with their dependencies, for
+# the GPU machine's CPython (GPU_WHEEL_PYTHON) on manylinux x86_64, at the versions this venv
+# has where there is one (else the newest), without GPU_WHEELS_EXCLUDE (the machine's own).
+GPU_WHEEL_PYTHON ?= 3.12
+GPU_WHEEL_PLATFORMS ?= manylinux_2_28_x86_64 manylinux_2_27_x86_64 manylinux_2_17_x86_64 \
+  manylinux2014_x86_64 manylinux1_x86_64
+GPU_WHEELS_SPEC ?= $(or $(shell $(BIN)/pip freeze 2>/dev/null | grep -i -E '^(mujoco|gymnasium)=='),mujoco gymnasium)
+GPU_WHEELS_EXCLUDE ?= numpy
+GPU_WHEELS_MAX_MIB ?= 60
+gpu-wheels:  ## download the MuJoCo and gymnasium wheels that gpu-check carries to the GPU machine (GPU_WHEELS=)
+	@mkdir -p $(GPU_WHEELS) && rm -rf $(GPU_SITE) && rm -f $(GPU_WHEELS)/*.whl
+	$(PYTHON) -m pip download -q --only-binary=:all: --python-version $(GPU_WHEEL_PYTHON) \
+	  --implementation cp $(addprefix --platform ,$(GPU_WHEEL_PLATFORMS)) -d $(GPU_WHEELS) \
+	  $(GPU_WHEELS_SPEC)
+	rm -f $(foreach name,$(GPU_WHEELS_EXCLUDE),$(GPU_WHEELS)/$(name)-*.whl)
+	@ls -1 $(GPU_WHEELS)/*.whl; kib=$$(du -ck $(GPU_WHEELS)/*.whl | tail -n 1 | cut -f1); \
+	echo "gpu-wheels: $$(((kib + 1023) / 1024)) MiB of wheels in $(GPU_WHEELS)/: carry it with the working tree"; \
+	if [ $$kib -gt $$(($(GPU_WHEELS_MAX_MIB) * 1024)) ]; then \
+	  echo "gpu-wheels: over $(GPU_WHEELS_MAX_MIB) MiB: too much to carry" >&2; exit 1; fi
 
 # The paper's tables and figures: a sweep (its runs go to MLflow: MLFLOW_TRACKING_URI, else
 # mlflow.db here), then the notebooks on that sweep's runs, written to analysis/output/ (the
