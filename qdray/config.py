@@ -12,6 +12,7 @@ All validation happens here, before any work starts: a bad file or override rais
 from __future__ import annotations
 
 import dataclasses
+import os
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -205,6 +206,7 @@ class CheckpointConfig:
 
 
 BACKENDS = ("ray", "local")
+LEARNER_BACKENDS = ("auto", "eager", "compile", "cuda_graph")  # qdray.step.BACKENDS
 
 
 @dataclass
@@ -247,6 +249,16 @@ class RuntimeConfig:
         "worker's unfinished episodes from the random state it had at the start of the phase, "
         "so the run's numbers do not change; one more death ends the run",
         default=3,
+    )
+    learner_backend: str = _help(
+        "how the learner's population gradient step runs: 'auto' (the default: 'compile' on a "
+        "CPU, 'cuda_graph' on a GPU, where torch.compile works, else 'eager' with one line "
+        "saying why), 'eager' (the step's formulas called as they are), 'compile' (the same "
+        "formulas compiled whole by torch.compile, once per process: its time is the metric "
+        "time/compile_s), 'cuda_graph' (compiled and replayed as one CUDA graph a step). "
+        "QDRAY_LEARNER_BACKEND sets this default (the test suite runs eagerly unless a test "
+        "asks otherwise)",
+        default_factory=lambda: os.environ.get("QDRAY_LEARNER_BACKEND", "auto"),
     )
     device: str = _help(
         "where the learner (the parameter server's critics and generation) computes: 'auto' "
@@ -474,6 +486,7 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     _check_positive("runtime.learner_cpus", cfg.runtime.learner_cpus)
     _check_positive("runtime.max_worker_restarts", cfg.runtime.max_worker_restarts, strict=False)
     _check_choice("runtime.backend", cfg.runtime.backend, BACKENDS)
+    _check_choice("runtime.learner_backend", cfg.runtime.learner_backend, LEARNER_BACKENDS)
     _check_positive("checkpoint.every", cfg.checkpoint.every, strict=False)
     if not 1 <= cfg.runtime.workers <= cfg.qdrl.n_actors:
         raise ConfigError(

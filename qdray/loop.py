@@ -127,6 +127,7 @@ class Learner:
             kinds,
             seeds.learner,
             device=learner_device(cfg.runtime.device),
+            backend=cfg.runtime.learner_backend,
         )
         self.buffer = ReplayBuffer(
             cfg.replay.capacity, info.obs_dim, info.action_dim, info.outcome_dim
@@ -162,6 +163,10 @@ class Learner:
             batch.obs, batch.actions, batch.rewards, rewards_d, batch.next_obs, batch.terminated
         )
         losses["time/update_s"] = time.perf_counter() - started
+        # The step's compile time (paid once, in the first phase; 0 eagerly) and how it runs.
+        runner = self.learner.runner
+        losses["time/compile_s"] = float(runner.compile_seconds)
+        losses["learner/compiled"] = float(runner.backend != "eager")
         return self.learner.actor_params(), losses
 
     def _novelty_reference(self, archive_outcomes: np.ndarray) -> np.ndarray:

@@ -36,13 +36,15 @@ Choices the paper leaves open (all as in TD3 / Stable-Baselines3 unless said oth
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
+
+from qdray import step
+from qdray.step import actor_loss, critic_loss, critic_targets  # noqa: F401  (re-exported)
 
 QUALITY = 0
 DIVERSITY = 1
@@ -185,24 +187,10 @@ def actor_forward(layers: list[Tensor], obs: Tensor, out: list[Tensor] | None = 
     return h
 
 
-#: From how many activations a critic layer takes the large-layer paths (the first layer's one
-#: product, ``_ValueHead``'s per-critic products); below it, the split first layer and one
-#: batched product in ``_ValueHead``. On POINT-MAZE's learner step (4 critics of 512 rows,
-#: width 32) the per-critic value head made it 7% slower and the one product gained nothing; on
-#: ANT-MAZE's (4 critics of 2,560 rows, width 256) the two made it 6.8% faster (one CPU
-#: thread, docs/benchmarks.md).
-_LARGE = 1 << 20
-
-
 def critic_forward(layers: list[Tensor], obs: Tensor, actions: Tensor) -> Tensor:
-    """Q-values of ``C`` stacked critics, each on the same states and ``m`` action sets.
-
-    The first layer is stored split into an observation part and an action part, so that
-    ``obs @ W1_obs`` is computed once per critic and shared by the ``m`` action sets (no
-    concatenation of states with actions, and ``m`` times fewer multiply-adds in that part). On
-    large layers (``_LARGE``) one action set without gradient is judged by one product of the
-    concatenated ``[s, a, 1]`` instead. The output layer is ``_ValueHead``, whose products
-    follow the layer's size too: the same values up to the order of the sums.
+    """Q-values of ``C`` stacked critics, each on the same states and ``m`` action sets
+    (:func:`qdray.step.critic_forward`, whose first layer computes ``obs @ W1_obs`` once per
+    critic for the ``m`` sets).
 
     Args:
         layers: ``[W1_obs (C, o, h1), W1_act (C, a, h1), b1 (C, 1, h1), W2 (C, h1, h2), b2, ...,
@@ -213,79 +201,10 @@ def critic_forward(layers: list[Tensor], obs: Tensor, actions: Tensor) -> Tensor
     Returns:
         ``(C, m, B)``.
     """
-    w_obs, w_act, b1 = layers[:3]
     c, m, batch, _ = actions.shape
     obs = obs if obs.dim() == 3 else obs.expand(c, *obs.shape)
-    if m == 1 and not actions.requires_grad and c * batch * w_obs.shape[2] >= _LARGE:
-        # One action set the loss does not differentiate (the critic's own update and its
-        # targets), on large layers: the first layer as one product of [s, a, 1] with
-        # [W_obs; W_act; b1]. The (C, B, h1) activations are then written once, instead of a
-        # bias copy, a product into it and a second product accumulated into it, and the
-        # backward reads their gradient once for the whole first layer's weights and bias.
-        ones = torch.ones(c, batch, 1, dtype=obs.dtype, device=obs.device)
-        x = torch.cat([obs, actions.reshape(c, batch, -1), ones], dim=2)
-        return _critic_rest(layers, torch.bmm(x, torch.cat([w_obs, w_act, b1], dim=1)).relu_(), m)
-    h = torch.baddbmm(b1, obs, w_obs)  # (C, B, h1)
-    if m > 1:
-        h = h.unsqueeze(1).expand(c, m, batch, -1).reshape(c, m * batch, -1)
-    # The action part accumulates in place into the (copied) obs part: one pass over the
-    # (C, m B, h1) activations fewer than a separate add. Not a view, so autograd needs no
-    # CopySlices, and baddbmm's backward does not need the overwritten values. (The actor loss
-    # comes this way: its gradient to the actions then costs a product with W_act alone.)
-    return _critic_rest(layers, h.baddbmm_(actions.reshape(c, m * batch, -1), w_act).relu_(), m)
-
-
-def _critic_rest(layers: list[Tensor], h: Tensor, m: int) -> Tensor:
-    """The critic's layers after the first, on its ``(C, m B, h1)`` activations -> ``(C, m, B)``."""
-    c, batch = h.shape[0], h.shape[1] // m
-    for i in range(3, len(layers) - 2, 2):
-        h = torch.baddbmm(layers[i + 1], h, layers[i]).relu_()
-    return _ValueHead.apply(h, layers[-2], layers[-1]).view(c, m, batch)
-
-
-class _ValueHead(torch.autograd.Function):
-    """The critics' output layer ``h @ w + b`` with one output, ``(C, R, k) -> (C, R)``, without
-    a batched matrix product of one column (what ``baddbmm(b, h, w)`` is).
-
-    As such a product its forward and its two gradients ran slowly on both mazes' shapes: on
-    ANT-MAZE's (4 critics of 2,560 rows, width 256) at a third of the memory speed (4.4, 7.2 and
-    5.6 ms against 1.6, 1.7 and 1.5 ms), on POINT-MAZE's (4 critics of 512 rows, width 32) about
-    twice as long as below (one CPU thread, docs/benchmarks.md). Instead, on large layers
-    (``_LARGE``), the forward and the weights' gradient are one matrix-vector product per
-    critic; on small ones, where those per-critic calls cost more than they save, one batched
-    product each with the one-row operand first (``w^T h^T``, ``g^T h``): 5% off POINT-MAZE's
-    learner step. The input's gradient is the outer product ``g w^T``, a broadcast multiply.
-    Same values as ``baddbmm`` up to the order of the sums.
-    """
-
-    @staticmethod
-    def forward(ctx, h: Tensor, w: Tensor, b: Tensor) -> Tensor:
-        """``h (C, R, k)``, ``w (C, k, 1)``, ``b (C, 1, 1)`` -> ``(C, R)``."""
-        ctx.save_for_backward(h, w)
-        ctx.per_critic = h.numel() >= _LARGE
-        if not ctx.per_critic:
-            return torch.baddbmm(b, w.transpose(1, 2), h.transpose(1, 2)).view(h.shape[:2])
-        out = h.new_empty(h.shape[:2])
-        for c in range(h.shape[0]):
-            torch.addmv(b[c, 0], h[c], w[c, :, 0], out=out[c])
-        return out
-
-    @staticmethod
-    def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
-        h, w = ctx.saved_tensors
-        grad = grad.contiguous()
-        grad_h = grad_w = grad_b = None
-        if ctx.needs_input_grad[0]:
-            grad_h = grad.unsqueeze(2) * w.transpose(1, 2)
-        if ctx.needs_input_grad[1] and not ctx.per_critic:
-            grad_w = torch.bmm(grad.unsqueeze(1), h).transpose(1, 2)
-        elif ctx.needs_input_grad[1]:
-            grad_w = w.new_empty(w.shape)
-            for c in range(h.shape[0]):
-                torch.mv(h[c].t(), grad[c], out=grad_w[c, :, 0])
-        if ctx.needs_input_grad[2]:
-            grad_b = grad.sum(dim=1).view(-1, 1, 1)
-        return grad_h, grad_w, grad_b
+    q, _ = step.critic_forward(layers, obs, actions.reshape(c, m * batch, -1), m)
+    return q.view(c, m, batch)
 
 
 def init_critic_layers(
@@ -301,61 +220,6 @@ def init_critic_layers(
         else:
             layers += [w, b]
     return layers
-
-
-# --- losses (pure functions) -----------------------------------------------------------------
-
-
-def critic_targets(
-    reward: Tensor, terminated: Tensor, q1_next: Tensor, q2_next: Tensor, gamma: float
-) -> Tensor:
-    """TD3's clipped double-Q target ``y = r + gamma (1 - terminated) min(Q'_1, Q'_2)`` (eq. 4).
-
-    Args:
-        reward: ``(..., B)``, broadcastable against the q's (e.g. ``(K, 1, B)``).
-        terminated: ``(B,)`` bool, true where s' is terminal (a time-limit truncation is not).
-        q1_next: ``(..., B)``, target twin 1 at ``(s', a')``.
-        q2_next: ``(..., B)``, target twin 2 at ``(s', a')``.
-        gamma: discount factor.
-
-    Returns:
-        ``(..., B)`` regression targets.
-    """
-    bootstrap = torch.minimum(q1_next, q2_next).masked_fill_(terminated, 0.0)
-    return bootstrap.mul_(gamma).add_(reward)
-
-
-def critic_loss(q_pred: Tensor, targets: Tensor) -> Tensor:
-    """Eq. 1 (twins summed, eq. 3): ``sum_j mean_{i, b} (Q_j(s_ib, a_ib) - y_ib)^2``.
-
-    A critic shared by ``M`` actors regresses on the ``M`` actors' targets, each built from that
-    actor's target action (eq. 1 sums over those actors; the mean keeps the scale of one TD3
-    agent's loss). With per-actor batches actor ``i``'s targets belong to its own transitions
-    ``(s_ib, a_ib)`` (``P = M`` predictions); with a shared batch every actor's targets belong to
-    the same ``(s_b, a_b)`` and the one prediction there is broadcast (``P = 1``).
-
-    Args:
-        q_pred: ``(..., T, P, B)``, the ``T`` twins' predictions at the batches' ``(s, a)``,
-            ``P`` = 1 (one shared batch) or ``M`` (one batch per actor).
-        targets: ``(..., M, B)``, one row of targets per actor of the critic's kind.
-
-    Returns:
-        ``(...)``, one loss per critic kind.
-    """
-    err = q_pred - targets.unsqueeze(-3)  # (..., T, M, B)
-    return err.square().mean(dim=(-2, -1)).sum(dim=-1)
-
-
-def actor_loss(q_of_policy: Tensor) -> Tensor:
-    """Eq. 5 per actor, averaged over the batch: ``-mean_b Q_1(s_b, pi(s_b))``.
-
-    Args:
-        q_of_policy: ``(..., B)``, the first twin of the actor's role at ``(s, pi(s))``.
-
-    Returns:
-        ``(...)``, one loss per actor.
-    """
-    return -q_of_policy.mean(dim=-1)
 
 
 # --- rollouts ---------------------------------------------------------------------------------
@@ -409,96 +273,74 @@ class BatchedActors:
 # --- the learner ------------------------------------------------------------------------------
 
 
-@torch.no_grad()
-def _soft_update(target: Tensor, source: Tensor, tau: float) -> None:
-    """``target <- target + tau (source - target)`` on a network's flat buffer, in one call."""
-    target.lerp_(source, tau)
+class _Net:
+    """A network's stacked tensors as views of one flat buffer, with Adam's state over it.
 
-
-class _FlatParams:
-    """A network's stacked tensors as contiguous views of one flat buffer, their gradients views
-    of one flat gradient buffer.
-
-    The views are the leaves autograd differentiates: backward accumulates each view's gradient
-    in place into its slice of ``grad`` (``zero_grad`` zeroes the whole buffer in one call), and
-    the optimiser, the target update and a copy each work on the one flat tensor. On small
-    networks that is most of what Adam costs: its Python and its per-tensor step counters took
-    more time than its arithmetic on POINT-MAZE's 7-tensor critics (docs/benchmarks.md). Adam and
-    the target lerp work element by element, so the values are the same as with separate tensors.
+    Adam, the target update and a copy each work on the one flat tensor: on small networks that
+    is most of what Adam costs (docs/benchmarks.md). Adam and the target lerp work element by
+    element, so the values are those of separate tensors.
     """
 
     def __init__(self, tensors: list[Tensor], device: torch.device) -> None:
-        self.shapes = [tuple(t.shape) for t in tensors]
+        self.shapes = tuple(tuple(t.shape) for t in tensors)
         self.flat = torch.cat([t.detach().reshape(-1) for t in tensors]).to(device)
-        self.flat.grad = torch.zeros_like(self.flat)
-        self.views = self.split(self.flat)
-        for view, grad in zip(self.views, self.split(self.flat.grad), strict=True):
-            view.requires_grad_()
-            view.grad = grad
+        self.views = step.split(self.flat, self.shapes)
+        self.exp_avg = torch.zeros_like(self.flat)
+        self.exp_avg_sq = torch.zeros_like(self.flat)
+        # torch's fused Adam counts its steps in a float32 tensor on the parameters' device.
+        self.step = torch.zeros((), dtype=torch.float32, device=device)
 
-    def split(self, flat: Tensor) -> list[Tensor]:
-        """Views of a buffer laid out as ``flat`` in the shapes of the tensors."""
-        sizes = [int(np.prod(shape)) for shape in self.shapes]
-        return [
-            part.view(shape) for part, shape in zip(flat.split(sizes), self.shapes, strict=True)
-        ]
+    def reset(self, tensors: list[Tensor]) -> None:
+        """New values in the same buffers, Adam's state zeroed (a fresh optimiser)."""
+        with torch.no_grad():
+            self.flat.copy_(torch.cat([t.reshape(-1) for t in tensors]))
+            self.exp_avg.zero_()
+            self.exp_avg_sq.zero_()
+            self.step.zero_()
 
-    def zero_grad(self) -> None:
-        self.flat.grad.zero_()
+    def adam(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        return self.flat, self.exp_avg, self.exp_avg_sq, self.step
 
+    def optimizer_state(self, lr: float) -> dict[str, Any]:
+        """Adam's state as ``torch.optim.Adam(fused=True).state_dict()`` of the flat buffer
+        writes it (CPU copies), so a checkpoint reads the same either way."""
+        state = {}
+        if self.step.item() > 0:
+            state[0] = {
+                "step": self.step.detach().cpu().clone(),
+                "exp_avg": self.exp_avg.cpu().clone(),
+                "exp_avg_sq": self.exp_avg_sq.cpu().clone(),
+            }
+        group = {
+            "lr": lr,
+            "betas": (0.9, 0.999),
+            "eps": 1e-8,
+            "weight_decay": 0,
+            "amsgrad": False,
+            "maximize": False,
+            "foreach": None,
+            "capturable": False,
+            "differentiable": False,
+            "fused": True,
+            "decoupled_weight_decay": False,
+            "params": [0],
+        }
+        return {"state": state, "param_groups": [group]}
 
-def _adam(params: _FlatParams, lr: float) -> torch.optim.Adam:
-    """torch's fused Adam on the flat buffer: one kernel updates the whole network (CPU support
-    since torch 2.4); ``foreach`` was 1.22x slower on POINT-MAZE (``qdray bench optimiser``,
-    docs/benchmarks.md). The learner steps it with :func:`_adam_step`."""
-    return torch.optim.Adam([params.flat], lr=lr, fused=True)
-
-
-def _adam_step(opt: torch.optim.Adam) -> None:
-    """``opt.step()`` of an Adam over one flat tensor, as torch's fused path computes it (the
-    same values bit for bit, tested), without the Python around the kernel.
-
-    ``Optimizer.step`` spends about 150 us in Python per call (hooks, grouping tensors by
-    device, state checks) around a kernel of 15 us on POINT-MAZE's networks: calling the kernel
-    directly made the POINT-MAZE learner step 0.90x as long, ANT-MAZE's 0.99x (per-actor
-    batches, interleaved, one thread, docs/benchmarks.md). The first step goes through torch
-    (it creates the state), and so does every step of an optimiser that is not a plain fused
-    Adam of one tensor, or where torch has no ``_fused_adam_``.
-    """
-    group = opt.param_groups[0]
-    param = group["params"][0]
-    state = opt.state.get(param)
-    direct = (
-        _FUSED_ADAM is not None
-        and type(opt) is torch.optim.Adam  # a subclass may step differently
-        and group["fused"]
-        and not (group["amsgrad"] or group["maximize"] or group["decoupled_weight_decay"])
-        and len(group["params"]) == 1
-    )
-    if not (direct and state):
-        opt.step()
-        return
-    step = state["step"]
-    step.add_(1)  # torch's _fused_adam counts the step before its kernel, as here
-    beta1, beta2 = group["betas"]
-    _FUSED_ADAM(
-        [param],
-        [param.grad],
-        [state["exp_avg"]],
-        [state["exp_avg_sq"]],
-        [],
-        [step],
-        amsgrad=False,
-        lr=group["lr"],
-        beta1=beta1,
-        beta2=beta2,
-        weight_decay=group["weight_decay"],
-        eps=group["eps"],
-        maximize=False,
-    )
-
-
-_FUSED_ADAM = getattr(torch, "_fused_adam_", None)
+    def load_optimizer_state(self, state: dict[str, Any]) -> None:
+        """Restores :meth:`optimizer_state`'s output, or a torch Adam state over the network's
+        separate tensors (checkpoints written before the flat buffer)."""
+        flat_state = _flat_adam_state(state)["state"]
+        with torch.no_grad():
+            if flat_state:
+                saved = flat_state[0]
+                self.exp_avg.copy_(saved["exp_avg"])
+                self.exp_avg_sq.copy_(saved["exp_avg_sq"])
+                self.step.copy_(torch.as_tensor(saved["step"], dtype=torch.float32))
+            else:
+                self.exp_avg.zero_()
+                self.exp_avg_sq.zero_()
+                self.step.zero_()
 
 
 def _flat_adam_state(state: dict[str, Any]) -> dict[str, Any]:
@@ -519,17 +361,6 @@ def _flat_adam_state(state: dict[str, Any]) -> dict[str, Any]:
         }
     groups = [{**state["param_groups"][0], "params": [0]}]
     return {"state": flat_state, "param_groups": groups}
-
-
-def _to_cpu(value: Any) -> Any:
-    """A nested optimiser state with every tensor on the CPU (a checkpoint loads anywhere)."""
-    if isinstance(value, Tensor):
-        return value.cpu()
-    if isinstance(value, dict):
-        return {k: _to_cpu(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return type(value)(_to_cpu(v) for v in value)
-    return value
 
 
 class PopulationLearner:
@@ -561,6 +392,7 @@ class PopulationLearner:
         kinds: tuple[int, ...],
         seed: int,
         device: str | torch.device = "cpu",
+        backend: str = "eager",
     ) -> None:
         kinds = tuple(int(k) for k in kinds)
         if not kinds or len(set(kinds)) != len(kinds) or not set(kinds) <= set(KIND_NAMES):
@@ -572,6 +404,10 @@ class PopulationLearner:
             raise ValueError(
                 f"n_actors: must be a positive multiple of {len(kinds)}, got {n_actors}"
             )
+        if config.batch_mode not in BATCH_MODES:
+            raise ValueError(
+                f"batch_mode: expected one of {BATCH_MODES}, got {config.batch_mode!r}"
+            )
         self.config = config
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.n_actors, self.kinds = n_actors, kinds
@@ -580,32 +416,56 @@ class PopulationLearner:
         self.device = torch.device(device)
         self._generator = torch.Generator().manual_seed(int(seed))
 
-        self._critic_flat = _FlatParams(
-            init_critic_layers(
-                2 * len(kinds), obs_dim, action_dim, tuple(config.critic_hidden), self._generator
-            ),
-            self.device,
+        critic = init_critic_layers(
+            2 * len(kinds), obs_dim, action_dim, tuple(config.critic_hidden), self._generator
         )
-        self._critic = self._critic_flat.views
+        self._critic_net = _Net(critic, self.device)
+        self._critic = self._critic_net.views
         if self.device.type != "cpu":
             # Drawing the smoothing noise on the device: no host-to-device copy per step.
             self._generator = torch.Generator(device=self.device).manual_seed(int(seed))
-        self._critic_target_flat = self._critic_flat.flat.detach().clone()
-        self._critic_target = self._critic_flat.split(self._critic_target_flat)
-        self._critic_opt = _adam(self._critic_flat, config.lr)
-        # Detached views of each kind's twin 1, for the actor step: its backward then computes
-        # gradients for the actions only, none for the critic's weights. Views of the same
-        # storage, so they follow the in-place optimiser steps and checkpoint loads.
-        self._critic_q1 = [t.detach()[0::2] for t in self._critic]
+        self._critic_target_flat = self._critic_net.flat.clone()
+        self._critic_target = step.split(self._critic_target_flat, self._critic_net.shapes)
         self._total_steps = 0  # critic steps over the learner's life (drives target updates)
 
+        self._actor_net: _Net | None = None
         self._actors: list[Tensor] | None = None
-        self._actor_flat: _FlatParams | None = None
         self._actor_target_flat: Tensor | None = None
         self._actor_target: list[Tensor] = []
-        self._actor_opt: torch.optim.Adam | None = None
         self._order = np.arange(n_actors)  # row j of the stacks is input actor _order[j]
         self._generation_steps = 0  # critic steps in this generation (drives the policy delay)
+
+        actor_shapes = tuple(
+            shape for i, o in self._actor_sizes for shape in ((n_actors, i, o), (n_actors, 1, o))
+        )
+        self.spec = step.StepSpec(
+            n_kinds=len(kinds),
+            actors_per_kind=self.actors_per_kind,
+            obs_dim=obs_dim,
+            action_dim=action_dim,
+            critic_shapes=self._critic_net.shapes,
+            actor_shapes=actor_shapes,
+            gamma=config.gamma,
+            tau=config.tau,
+            lr=config.lr,
+            target_noise=config.target_noise,
+            target_noise_clip=config.target_noise_clip,
+            use_target_actor=config.use_target_actor,
+        )
+        #: how the step runs (:func:`qdray.step.make_runner`): its ``backend`` ("eager",
+        #: "compile" or "cuda_graph"), ``compile_seconds`` and ``graphs`` once it ran
+        per_actor = config.batch_mode == "per_actor"
+        flag_sets = [
+            step.Flags(per_actor, with_actor, target)
+            for with_actor in {True, config.policy_delay == 1}
+            for target in {True, config.target_update_interval == 1}
+        ]
+        self.runner = step.make_runner(backend, self.spec, self.device, flag_sets)
+
+    @property
+    def backend(self) -> str:
+        """How the step runs: ``"eager"``, ``"compile"`` or ``"cuda_graph"``."""
+        return self.runner.backend
 
     # --- generation ---------------------------------------------------------------------------
 
@@ -640,14 +500,18 @@ class PopulationLearner:
         self._order = np.argsort(slot, kind="stable")
         flat = torch.from_numpy(np.ascontiguousarray(actor_params[self._order], dtype=np.float32))
         flat = flat.to(self.device)
-        self._actor_flat = _FlatParams(unflatten_layers(flat, self._actor_sizes), self.device)
-        self._actors = self._actor_flat.views
-        if self.config.use_target_actor:
-            self._actor_target_flat = self._actor_flat.flat.detach().clone()
-            self._actor_target = self._actor_flat.split(self._actor_target_flat)
+        layers = unflatten_layers(flat, self._actor_sizes)
+        if self._actor_net is None:
+            self._actor_net = _Net(layers, self.device)
+            if self.config.use_target_actor:
+                self._actor_target_flat = self._actor_net.flat.clone()
+                self._actor_target = step.split(self._actor_target_flat, self.spec.actor_shapes)
         else:
-            self._actor_target_flat, self._actor_target = None, []
-        self._actor_opt = _adam(self._actor_flat, self.config.lr)
+            # The same buffers for every generation: a captured CUDA graph keeps reading them.
+            self._actor_net.reset(layers)
+            if self._actor_target_flat is not None:
+                self._actor_target_flat.copy_(self._actor_net.flat)
+        self._actors = self._actor_net.views
         self._generation_steps = 0
 
     def actor_params(self) -> np.ndarray:
@@ -739,133 +603,53 @@ class PopulationLearner:
             # (G, K, 1, B): each critic's own reward, broadcast over its kind's actors.
             reward_t = as_tensor(np.stack([by_kind[k] for k in self.kinds], axis=1))[:, :, None]
 
-        critic_losses, q_means, actor_losses = [], [], []
+        cfg = self.config
+        noise_shape = (self.n_actors, lead[-1], self.action_dim)
+        critic, actor = self._critic_net.adam(), self._actor_net.adam()
+        stats, actor_steps = [], 0
         for g in range(lead[0]):
-            loss, q_mean = self._critic_step(
-                obs_t[g], actions_t[g], reward_t[g], next_obs_t[g], terminated_t[g]
+            self._total_steps += 1
+            self._generation_steps += 1
+            with_actor = self._generation_steps % cfg.policy_delay == 0
+            noise = None
+            if cfg.target_noise > 0:
+                noise = torch.randn(noise_shape, generator=self._generator, device=self.device)
+            stats.append(
+                self.runner(
+                    step.Flags(
+                        per_actor=per_actor,
+                        with_actor=with_actor,
+                        update_critic_target=self._total_steps % cfg.target_update_interval == 0,
+                    ),
+                    critic,
+                    self._critic_target_flat,
+                    actor,
+                    self._actor_target_flat,
+                    obs_t[g],
+                    actions_t[g],
+                    reward_t[g],
+                    next_obs_t[g],
+                    terminated_t[g],
+                    noise,
+                )
             )
-            critic_losses.append(loss)
-            q_means.append(q_mean)
-            if self._generation_steps % self.config.policy_delay == 0:
-                actor_losses.append(self._actor_step(obs_t[g]))
-
+            actor_steps += with_actor
+        # (3, K): critic loss, mean Q, actor loss summed over the phase's steps; one transfer
+        total = torch.stack(stats).sum(0).cpu()
+        critic_losses = (total[0] / lead[0]).tolist()
+        q_means = (total[1] / lead[0]).tolist()
+        actor_losses = (total[2] / actor_steps).tolist() if actor_steps else None
         no_actor_step = [float("nan")] * len(self.kinds)
-        stats = {
-            "critic_loss": torch.stack(critic_losses).mean(0).tolist(),
-            "q_mean": torch.stack(q_means).mean(0).tolist(),
-            "actor_loss": torch.stack(actor_losses).mean(0).tolist()
-            if actor_losses
-            else no_actor_step,
+        per_kind = {
+            "critic_loss": critic_losses,
+            "q_mean": q_means,
+            "actor_loss": actor_losses or no_actor_step,
         }
         return {
             f"{key}/{KIND_NAMES[k]}": values[s]
-            for key, values in stats.items()
+            for key, values in per_kind.items()
             for s, k in enumerate(self.kinds)
         }
-
-    def _per_critic(self, x: Tensor) -> Tensor:
-        """Per-actor rows ``(n, B, d)`` -> ``(2K, n_k B, d)``: each kind's twins both get the rows
-        of that kind's actors (the stacks are grouped by role)."""
-        n_kinds = len(self.kinds)
-        rows = x.reshape(n_kinds, 1, -1, x.shape[-1])
-        return rows.expand(n_kinds, 2, rows.shape[2], x.shape[-1]).reshape(
-            2 * n_kinds, rows.shape[2], x.shape[-1]
-        )
-
-    def _critic_step(
-        self, obs: Tensor, actions: Tensor, reward: Tensor, next_obs: Tensor, terminated: Tensor
-    ) -> tuple[Tensor, Tensor]:
-        """One critic update of every active kind (eq. 1 with TD3's twins and smoothing).
-
-        Args:
-            obs: ``(B, o)`` shared, or ``(n, B, o)`` per actor (role-grouped rows); actions:
-            ``([n,] B, a)``; reward: ``(K, 1, B)`` shared or ``(K, n_k, B)`` per actor;
-            next_obs: ``([n,] B, o)``; terminated: ``([n,] B)`` bool.
-
-        Returns:
-            Detached ``(K,)`` critic losses and ``(K,)`` mean Q at ``(s, a)``.
-        """
-        cfg, n_kinds, n_k = self.config, len(self.kinds), self.actors_per_kind
-        per_actor = obs.dim() == 3
-        batch = obs.shape[-2]
-        with torch.no_grad():
-            target_actors = self._actor_target if cfg.use_target_actor else self._actors
-            next_actions = actor_forward(target_actors, next_obs)  # (n, B, a)
-            if cfg.target_noise > 0:
-                noise = torch.randn(
-                    next_actions.shape, generator=self._generator, device=self.device
-                )
-                noise.mul_(cfg.target_noise).clamp_(-cfg.target_noise_clip, cfg.target_noise_clip)
-                next_actions.add_(noise).clamp_(-1.0, 1.0)
-            if per_actor:
-                # Kind k's twins judge each of kind k's actors at that actor's own s'.
-                q_next = critic_forward(
-                    self._critic_target,
-                    self._per_critic(next_obs),
-                    self._per_critic(next_actions).unsqueeze(1),
-                )
-                terminated = terminated.view(n_kinds, n_k, batch)
-            else:
-                # Kind k's twins both judge the target actions of kind k's actors only.
-                per_critic = (
-                    next_actions.view(n_kinds, 1, n_k, batch, -1)
-                    .expand(n_kinds, 2, n_k, batch, self.action_dim)
-                    .reshape(2 * n_kinds, n_k, batch, self.action_dim)
-                )
-                q_next = critic_forward(self._critic_target, next_obs, per_critic)
-            q_next = q_next.view(n_kinds, 2, n_k, batch)
-            targets = critic_targets(reward, terminated, q_next[:, 0], q_next[:, 1], cfg.gamma)
-
-        if per_actor:
-            q_pred = critic_forward(
-                self._critic, self._per_critic(obs), self._per_critic(actions).unsqueeze(1)
-            ).view(n_kinds, 2, n_k, batch)
-        else:
-            # The critic sees (s, a) once; its prediction is broadcast against the n_k targets.
-            batch_actions = actions.expand(2 * n_kinds, 1, batch, self.action_dim)
-            q_pred = critic_forward(self._critic, obs, batch_actions).view(n_kinds, 2, 1, batch)
-        losses = critic_loss(q_pred, targets)
-        self._critic_flat.zero_grad()
-        losses.sum().backward()
-        _adam_step(self._critic_opt)
-
-        self._total_steps += 1
-        self._generation_steps += 1
-        if self._total_steps % cfg.target_update_interval == 0:
-            _soft_update(self._critic_target_flat, self._critic_flat.flat, cfg.tau)
-        return losses.detach(), q_pred.detach().mean(dim=(1, 2, 3))
-
-    def _actor_step(self, obs: Tensor) -> Tensor:
-        """One policy step of every actor against Q1 of its role (eq. 2, 5), then target updates.
-
-        Args:
-            obs: ``(B, o)`` shared, or ``(n, B, o)``, each actor's own batch (role-grouped).
-
-        Returns:
-            Detached ``(K,)`` mean actor loss per kind.
-        """
-        n_kinds, n_k = len(self.kinds), self.actors_per_kind
-        batch = obs.shape[-2]
-        policy_actions = actor_forward(self._actors, obs)  # (n, B, a), role-grouped
-        if obs.dim() == 3:
-            # Kind k's Q1 judges each of its actors' actions at that actor's own states.
-            q = critic_forward(
-                self._critic_q1,
-                obs.reshape(n_kinds, n_k * batch, self.obs_dim),
-                policy_actions.reshape(n_kinds, 1, n_k * batch, self.action_dim),
-            )
-        else:
-            q = critic_forward(
-                self._critic_q1, obs, policy_actions.view(n_kinds, n_k, batch, self.action_dim)
-            )
-        losses = actor_loss(q.view(n_kinds, n_k, batch))  # (K, n_k)
-        self._actor_flat.zero_grad()
-        # Summed, not averaged, over actors: each actor gets exactly its own TD3 gradient.
-        losses.sum().backward()
-        _adam_step(self._actor_opt)
-        if self.config.use_target_actor:
-            _soft_update(self._actor_target_flat, self._actor_flat.flat, self.config.tau)
-        return losses.detach().mean(dim=1)
 
     # --- checkpoints --------------------------------------------------------------------------
 
@@ -879,7 +663,7 @@ class PopulationLearner:
             "shapes": [tuple(t.shape) for t in self._critic],
             "critic": [t.detach().cpu().clone() for t in self._critic],
             "critic_target": [t.cpu().clone() for t in self._critic_target],
-            "critic_optimizer": _to_cpu(copy.deepcopy(self._critic_opt.state_dict())),
+            "critic_optimizer": self._critic_net.optimizer_state(self.config.lr),
             "generator": self._generator.get_state(),
             "total_steps": self._total_steps,
         }
@@ -901,9 +685,8 @@ class PopulationLearner:
             torch._foreach_copy_(
                 self._critic_target, [t.to(self.device) for t in state["critic_target"]]
             )
-        self._critic_opt.load_state_dict(_flat_adam_state(copy.deepcopy(state["critic_optimizer"])))
+        self._critic_net.load_optimizer_state(state["critic_optimizer"])
         self._generator.set_state(state["generator"])
         self._total_steps = int(state["total_steps"])
-        self._actors, self._actor_target, self._actor_opt = None, [], None
-        self._actor_flat, self._actor_target_flat = None, None
+        self._actors = None  # the buffers stay, for the next generation
         self._generation_steps = 0

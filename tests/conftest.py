@@ -36,6 +36,10 @@ RAY_TMPDIR = (
     / f"qdray-tests-{os.environ.get('PYTEST_XDIST_WORKER', 'main')}-{os.getpid()}"
 )
 os.environ["RAY_TMPDIR"] = str(RAY_TMPDIR)
+#: The learner's step runs eagerly in the tests' runs: a compiled step pays its compile time in
+#: each new process and shape; the tests of the compiled step ask for it (tests/step_test.py,
+#: and a short run in tests/loop_test.py).
+os.environ.setdefault("QDRAY_LEARNER_BACKEND", "eager")
 RAY_TMPDIR.mkdir(exist_ok=True)
 
 

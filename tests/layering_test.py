@@ -21,6 +21,7 @@ CORE = (
     "replay",
     "rollout",
     "selection",
+    "step",
     "td3",
 )
 ABOVE_CORE = ("loop", "distributed", "experiment", "sweep", "cli", "tracking", "analysis", "bench")

@@ -10,7 +10,7 @@ import torch
 from conftest import no_gpu
 from torch import nn
 
-from qdray import td3
+from qdray import step as step_module
 from qdray.td3 import (
     DIVERSITY,
     QUALITY,
@@ -230,8 +230,8 @@ def _reference_step(actors, actor_targets, critics, critic_targets_, roles, kind
 @pytest.mark.parametrize("large_paths", [False, True], ids=["small_layers", "large_layers"])
 @pytest.mark.parametrize("batch_mode", ["per_actor", "shared"])
 def test_vectorised_learner_matches_per_actor_reference(batch_mode, large_paths, monkeypatch):
-    if large_paths:  # the first layer as one product and the value head, as on ANT-MAZE
-        monkeypatch.setattr(td3, "_LARGE", 0)
+    if large_paths:  # the eager value head as one matrix-vector product per critic (ANT-MAZE)
+        monkeypatch.setattr(step_module, "LARGE", 0)
     cfg = dict(target_noise=0.0, policy_delay=1, lr=1e-2)
     learner = _learner(seed=3, **cfg)
     params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(4))
@@ -483,61 +483,29 @@ def test_learner_on_a_gpu_matches_the_cpu(actors):
     cpu.load_state_dict(state_gpu)
 
 
-def test_the_learners_optimisers_are_torchs_fused_adam():
-    learner = PopulationLearner(TD3Config(), 2, 2, 4, (QUALITY, DIVERSITY), seed=0)
-    roles = np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY])
-    learner.set_generation(init_actor_params(4, 2, 2, (64, 32), _gen(0)), roles)
-    optimisers = [v for v in vars(learner).values() if isinstance(v, torch.optim.Optimizer)]
-    assert len(optimisers) == 2 and all(type(o) is torch.optim.Adam for o in optimisers)
-    assert all(o.defaults["fused"] and o.defaults["lr"] == 3e-4 for o in optimisers)
-    # Each optimises one flat buffer, whose storage the network's layers are views of, and
-    # whose gradient buffer backward fills in place.
-    networks = ((learner._critic_opt, learner._critic), (learner._actor_opt, learner._actors))
-    for opt, layers in networks:
-        (flat,) = opt.param_groups[0]["params"]
-        assert sum(t.numel() for t in layers) == flat.numel()
-        storage = flat.untyped_storage().data_ptr()
-        assert all(t.untyped_storage().data_ptr() == storage for t in layers)
+def test_the_learners_adam_is_torchs_fused_adam_on_one_flat_buffer():
+    """Each network is one flat buffer whose storage its layers are views of; one phase of the
+    learner moves the critics' buffer, and its Adam state, as torch's fused Adam over that
+    buffer would with the same gradients (checked in tests/step_test.py): here, that the
+    state it carries is torch's (step count, moments of the buffer's size)."""
     learner = _learner(seed=0)
+    roles = np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY])
     learner.set_generation(init_actor_params(4, OBS, ACT, HIDDEN, _gen(0)), roles)
-    learner.update(*_phase(2))
-    critic_flat = learner._critic_opt.param_groups[0]["params"][0]
-    assert critic_flat.grad.abs().sum() > 0
-    assert torch.equal(torch.cat([t.grad.reshape(-1) for t in learner._critic]), critic_flat.grad)
-
-
-def test_the_direct_adam_step_is_torchs_fused_adam_bit_for_bit():
-    # td3._adam_step calls torch's fused kernel without Optimizer.step's Python around it.
-    gen = _gen(5)
-    ours = torch.randn(300, generator=gen)
-    theirs = ours.clone()
-    opt_ours = torch.optim.Adam([ours], lr=1e-2, fused=True)
-    opt_theirs = torch.optim.Adam([theirs], lr=1e-2, fused=True)
-    for _ in range(5):
-        grad = torch.randn(300, generator=gen)
-        ours.grad, theirs.grad = grad.clone(), grad.clone()
-        td3._adam_step(opt_ours)
-        opt_theirs.step()
-        assert torch.equal(ours, theirs)
-    state_ours, state_theirs = opt_ours.state[ours], opt_theirs.state[theirs]
-    assert int(state_ours["step"]) == 5
-    assert all(torch.equal(state_ours[k], state_theirs[k]) for k in state_theirs)
-
-
-@pytest.mark.parametrize("large_paths", [False, True], ids=["small_layers", "large_layers"])
-def test_the_value_head_matches_a_matrix_product_and_its_gradients(large_paths, monkeypatch):
-    if large_paths:  # one matrix-vector product per critic, as on ANT-MAZE
-        monkeypatch.setattr(td3, "_LARGE", 0)
-    gen = _gen(6)
-    h = torch.randn(3, 9, 5, generator=gen, dtype=torch.float64, requires_grad=True)
-    w = torch.randn(3, 5, 1, generator=gen, dtype=torch.float64, requires_grad=True)
-    b = torch.randn(3, 1, 1, generator=gen, dtype=torch.float64, requires_grad=True)
-    out = td3._ValueHead.apply(h, w, b)
-    expected = torch.baddbmm(b, h, w).view(3, 9)
-    torch.testing.assert_close(out, expected)
-    grad = torch.randn(3, 9, generator=gen, dtype=torch.float64)
-    got = torch.autograd.grad(out, (h, w, b), grad)
-    want = torch.autograd.grad(expected, (h, w, b), grad)
-    for g_got, g_want in zip(got, want, strict=True):
-        torch.testing.assert_close(g_got, g_want)
-    assert torch.autograd.gradcheck(td3._ValueHead.apply, (h, w, b))
+    for net, layers in (
+        (learner._critic_net, learner._critic),
+        (learner._actor_net, learner._actors),
+    ):
+        assert sum(t.numel() for t in layers) == net.flat.numel()
+        storage = net.flat.untyped_storage().data_ptr()
+        assert all(t.untyped_storage().data_ptr() == storage for t in layers)
+    before = learner._critic_net.flat.clone()
+    learner.update(*_phase(3, actors=4))
+    assert not torch.equal(before, learner._critic_net.flat)
+    state = learner.state_dict()["critic_optimizer"]
+    assert state["param_groups"][0]["fused"] and state["param_groups"][0]["lr"] == 3e-4
+    saved = state["state"][0]
+    assert float(saved["step"]) == 3 and saved["exp_avg"].shape == before.shape
+    # It loads into torch's own Adam over the same buffer.
+    opt = torch.optim.Adam([learner._critic_net.flat.clone()], lr=3e-4, fused=True)
+    opt.load_state_dict(state)
+    assert float(next(iter(opt.state.values()))["step"]) == 3

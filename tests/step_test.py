@@ -1,0 +1,279 @@
+"""Tests of qdray/step.py: the step's hand-written gradients against autograd, its Adam against
+torch's, and the compiled step against the eager one (the learner's fast path, within a float
+tolerance, on every batch mode, critic set and policy delay, across checkpoints), its fallback
+and its compile count."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from conftest import ROOT
+
+from qdray import step
+from qdray.td3 import DIVERSITY, QUALITY, PopulationLearner, TD3Config, init_actor_params
+
+OBS, ACT, HIDDEN, BATCH = 3, 2, (6, 5), 8
+#: compiled against eager after a few phases: the same formulas, sums in another order
+ATOL, RTOL = 1e-5, 1e-4
+
+
+def _gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def _stack(shapes, seed):
+    gen = _gen(seed)
+    return [torch.randn(s, generator=gen, dtype=torch.float64, requires_grad=True) for s in shapes]
+
+
+# --- gradients by hand against autograd ---------------------------------------------------------
+
+
+@pytest.mark.parametrize("hidden", [(6,), (6, 5), (7, 6, 5)], ids=["1", "2", "3"])
+def test_critic_gradients_by_hand_are_autograds(hidden):
+    c, rows = 4, 9
+    dims = [OBS + ACT, *hidden, 1]
+    shapes = [(c, OBS, dims[1]), (c, ACT, dims[1]), (c, 1, dims[1])]
+    shapes += [s for i, o in zip(dims[1:-1], dims[2:], strict=True) for s in ((c, i, o), (c, 1, o))]
+    layers = _stack(shapes, 0)
+    gen = _gen(1)
+    obs = torch.randn(c, rows, OBS, generator=gen, dtype=torch.float64)
+    actions = torch.randn(c, rows, ACT, generator=gen, dtype=torch.float64, requires_grad=True)
+    x = step.critic_input(obs, actions)
+    q, hidden_out = step.critic_forward(layers, x)
+    grad_q = torch.randn(c, rows, generator=gen, dtype=torch.float64)
+    want = torch.autograd.grad(q, [*layers, actions], grad_q)
+    got = step.critic_grads(layers, x.detach(), hidden_out, grad_q)
+    for g_got, g_want in zip(got, want[:-1], strict=True):
+        torch.testing.assert_close(g_got, g_want)
+    torch.testing.assert_close(step.critic_action_grad(layers, hidden_out, grad_q), want[-1])
+    # The split first layer (m action sets per state) computes the same Q-values.
+    q_split, _ = step.critic_forward(layers, obs, actions)
+    torch.testing.assert_close(q_split, q)
+
+
+def test_actor_gradients_by_hand_are_autograds():
+    n, rows = 3, 7
+    dims = [OBS, *HIDDEN, ACT]
+    shapes = [s for i, o in zip(dims[:-1], dims[1:], strict=True) for s in ((n, i, o), (n, 1, o))]
+    layers = _stack(shapes, 2)
+    obs = torch.randn(n, rows, OBS, generator=_gen(3), dtype=torch.float64)
+    out, inputs = step.actor_forward(layers, obs)
+    grad_out = torch.randn(n, rows, ACT, generator=_gen(4), dtype=torch.float64)
+    want = torch.autograd.grad(out, layers, grad_out)
+    got = step.actor_grads(layers, inputs, out, grad_out)
+    for g_got, g_want in zip(got, want, strict=True):
+        torch.testing.assert_close(g_got, g_want)
+
+
+@pytest.mark.parametrize("fused", [True, False], ids=["kernel", "formulas"])
+def test_adam_is_torchs_adam(fused):
+    spec = _learner().spec
+    spec = type(spec)(**{**spec.__dict__, "lr": 1e-2, "fused_adam": fused})
+    gen = _gen(5)
+    ours = torch.randn(300, generator=gen)
+    theirs = ours.clone().requires_grad_()
+    m, v, t = torch.zeros(300), torch.zeros(300), torch.zeros(())
+    opt = torch.optim.Adam([theirs], lr=1e-2, fused=True)
+    for _ in range(6):
+        grad = torch.randn(300, generator=gen)
+        step.adam_(ours, grad, m, v, t, spec)
+        theirs.grad = grad.clone()
+        opt.step()
+    state = opt.state[theirs]
+    if fused:  # torch's own kernel, called directly: bit for bit
+        assert torch.equal(ours, theirs.detach()) and torch.equal(m, state["exp_avg"])
+    torch.testing.assert_close(ours, theirs.detach(), atol=1e-6, rtol=1e-5)  # float32 rounding
+    torch.testing.assert_close(v, state["exp_avg_sq"])
+    assert float(t) == float(state["step"]) == 6
+    assert (ours - theirs.detach()).abs().max() < 1e-6 < (ours - torch.zeros(300)).abs().max()
+
+
+# --- the compiled step against the eager one ----------------------------------------------------
+
+
+def _learner(backend="eager", kinds=(QUALITY, DIVERSITY), seed=3, **cfg) -> PopulationLearner:
+    config = TD3Config(actor_hidden=HIDDEN, critic_hidden=HIDDEN, batch_size=BATCH, **cfg)
+    return PopulationLearner(config, OBS, ACT, 4, kinds, seed, backend=backend)
+
+
+def _phase(g: int, seed: int, per_actor: bool) -> tuple[np.ndarray, ...]:
+    rng = np.random.default_rng(seed)
+    lead = (g, 4, BATCH) if per_actor else (g, BATCH)
+    return (
+        rng.normal(size=(*lead, OBS)).astype(np.float32),
+        rng.uniform(-1, 1, (*lead, ACT)).astype(np.float32),
+        rng.normal(size=lead).astype(np.float32),
+        rng.random(lead).astype(np.float32),
+        rng.normal(size=(*lead, OBS)).astype(np.float32),
+        rng.random(lead) < 0.2,
+    )
+
+
+def _roles(kinds) -> np.ndarray:
+    return np.array([kinds[0], kinds[-1], kinds[0], kinds[-1]])  # not grouped: checks the order
+
+
+def _train(learner: PopulationLearner, phases, per_actor: bool, seed: int = 0):
+    """Phases of the given lengths, each a fresh generation; their losses and final actors."""
+    out = []
+    for i, g in enumerate(phases):
+        learner.set_generation(init_actor_params(4, OBS, ACT, HIDDEN, _gen(seed + i)), _ROLES)
+        out.append((learner.update(*_phase(g, seed + i, per_actor)), learner.actor_params()))
+    return out
+
+
+_ROLES = None
+
+
+def _assert_alike(a: PopulationLearner, b: PopulationLearner, runs_a, runs_b) -> None:
+    for (loss_a, actors_a), (loss_b, actors_b) in zip(runs_a, runs_b, strict=True):
+        np.testing.assert_allclose(actors_a, actors_b, atol=ATOL, rtol=RTOL)
+        assert loss_a.keys() == loss_b.keys()
+        for key in loss_a:
+            np.testing.assert_allclose(loss_a[key], loss_b[key], atol=ATOL, rtol=1e-3)
+    sa, sb = a.state_dict(), b.state_dict()
+    for key in ("critic", "critic_target"):
+        for ta, tb in zip(sa[key], sb[key], strict=True):
+            torch.testing.assert_close(ta, tb, atol=ATOL, rtol=RTOL)
+    torch.testing.assert_close(
+        sa["critic_optimizer"]["state"][0]["exp_avg_sq"],
+        sb["critic_optimizer"]["state"][0]["exp_avg_sq"],
+        atol=1e-8,
+        rtol=1e-3,
+    )
+
+
+KIND_SETS = {"qd-td3": (QUALITY, DIVERSITY), "d-td3": (DIVERSITY,), "q-td3": (QUALITY,)}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "batch_mode, variant",
+    [("per_actor", "qd-td3"), ("per_actor", "d-td3"), ("per_actor", "q-td3"), ("shared", "qd-td3")],
+)
+def test_compiled_step_matches_the_eager_step(batch_mode, variant):
+    global _ROLES
+    kinds = KIND_SETS[variant]
+    _ROLES = _roles(kinds)
+    per_actor = batch_mode == "per_actor"
+    eager = _learner("eager", kinds, batch_mode=batch_mode)
+    fast = _learner("compile", kinds, batch_mode=batch_mode)
+    assert fast.backend == "compile"
+    # Phases of several lengths, odd and even, so that actor steps fall on both parities.
+    phases = (3, 1, 4)
+    runs_e, runs_f = _train(eager, phases, per_actor), _train(fast, phases, per_actor)
+    _assert_alike(eager, fast, runs_e, runs_f)
+    # It really ran compiled: one graph per flag set (critic step alone, with the actor step).
+    assert fast.runner.graphs == 2 and fast.runner.compile_seconds > 0
+    # The first step moved the actors by about lr: the comparison is not trivially met.
+    start = init_actor_params(4, OBS, ACT, HIDDEN, _gen(2))
+    assert np.abs(runs_f[-1][1] - start).max() > 1e-4
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy_delay", [3])
+def test_compiled_step_keeps_the_policy_delay(policy_delay):
+    global _ROLES
+    _ROLES = _roles((QUALITY, DIVERSITY))
+    cfg = dict(policy_delay=policy_delay, target_update_interval=2)
+    eager, fast = _learner("eager", **cfg), _learner("compile", **cfg)
+    phases = (2, 5)
+    runs_e, runs_f = _train(eager, phases, True), _train(fast, phases, True)
+    _assert_alike(eager, fast, runs_e, runs_f)
+    # 2 phases of 2 and 5 steps: the actor steps at generation steps k * delay (none in the
+    # first phase with a delay of 3, whose actor loss is then NaN on both paths).
+    first = runs_f[0][0]["actor_loss/quality"]
+    assert np.isnan(first) == (policy_delay == 3) == np.isnan(runs_e[0][0]["actor_loss/quality"])
+    # Flag sets: with and without the actor step (delay 3), with and without the target move.
+    assert fast.runner.graphs == (2 if policy_delay == 1 else 4)
+
+
+@pytest.mark.slow
+def test_checkpoint_saved_on_one_path_loads_on_the_other():
+    global _ROLES
+    _ROLES = _roles((QUALITY, DIVERSITY))
+    eager, fast = _learner("eager"), _learner("compile")
+    _train(eager, (3,), True)
+    _train(fast, (3,), True)
+    # Cross over: each continues from the other's checkpoint.
+    state_e, state_f = eager.state_dict(), fast.state_dict()
+    eager.load_state_dict(state_f)
+    fast.load_state_dict(state_e)
+    runs_e, runs_f = _train(eager, (4,), True, seed=7), _train(fast, (4,), True, seed=7)
+    _assert_alike(eager, fast, runs_e, runs_f)
+
+
+@pytest.mark.slow
+def test_no_recompilation_across_phases_of_other_lengths():
+    global _ROLES
+    _ROLES = _roles((QUALITY, DIVERSITY))
+    fast = _learner("compile")
+    _train(fast, (2,), True)
+    graphs = fast.runner.graphs
+    assert graphs == 2
+    _train(fast, (1, 7, 3, 12), True, seed=20)
+    assert fast.runner.graphs == graphs  # no compile after the warm-up
+    # A change the warm-up did not see is refused loudly, not compiled in the middle of a run.
+    fast.set_generation(init_actor_params(4, OBS, ACT, HIDDEN, _gen(0)), _ROLES)
+    with pytest.raises(RuntimeError, match="recompiled after warm-up|not compiled"):
+        fast.update(*_phase(2, 0, per_actor=False))  # a shared batch: another graph
+
+
+@pytest.mark.slow
+def test_auto_compiles_where_a_compiler_is_and_does_not_fall_back_silently():
+    """On this machine (gcc, a supported torch) "auto" must be the compiled step: if it fell
+    back to eager without a reason, the learner would be silently slower."""
+    global _ROLES
+    _ROLES = _roles((QUALITY, DIVERSITY))
+    assert step.compile_unavailable() is None
+    fast = _learner("auto")
+    _train(fast, (2,), True)
+    assert fast.backend == "compile" and fast.runner.fallback_reason is None
+    assert fast.runner.graphs == 2
+
+
+_FALLBACK = """
+import numpy as np
+from qdray.td3 import PopulationLearner, TD3Config, init_actor_params
+import torch
+config = TD3Config(actor_hidden=(4,), critic_hidden=(4,), batch_size=4)
+learner = PopulationLearner(config, 2, 2, 2, (0, 1), 0, backend="{backend}")
+learner.set_generation(init_actor_params(2, 2, 2, (4,), torch.Generator()), np.array([0, 1]))
+learner.update(*[np.zeros((1, 2, 4, 2), np.float32)] * 2, *[np.zeros((1, 2, 4), np.float32)] * 2,
+               np.zeros((1, 2, 4, 2), np.float32), np.zeros((1, 2, 4), bool))
+print("backend", learner.backend, learner.runner.fallback_reason is not None)
+"""
+
+
+@pytest.mark.parametrize("backend", ["auto", "compile"])
+def test_without_a_cxx_compiler_auto_falls_back_with_one_line(backend):
+    env = {**os.environ, "CXX": "/nonexistent/g++", "PYTHONPATH": str(ROOT)}
+    done = subprocess.run(
+        [sys.executable, "-c", _FALLBACK.format(backend=backend)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    if backend == "auto":
+        assert done.returncode == 0, done.stderr
+        assert "backend eager True" in done.stdout
+        lines = [line for line in done.stderr.splitlines() if line.startswith("qdray:")]
+        assert lines == [
+            "qdray: the learner runs eagerly: no C++ compiler for torch.compile "
+            "(looked for (None, '/nonexistent/g++'); set CXX)"
+        ]
+    else:  # named outright, it does not fall back
+        assert done.returncode != 0
+        assert "learner backend 'compile': no C++ compiler" in done.stderr
+
+
+def test_unknown_backend_is_refused():
+    with pytest.raises(ValueError, match="learner backend"):
+        _learner("fast")
+    with pytest.raises(ValueError, match="needs a CUDA device"):
+        _learner("cuda_graph")
