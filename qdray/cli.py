@@ -142,11 +142,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             baseline=not args.no_baseline,
             device=args.device,
             keep_freed_memory=not args.malloc_defaults,
+            backend=args.learner_backend,
+            against=args.against,
+            threads=args.threads,
         )
-    elif args.what == "optimiser":
-        from qdray.bench.learner import bench_optimiser
-
-        result = bench_optimiser(rounds=args.repeats or 7)
     elif args.what == "ray":
         from qdray.bench.overhead import bench_ray
 
@@ -258,14 +257,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser(
         "bench",
-        help="benchmarks: learner (against SB3), optimiser (the fused Adam step against torch's "
-        "public Adams), ray (overhead), rollout (ANT-MAZE against raw MuJoCo), workers (rollout "
+        help="benchmarks: learner (compiled, eager, an earlier commit's and SB3's TD3), ray "
+        "(overhead), rollout (ANT-MAZE against raw MuJoCo), workers (rollout "
         "scaling), iteration (ANT-MAZE cost split and budget projection), nodes (a run on two "
         "Ray nodes against one)",
     )
     bench.add_argument(
         "what",
-        choices=["learner", "optimiser", "ray", "rollout", "workers", "iteration", "nodes"],
+        choices=["learner", "ray", "rollout", "workers", "iteration", "nodes"],
     )
     bench.add_argument("--steps", type=int, default=200, help="gradient steps measured")
     bench.add_argument("--no-baseline", action="store_true", help="skip Stable-Baselines3")
@@ -279,6 +278,22 @@ def build_parser() -> argparse.ArgumentParser:
         "--device", default="cpu", help="device of qdray's learner in `bench learner` (cuda)"
     )
     bench.add_argument(
+        "--learner-backend",
+        default="auto",
+        help="`bench learner`: how qdray's step runs (runtime.learner_backend: auto, eager, "
+        "compile, cuda_graph); the eager step is timed beside it",
+    )
+    bench.add_argument(
+        "--against",
+        default=None,
+        metavar="COMMIT",
+        help="`bench learner`: also time the learner of qdray/td3.py at this git commit, "
+        "in the same rounds (e.g. the learner before the compiled step)",
+    )
+    bench.add_argument(
+        "--threads", type=int, default=1, help="`bench learner`: torch threads (default 1)"
+    )
+    bench.add_argument(
         "--max-env-steps",
         type=int,
         default=None,
@@ -290,8 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--repeats",
         type=int,
         default=None,
-        help="timed repeats: of rollout and workers (best reported, default 2), of optimiser "
-        "(interleaved rounds, median reported, default 7)",
+        help="timed repeats: of rollout and workers (best reported, default 2)",
     )
     bench.add_argument(
         "--workers", type=int, default=2, help="policy workers of `iteration` and `nodes`"

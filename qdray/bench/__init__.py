@@ -1,7 +1,7 @@
 """qdray's benchmarks, behind ``qdray bench <what>``.
 
-- :mod:`~qdray.bench.learner`: the population learner against Stable-Baselines3 (``learner``),
-  its optimiser step against torch's public Adams (``optimiser``), and batched inference
+- :mod:`~qdray.bench.learner`: the population learner's step, compiled and eager, against an
+  earlier commit's learner and Stable-Baselines3 (``learner``), and batched inference
   (:func:`~qdray.bench.learner.bench_actors`);
 - :mod:`~qdray.bench.overhead`: one run in process and on Ray (``ray``);
 - :mod:`~qdray.bench.rollout`: ANT-MAZE rollouts against raw MuJoCo (``rollout``);
@@ -28,7 +28,6 @@ _WHERE = {
     "bench_iteration": "cluster",
     "bench_nodes": "cluster",
     "bench_learner": "learner",
-    "bench_optimiser": "learner",
     "bench_ray": "overhead",
     "bench_rollout": "rollout",
     "bench_workers": "cluster",

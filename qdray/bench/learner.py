@@ -1,8 +1,10 @@
 """Speed of the population learner and of batched inference, on one CPU thread.
 
 ``bench_learner`` times one population gradient step of :class:`qdray.td3.PopulationLearner` for
-the paper's two network shapes and, as the baseline, Stable-Baselines3's TD3 doing the same N
-actors' steps one after the other (what N independent TD3 agents would cost). ``bench_actors``
+the paper's two network shapes: its step as ``runtime.learner_backend`` runs it (compiled where
+it can be), the same step eagerly, optionally the learner of an earlier commit (``--against``),
+and, as the baseline, Stable-Baselines3's TD3 doing the same N actors' steps one after the
+other (what N independent TD3 agents would cost). ``bench_actors``
 times :meth:`qdray.td3.BatchedActors.act`, the per-env-step inference of a rollout.
 
 Timing: the clock runs over ``update`` / ``train`` calls of two gradient steps each (so each call
@@ -35,8 +37,6 @@ from qdray.td3 import (
     DIVERSITY,
     QUALITY,
     BatchedActors,
-    PopulationLearner,
-    TD3Config,
     init_actor_params,
 )
 
@@ -144,15 +144,25 @@ def _random_batch(shape: Shape, lead: tuple[int, ...]) -> tuple[np.ndarray, ...]
     )
 
 
-def _ours_call(shape: Shape, device: str = "cpu", batch_mode: str = "per_actor") -> Callable:
-    """One ``update`` call of qdray's learner (two population gradient steps) on a fixed batch."""
-    cfg = TD3Config(
+def _ours_call(
+    shape: Shape,
+    device: str = "cpu",
+    batch_mode: str = "per_actor",
+    backend: str = "eager",
+    module=None,
+) -> Callable:
+    """One ``update`` call of a learner (two population gradient steps) on a fixed batch: qdray's
+    with ``backend``, or with ``module`` the ``PopulationLearner`` of another version of
+    ``qdray/td3.py`` (:func:`td3_at`). The call has the learner as its ``learner`` attribute."""
+    module = module or td3
+    cfg = module.TD3Config(
         actor_hidden=shape.hidden,
         critic_hidden=shape.hidden,
         batch_size=shape.batch_size,
         batch_mode=batch_mode,
     )
-    learner = PopulationLearner(
+    options = {"backend": backend} if module is td3 else {}
+    learner = module.PopulationLearner(
         cfg,
         shape.obs_dim,
         shape.action_dim,
@@ -160,6 +170,7 @@ def _ours_call(shape: Shape, device: str = "cpu", batch_mode: str = "per_actor")
         (QUALITY, DIVERSITY),
         seed=0,
         device=device,
+        **options,
     )
     params = _init_params(shape)
     roles = np.repeat([QUALITY, DIVERSITY], shape.n_actors // 2)
@@ -167,7 +178,41 @@ def _ours_call(shape: Shape, device: str = "cpu", batch_mode: str = "per_actor")
     g, b = _STEPS_PER_CALL, shape.batch_size
     # One batch per actor and step (Algorithm 2), or one a step shared by all.
     batch = _random_batch(shape, (g, shape.n_actors, b) if batch_mode == "per_actor" else (g, b))
-    return lambda: learner.update(*batch)
+
+    def call() -> dict:
+        return learner.update(*batch)
+
+    call.learner = learner
+    return call
+
+
+def td3_at(commit: str):
+    """``qdray/td3.py`` as it was at ``commit`` (``git show``), imported as a module of its own:
+    the learner of an earlier version, timed beside today's in one process (``--against``)."""
+    import importlib.util
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    source = subprocess.run(
+        ["git", "show", f"{commit}:qdray/td3.py"],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    if source.returncode != 0:
+        raise ValueError(f"--against {commit}: {source.stderr.strip() or 'git show failed'}")
+    name = f"qdray_td3_{commit[:12]}"
+    path = Path(tempfile.mkdtemp(prefix="qdray-td3-")) / f"{name}.py"
+    path.write_text(source.stdout)
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
 
 
 def _sb3_call(shape: Shape) -> Callable:
@@ -241,13 +286,17 @@ def _sb3_available() -> bool:
     return True
 
 
-def _one_thread(run: Callable[[], dict]) -> dict:
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+def _threads(run: Callable[[], dict], threads: int = 1) -> dict:
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
     try:
         return run()
     finally:
-        torch.set_num_threads(threads)
+        torch.set_num_threads(before)
+
+
+def _one_thread(run: Callable[[], dict]) -> dict:
+    return _threads(run, 1)
 
 
 def bench_learner(
@@ -257,30 +306,42 @@ def bench_learner(
     device: str = "cpu",
     rounds: int = 5,
     keep_freed_memory: bool = True,
+    backend: str = "auto",
+    against: str | None = None,
+    threads: int = 1,
 ) -> dict:
-    """Median ms per population gradient step (QD-TD3, roles half/half), one CPU thread.
+    """Median ms per population gradient step (QD-TD3, roles half/half), on ``threads`` CPU
+    threads (one by default).
 
     Args:
         device: where qdray's learner runs (``"cuda"`` on a GPU machine; each call's returned
             losses synchronise it, so the clock sees the GPU's work). SB3 stays on the CPU.
         steps: timed gradient steps per shape and learner (in calls of two steps).
-        warmup: untimed gradient steps before the clock starts.
+        warmup: untimed gradient steps before the clock starts (the compiled step's compile
+            falls in them; its time is ``compile_s``).
         baseline: also time SB3's TD3 (if stable_baselines3 is installed).
-        rounds: the timed calls are split into this many rounds, each timing qdray's learner in
-            both batch modes and SB3 in turn (:func:`_interleaved_ms_per_step`).
+        rounds: the timed calls are split into this many rounds, each timing every learner in
+            turn (:func:`_interleaved_ms_per_step`).
         keep_freed_memory: set this process's malloc as a run's learner has it
             (:func:`qdray.memory.keep_freed_memory`, ``runtime.keep_freed_memory``); SB3, timed in
             the same process, runs under the same settings. False leaves glibc's defaults (the
             settings cannot be undone within a process: compare in two processes).
+        backend: how qdray's step runs (``runtime.learner_backend``); the eager step is timed
+            beside it when it is another.
+        against: a git commit: its ``qdray/td3.py`` learner is timed beside today's (per-actor
+            batches), e.g. the learner before the compiled step.
+        threads: torch's intra-op threads for every learner (SB3's too).
 
     Both batch modes are timed: ``per_actor`` (Algorithm 2, the default: each actor its own
     batch, like N independent SB3 agents each sampling its own) and ``shared`` (one batch a
     step for the whole population, the knob).
 
     Returns:
-        ``{"point_maze": {...}, "ant_maze": {...}}`` with ``ms_per_step`` (per-actor batches),
-        ``ms_per_step_shared``, the shape, ``keep_freed_memory`` (whether the malloc settings
-        were in force), and, with the baseline, ``sb3_ms_per_step`` (one SB3
+        ``{"point_maze": {...}, "ant_maze": {...}}`` with ``ms_per_step`` (per-actor batches,
+        ``backend``, resolved: ``backend``), ``ms_per_step_shared``, ``compile_s``;
+        ``ms_per_step_eager`` and ``speedup_vs_eager`` where the backend is not eager;
+        ``ms_per_step_against``, ``speedup_vs_against`` and ``against`` with a commit; the shape,
+        ``threads``, ``keep_freed_memory``; with the baseline ``sb3_ms_per_step`` (one SB3
         agent), ``sb3_population_ms_per_step`` (N × that: the N actors' TD3 steps one after
         the other), ``speedup`` (= sb3_population / ours, per-actor batches) and
         ``speedup_shared``. The work (module docstring): ``gflop_per_step``,
@@ -291,28 +352,44 @@ def bench_learner(
     """
 
     malloc_kept = keep_freed_memory and memory.keep_freed_memory()
+    old = td3_at(against) if against else None
 
     def run() -> dict:
         results = {}
         for name, shape in SHAPES.items():
             calls = {
-                "per_actor": _ours_call(shape, device, "per_actor"),
-                "shared": _ours_call(shape, device, "shared"),
+                "per_actor": _ours_call(shape, device, "per_actor", backend),
+                "shared": _ours_call(shape, device, "shared", backend),
             }
+            resolved = calls["per_actor"].learner.backend
+            if resolved != "eager":
+                calls["eager"] = _ours_call(shape, device, "per_actor", "eager")
+            if old is not None:
+                calls["against"] = _ours_call(shape, device, "per_actor", module=old)
             with_sb3 = baseline and _sb3_available()
             if with_sb3:
                 calls["sb3"] = _sb3_call(shape)
             ms = _interleaved_ms_per_step(calls, steps, warmup, rounds)
-            gflop = {k: _matmul_gflop(call) / _STEPS_PER_CALL for k, call in calls.items()}
+            # The work, counted on the eager step (a compiled step's products are the same).
+            counted = {"per_actor": _ours_call(shape, "cpu", "per_actor", "eager")}
+            counted["shared"] = _ours_call(shape, "cpu", "shared", "eager")
+            if with_sb3:
+                counted["sb3"] = calls["sb3"]
+            gflop = {k: _matmul_gflop(call) / _STEPS_PER_CALL for k, call in counted.items()}
             ours, shared, sgemm = ms["per_actor"], ms["shared"], _sgemm_gflops(shape)
+            runner = calls["per_actor"].learner.runner
             row = {
+                "backend": resolved,
                 "ms_per_step": ours,
                 "ms_per_step_shared": shared,
+                "compile_s": runner.compile_seconds
+                + calls["shared"].learner.runner.compile_seconds,
                 "gflop_per_step": gflop["per_actor"],
                 "gflop_per_step_shared": gflop["shared"],
                 "gflops": gflop["per_actor"] / ours * 1e3,
                 "sgemm_gflops": sgemm,
                 "device": device,
+                "threads": threads,
                 "n_actors": shape.n_actors,
                 "obs_dim": shape.obs_dim,
                 "action_dim": shape.action_dim,
@@ -320,6 +397,13 @@ def bench_learner(
                 "batch_size": shape.batch_size,
                 "keep_freed_memory": malloc_kept,
             }
+            if "eager" in ms:
+                row["ms_per_step_eager"] = ms["eager"]
+                row["speedup_vs_eager"] = ms["eager"] / ours
+            if "against" in ms:
+                row["against"] = against
+                row["ms_per_step_against"] = ms["against"]
+                row["speedup_vs_against"] = ms["against"] / ours
             if with_sb3:
                 sb3, sb3_gflop = ms["sb3"], gflop["sb3"]
                 row["sb3_ms_per_step"] = sb3
@@ -333,7 +417,7 @@ def bench_learner(
             results[name] = row
         return results
 
-    return _one_thread(run)
+    return _threads(run, threads)
 
 
 def bench_actors(calls: int = 2000, warmup: int = 200) -> dict:
@@ -352,79 +436,6 @@ def bench_actors(calls: int = 2000, warmup: int = 200) -> dict:
             obs = obs.astype(np.float32)
             seconds = _median_seconds(lambda a=actors, o=obs: a.act(o), calls, warmup)
             results[name] = {"us_per_call": 1e6 * seconds, "n_actors": shape.n_actors}
-        return results
-
-    return _one_thread(run)
-
-
-class _SteppedAdam(torch.optim.Adam):
-    """torch's fused Adam stepped through ``Optimizer.step``: the learner calls the kernel directly
-    only for a plain ``torch.optim.Adam`` (``td3._adam_step``)."""
-
-
-#: The optimisers ``bench_optimiser`` compares: torch's fused Adam with its kernel called directly
-#: (qdray's), the same through ``Optimizer.step``, the multi-tensor ``foreach`` one and the
-#: one-tensor-at-a-time loop, each on a network's flat buffer (``td3._FlatParams``).
-OPTIMISERS = {
-    "adam_fused": lambda params, lr: torch.optim.Adam([params.flat], lr=lr, fused=True),
-    "adam_fused_step": lambda params, lr: _SteppedAdam([params.flat], lr=lr, fused=True),
-    "adam_foreach": lambda params, lr: torch.optim.Adam([params.flat], lr=lr, foreach=True),
-    "adam_for_loop": lambda params, lr: torch.optim.Adam([params.flat], lr=lr, foreach=False),
-}
-
-
-def _learner_with(shape: Shape, make_optimiser) -> tuple[PopulationLearner, tuple]:
-    """A learner of ``shape`` whose Adams ``make_optimiser`` builds, and a batch of two steps."""
-    default = td3._adam
-    td3._adam = make_optimiser
-    try:
-        cfg = TD3Config(
-            actor_hidden=shape.hidden, critic_hidden=shape.hidden, batch_size=shape.batch_size
-        )
-        learner = PopulationLearner(
-            cfg, shape.obs_dim, shape.action_dim, shape.n_actors, (QUALITY, DIVERSITY), seed=0
-        )
-        # The actors' optimiser is built with each generation.
-        roles = np.repeat([QUALITY, DIVERSITY], shape.n_actors // 2)
-        learner.set_generation(_init_params(shape), roles)
-    finally:
-        td3._adam = default
-    batch = _random_batch(shape, (_STEPS_PER_CALL, shape.n_actors, shape.batch_size))
-    return learner, batch
-
-
-def bench_optimiser(rounds: int = 7, calls: dict[str, int] | None = None) -> dict:
-    """ms per population gradient step (per-actor batches, one thread) with each of
-    :data:`OPTIMISERS`, the optimisers interleaved round by round so that a busy machine slows
-    all of them alike; the median round, and its ratio to qdray's optimiser (``adam_fused``).
-
-    Args:
-        rounds: timed rounds; each times every optimiser once.
-        calls: update calls (of two steps) per round and shape; default 150 on POINT-MAZE, 15 on
-            ANT-MAZE.
-    """
-    calls = {"point_maze": 150, "ant_maze": 15, **(calls or {})}
-
-    def run() -> dict:
-        results = {}
-        for name, shape in SHAPES.items():
-            learners = {k: _learner_with(shape, make) for k, make in OPTIMISERS.items()}
-            times: dict[str, list[float]] = {k: [] for k in OPTIMISERS}
-            for learner, batch in learners.values():
-                for _ in range(3):
-                    learner.update(*batch)
-            for _ in range(rounds):
-                for k, (learner, batch) in learners.items():
-                    start = time.perf_counter()
-                    for _ in range(calls[name]):
-                        learner.update(*batch)
-                    seconds = time.perf_counter() - start
-                    times[k].append(1e3 * seconds / calls[name] / _STEPS_PER_CALL)
-            medians = {k: statistics.median(v) for k, v in times.items()}
-            base = medians["adam_fused"]
-            results[name] = {
-                k: {"ms_per_step": m, "ratio_to_qdray": m / base} for k, m in medians.items()
-            }
         return results
 
     return _one_thread(run)

@@ -1,67 +1,26 @@
-"""The optimiser benchmark runs every optimiser on both shapes, its optimisers are the ones
-it names, and the learner benchmark counts the learner's matrix work as TD3's (the times
-themselves are not asserted)."""
+"""The learner benchmark counts the learner's matrix work as TD3's, reports every learner it
+times, and loads an earlier commit's learner to time beside today's (the times themselves are
+not asserted)."""
 
 import sys
 
 import numpy as np
 import pytest
-import torch
 
 from qdray import td3
 from qdray.bench import learner as learner_bench
-from qdray.bench.learner import (
-    OPTIMISERS,
-    SHAPES,
-    Shape,
-    _learner_with,
-    _matmul_gflop,
-    _ours_call,
-    bench_optimiser,
-)
+from qdray.bench.learner import Shape, _matmul_gflop, _ours_call
 
 
-def test_bench_optimiser_reports_every_optimiser_for_both_shapes():
-    result = bench_optimiser(rounds=1, calls={"point_maze": 2, "ant_maze": 1})
-    assert set(result) == set(SHAPES)
-    for row in result.values():
-        assert set(row) == set(OPTIMISERS)
-        assert row["adam_fused"]["ratio_to_qdray"] == 1.0
-
-
-def test_each_benchmarked_learner_steps_with_its_own_optimiser():
-    shape = SHAPES["point_maze"]
-    settings = {}
-    for name, make in OPTIMISERS.items():
-        learner, batch = _learner_with(shape, make)
-        optimisers = [v for v in vars(learner).values() if isinstance(v, torch.optim.Optimizer)]
-        assert len(optimisers) == 2, "the critics' and the actors' optimisers"
-        settings[name] = {(o.defaults["fused"], o.defaults["foreach"]) for o in optimisers}
-        learner.update(*batch)
-        assert np.isfinite(learner.actor_params()).all()
-    assert settings == {
-        "adam_fused": {(True, None)},
-        "adam_fused_step": {(True, None)},
-        "adam_foreach": {(None, True)},
-        "adam_for_loop": {(None, False)},
-    }
-    assert td3._adam not in OPTIMISERS.values()  # the learner's own is put back
-
-
-def test_the_direct_kernel_call_and_optimizer_step_train_the_learner_identically():
-    shape = SHAPES["point_maze"]
-    (direct, batch), (stepped, _) = (
-        _learner_with(shape, OPTIMISERS[k]) for k in ("adam_fused", "adam_fused_step")
-    )
-    for _ in range(3):
-        direct.update(*batch)
-        stepped.update(*batch)
-    assert np.array_equal(direct.actor_params(), stepped.actor_params())
-    critics = direct.state_dict()["critic"], stepped.state_dict()["critic"]
-    assert all(torch.equal(x, y) for x, y in zip(*critics, strict=True))
-    assert not np.array_equal(
-        direct.actor_params(), _learner_with(shape, OPTIMISERS["adam_fused"])[0].actor_params()
-    )
+def test_td3_at_loads_an_earlier_learner_that_trains():
+    # The learner before the formulas of qdray/step.py (autograd, torch's Adam objects).
+    old = learner_bench.td3_at("9a7dca4")
+    assert old is not td3 and hasattr(old, "_ValueHead")
+    call = _ours_call(Shape(4, 3, 2, (5, 7), batch_size=11), module=old)
+    losses = call()
+    assert np.isfinite(list(losses.values())).all()
+    with pytest.raises(ValueError, match="--against nosuchcommit"):
+        learner_bench.td3_at("nosuchcommit")
 
 
 def _td3_multiply_adds(n, o, a, h1, h2, batch):
@@ -96,8 +55,12 @@ def test_bench_counts_the_learners_matrix_work_as_td3_by_hand():
 
 def test_bench_learner_reports_both_batch_modes_and_the_work(monkeypatch):
     monkeypatch.setattr(learner_bench, "SHAPES", {"tiny": Shape(4, 3, 2, (5, 7), batch_size=11)})
-    row = learner_bench.bench_learner(steps=4, warmup=2, baseline=False, rounds=2)["tiny"]
+    row = learner_bench.bench_learner(
+        steps=4, warmup=2, baseline=False, rounds=2, backend="eager", against="9a7dca4"
+    )["tiny"]
     assert row["ms_per_step"] > 0 and row["ms_per_step_shared"] > 0
+    assert row["backend"] == "eager" and "ms_per_step_eager" not in row  # eager is the one timed
+    assert row["ms_per_step_against"] > 0 and row["against"] == "9a7dca4"
     assert row["gflop_per_step"] * 1e9 == pytest.approx(2 * _td3_multiply_adds(4, 3, 2, 5, 7, 11))
     assert row["sgemm_gflops"] > 0 and "speedup" not in row  # no baseline asked for
     # Timed under the learner's malloc settings, as a run's learner is (glibc on Linux).
