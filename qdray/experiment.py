@@ -36,22 +36,36 @@ def format_duration(seconds: float) -> str:
 
 
 class Progress:
-    """One line per iteration, at most one a second (always the first and the last)."""
+    """One line per iteration, at most one a second (always the first and the last).
 
-    def __init__(self, total_steps: int, stream=None, every_s: float = 1.0):
+    The speed and the time left count the steps played since the line-writer was made, from
+    ``start_steps`` (a resumed run's steps before the resume were played by another process).
+    """
+
+    def __init__(
+        self,
+        total_steps: int,
+        stream=None,
+        every_s: float = 1.0,
+        start_steps: int = 0,
+        clock=time.perf_counter,
+    ):
         self.total = total_steps
         self.stream = stream
         self.every_s = every_s
-        self.t0 = time.perf_counter()
+        self.start_steps = start_steps
+        self.clock = clock
+        self.t0 = clock()
         self.last = -float("inf")
 
     def __call__(self, report, force: bool = False) -> None:
-        now = time.perf_counter()
+        now = self.clock()
         if not force and now - self.last < self.every_s and report.env_steps < self.total:
             return
         self.last = now
         elapsed = now - self.t0
-        speed = report.env_steps / elapsed if elapsed > 0 else 0.0
+        played = report.env_steps - self.start_steps
+        speed = played / elapsed if elapsed > 0 else 0.0
         left = (self.total - report.env_steps) / speed if speed > 0 else float("nan")
         m = report.metrics
         # The paper's score (minus the final distance to the goal) where the env has a goal.
@@ -230,12 +244,15 @@ def _train_and_record(
     from qdray.loop import QDRL, PartDied, train
 
     run_id = tracker.run_id if tracker else None
-    progress = None if options.quiet else Progress(cfg.qdrl.max_env_steps)
     t0 = time.perf_counter()
     wall_before = resume["wall_s"] if resume else 0.0
     algo = QDRL(cfg, parts)
     if resume:
         algo.load_state_dict(resume["state"])
+    # Speed and time left from this process's own steps: a resumed run's earlier steps are not.
+    progress = (
+        None if options.quiet else Progress(cfg.qdrl.max_env_steps, start_steps=algo.env_steps)
+    )
 
     def checkpoint() -> Path:
         return save_checkpoint(

@@ -1,10 +1,13 @@
 """Running an experiment from Python, as the README shows it, and resuming by run id."""
 
+import io
+
 import pytest
 from conftest import SMOKE, mlflow_client
 
 from qdray.config import ConfigError, load_config
-from qdray.experiment import RunOptions, load_resume, run_experiment
+from qdray.experiment import Progress, RunOptions, load_resume, run_experiment
+from qdray.loop import IterationReport
 from qdray.tracking import TrackingError
 
 
@@ -33,3 +36,44 @@ def test_resume_tells_an_unknown_run_id_from_an_unreachable_store(workdir, monke
     monkeypatch.setenv("MLFLOW_HTTP_REQUEST_TIMEOUT", "5")
     with pytest.raises(TrackingError, match="127.0.0.1:9"):
         load_resume("0123456789abcdef0123456789abcdef", tracking_uri="http://127.0.0.1:9")
+
+
+def _progress_line(start_steps: int, steps: int, elapsed: float, total: int = 200_000) -> str:
+    now = [0.0]
+    out = io.StringIO()
+    progress = Progress(total, out, start_steps=start_steps, clock=lambda: now[0])
+    now[0] = elapsed
+    metrics = {"return/best_so_far": -30.0, "archive/size": 100.0}
+    progress(IterationReport(7, steps, 0, metrics))
+    return out.getvalue()
+
+
+def test_progress_counts_only_the_steps_this_process_played():
+    # A run resumed at 178,376 steps that played 125 steps/s for 1 s: the steps before the
+    # resume were another process's, and the time left is at this process's speed.
+    line = _progress_line(start_steps=178_376, steps=178_501, elapsed=1.0)
+    assert "125 steps/s" in line and "left 2m51s" in line  # 21,499 steps at 125 a second
+    assert "178,501/200,000" in line
+    # A fresh run counts all its steps.
+    assert "4000 steps/s" in _progress_line(start_steps=0, steps=8_000, elapsed=2.0)
+
+
+def test_a_resumed_runs_progress_starts_from_its_checkpoints_steps(workdir_with_store, monkeypatch):
+    import qdray.experiment
+
+    made = []
+
+    class Recorded(Progress):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+
+    monkeypatch.setattr(qdray.experiment, "Progress", Recorded)
+    cfg = load_config(SMOKE, ["runtime.backend=local", "qdrl.max_env_steps=800"], seed=2)
+    first = run_experiment(cfg, RunOptions())
+    cfg.qdrl.max_env_steps = 1_600
+    _, resume = load_resume(first["mlflow_run_id"])
+    resumed = run_experiment(cfg, RunOptions(), resume)
+    assert resumed["env_steps"] >= 1_600
+    # The fresh run counts from 0, the resumed one from its checkpoint's steps.
+    assert [p.start_steps for p in made] == [0, first["env_steps"]]
