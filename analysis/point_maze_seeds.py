@@ -41,25 +41,50 @@ def load(directory: Path) -> dict[str, list[dict]]:
     return runs
 
 
+#: The footnote of a goal step from a summary written before the two goal counts: its
+#: ``goal_reached_at`` counted any episode that fed the buffer.
+ANY_EPISODE = (
+    "† an older summary, whose goal step counted any episode, noisy exploration episodes "
+    "included (a policy's only where the archive scores the noisy episode, "
+    'rollout.archive_episode = "noisy")'
+)
+
+
+def goal_at(summary: dict) -> str:
+    """The env steps at which a policy first reached the goal (an archive episode ended in it),
+    as a table cell; ``never``; a step with † where the summary is older and counted any episode
+    (its never is a policy's never too)."""
+    at = summary.get("goal_reached_at")
+    if at is None:
+        return "never"
+    return f"{at:,}" if "exploration_goal_reached_at" in summary else f"{at:,} †"
+
+
 def table(runs: dict[str, list[dict]]) -> str:
     lines = [
-        "| variant | seeds | goal reached | env steps to the goal, per seed "
+        "| variant | seeds | a policy at the goal | env steps to a policy at the goal, per seed "
         "| best return, mean ± std | paper (Table 1) | wall s per run, per seed |",
         "|---|---|---|---|---|---|---|",
     ]
+    cells = []
     for variant in VARIANTS:
         rs = sorted(runs.get(variant, []), key=lambda r: r["seed"])
         if not rs:
             continue
         reached = [r["goal_reached_at"] for r in rs]
         best = np.array([r["best_return"] for r in rs])
+        goals = [goal_at(r) for r in rs]
+        cells += goals
+        older = " †" if any(g.endswith("†") for g in goals) else ""
         lines.append(
-            f"| {variant} | {len(rs)} | {sum(x is not None for x in reached)}/{len(rs)} | "
-            + ", ".join(f"{x:,}" if x is not None else "never" for x in reached)
+            f"| {variant} | {len(rs)} | {sum(x is not None for x in reached)}/{len(rs)}{older} | "
+            + ", ".join(goals)
             + f" | {best.mean():.1f} ± {best.std():.1f} | {paper(variant)} | "
             + ", ".join(f"{r['wall_s']:.0f}" for r in rs)
             + " |"
         )
+    if any(c.endswith("†") for c in cells):
+        lines += ["", ANY_EPISODE]
     return "\n".join(lines)
 
 
@@ -165,7 +190,8 @@ def critic_fit(directory: Path, samples: int = 20_000) -> str:
     angles = np.arange(8) * np.pi / 4
     moves = np.stack([np.cos(angles), np.sin(angles)], 1)
     lines = [
-        "| run | best return | goal at | left half: best move right | left half: best Q < 0 "
+        "| run | best return | a policy at the goal at | left half: best move right "
+        "| left half: best Q < 0 "
         "| best Q over the corridor | rewards: median, 90th, 99th percentile, max |",
         "|---|---|---|---|---|---|---|",
     ]
@@ -190,15 +216,15 @@ def critic_fit(directory: Path, samples: int = 20_000) -> str:
             raise SystemExit(f"{path}: --critic-fit scores 'archive' and 'buffer' references only")
         drawn = outcomes[rng.choice(len(outcomes), min(samples, len(outcomes)), replace=False)]
         r = diversity_reward(novelty(drawn, reference, cfg.archive.k).astype(np.float32), cfg.qdrl)
-        goal = summary["goal_reached_at"]
         lines.append(
-            f"| {path.stem} | {summary['best_return']:.1f} | "
-            + (f"{goal:,}" if goal is not None else "never")
+            f"| {path.stem} | {summary['best_return']:.1f} | {goal_at(summary)}"
             + f" | {100 * right[left].mean():.0f}% | {100 * (best_q[left] < 0).mean():.0f}% | "
             f"{best_q.min():.1f} to {best_q.max():.1f} | "
             + ", ".join(f"{v:.1f}" for v in np.percentile(r, [50, 90, 99, 100]))
             + " |"
         )
+    if any("†" in line for line in lines):
+        lines += ["", ANY_EPISODE]
     return "\n".join(lines)
 
 

@@ -216,7 +216,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--stop-at-goal",
         action="store_true",
-        help="end the run at the first episode that reaches the goal (to measure steps to goal)",
+        help="end the run when a policy reaches the goal (an archive episode ends in it; to "
+        "measure steps to goal)",
     )
     run.add_argument("--out", metavar="DIR", help="also write archive.csv and coverage.png here")
     run.set_defaults(func=_cmd_run)

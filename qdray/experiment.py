@@ -168,7 +168,7 @@ class RunOptions:
     summary_path: Path | None = None  # also write the summary as JSON here
     quiet: bool = False  # no progress lines
     output_dir: Path | None = None  # also write archive.csv and coverage.png here
-    stop_at_goal: bool = False  # end at the first episode that reaches the goal
+    stop_at_goal: bool = False  # end when a policy reaches the goal (goal_reached_at)
     address: str | None = None  # Ray cluster to join (else RAY_ADDRESS, else embedded)
     tags: dict[str, str] | None = None  # more MLflow tags of the run (a sweep's)
     on_report: Any = None  # also called with every iteration's report
@@ -314,7 +314,10 @@ def _train_and_record(
     summary = {
         "env_steps": algo.env_steps,
         "best_return": algo.best_return,
+        # A policy's: the first env step at which an archive episode ended in the goal.
         "goal_reached_at": algo.goal_reached_at,
+        # Exploration's: the first at which any episode of the buffer did, noisy ones included.
+        "exploration_goal_reached_at": algo.exploration_goal_reached_at,
         # Where the env has a goal (a resumed run that plays no more iterations has no
         # last_scores of its own, but its best score is in its counters).
         "best_score": algo.best_score if algo.env_info.goal is not None else None,

@@ -10,6 +10,7 @@ the Ray runtime (``qdray.distributed.RayParts``) in Ray actors.
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -563,7 +564,12 @@ class QDRL:
         self.gradient_steps = 0
         self.last_eval_steps = 0
         self.best_return = -np.inf
+        # The first env step at which a policy reached the goal: an archive (scored) episode
+        # ended in it. With rollout.archive_episode = "noiseless" that is the noiseless episode.
         self.goal_reached_at: int | None = None
+        # Exploration's: the first env step at which any episode that fed the replay buffer
+        # (noisy ones included) ended in the goal; noise alone may have carried it there.
+        self.exploration_goal_reached_at: int | None = None
         self.best_score = -np.inf
         self.threshold_reached_at: int | None = None
         self.last_scores: np.ndarray | None = None
@@ -623,8 +629,10 @@ class QDRL:
         # episodes that fill the buffer are exploration, not what the population can do (so
         # EpisodeStats carries no returns of theirs).
         self.best_return = max(self.best_return, float(stats.scored_returns.max()))
-        if self.goal_reached_at is None and stats.reached_goal.any():
+        if self.goal_reached_at is None and stats.scored_reached_goal.any():
             self.goal_reached_at = self.env_steps
+        if self.exploration_goal_reached_at is None and stats.reached_goal.any():
+            self.exploration_goal_reached_at = self.env_steps
         self.last_scores = self.scores(stats.scored_final_outcomes)
         if self.last_scores is not None:
             self.best_score = max(self.best_score, float(self.last_scores.max()))
@@ -693,6 +701,7 @@ class QDRL:
         "last_eval_steps",
         "best_return",
         "goal_reached_at",
+        "exploration_goal_reached_at",
         "best_score",
         "threshold_reached_at",
     )
@@ -721,11 +730,32 @@ class QDRL:
                 f"the checkpoint has {len(state['evaluators'])} policy workers, this run "
                 f"{p.n_evaluators}: resume with the same runtime.workers"
             )
-        for k, v in state["counters"].items():
+        counters = dict(state["counters"])
+        if "exploration_goal_reached_at" not in counters:
+            counters.update(self._goal_counters_of_old(counters["goal_reached_at"]))
+        for k, v in counters.items():
             setattr(self, k, v)
         g = state["generation"]
         self.generation = Generation(g["params"], g["roles"], g["parents"])
         p.get(p.load_state_dict(state))
+
+    def _goal_counters_of_old(self, any_episode_at: int | None) -> dict[str, int | None]:
+        """The goal counters of a checkpoint from before they were two, whose
+        ``goal_reached_at`` counted any episode that fed the buffer. With the noisy episode
+        scored the two are the same; with a noiseless archive episode the step a policy reached
+        the goal was not kept: it is counted from the resume on, and the run says so."""
+        if self.cfg.rollout.archive_episode == "noisy" or any_episode_at is None:
+            return {
+                "goal_reached_at": any_episode_at,
+                "exploration_goal_reached_at": any_episode_at,
+            }
+        print(
+            "qdray: this checkpoint's goal step counted any episode, noisy ones included "
+            f"({any_episode_at:,} env steps): kept as exploration_goal_reached_at; a policy's "
+            "first goal is counted from the resume on",
+            file=sys.stderr,
+        )
+        return {"goal_reached_at": None, "exploration_goal_reached_at": any_episode_at}
 
     def generation_params(self) -> np.ndarray:
         """The current generation's parameters, fetched if they live in an actor."""

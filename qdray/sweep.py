@@ -481,6 +481,7 @@ def _summarise(client, experiment_id, sweep: Sweep, parent: str, wall_s: float) 
                 "env_steps": metrics.get("summary/env_steps"),
                 "best_return": metrics.get("summary/best_return"),
                 "goal_reached_at": metrics.get("summary/goal_reached_at"),
+                "exploration_goal_reached_at": metrics.get("summary/exploration_goal_reached_at"),
                 "wall_s": metrics.get("summary/wall_s"),
             }
         )

@@ -466,3 +466,23 @@ def test_seed_curves_of_a_run_the_store_lacks_name_the_summary(store, tmp_path):
     (tmp_path / "qd-td3-seed0.json").write_text(json.dumps(summary))
     with pytest.raises(SystemExit, match="qd-td3-seed0.json"):
         script.curves([tmp_path], tracking_uri=store)
+
+
+def test_seed_table_counts_a_policy_at_the_goal_and_marks_older_summaries():
+    script = _point_maze_seeds()
+    base = {"variant": "qd-td3", "best_return": -45.0, "wall_s": 300.0}
+    runs = {
+        "qd-td3": [
+            # Only a noisy exploration episode reached the goal: no policy did.
+            {**base, "seed": 0, "goal_reached_at": None, "exploration_goal_reached_at": 1_550},
+            {**base, "seed": 1, "goal_reached_at": 43_197, "exploration_goal_reached_at": 1_200},
+        ],
+        # An older summary: its goal step counted any episode.
+        "d-td3-pareto": [{**base, "variant": "d-td3-pareto", "seed": 0, "goal_reached_at": 900}],
+    }
+    text = script.table(runs)
+    rows = {line.split(" | ")[0].strip("| "): line for line in text.splitlines()}
+    assert "| 1/2 | never, 43,197 |" in rows["qd-td3"]
+    assert "| 1/1 † | 900 † |" in rows["d-td3-pareto"]
+    assert text.splitlines()[-1] == script.ANY_EPISODE
+    assert script.ANY_EPISODE not in script.table({"qd-td3": runs["qd-td3"]})

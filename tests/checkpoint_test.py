@@ -68,6 +68,7 @@ def test_resumed_run_matches_the_uninterrupted_one(workdir_with_store):
         "env_steps",
         "best_return",
         "goal_reached_at",
+        "exploration_goal_reached_at",
         "iterations",
         "gradient_steps",
         "archive_size",

@@ -257,6 +257,57 @@ def test_best_return_is_the_archives_episodes_not_the_noisy_ones():
     assert algo.best_return < 1e6
 
 
+def _store_with_goals(algo, scored_in_goal: bool, buffer_in_goal: bool):
+    """Evaluates the generation and stores it as if its episodes had ended (or not) in the goal:
+    the archive's episodes ``scored_in_goal``, the buffer's ``buffer_in_goal``."""
+    transitions, scored, stats = algo.evaluate(algo.generation)
+    for part in algo.parts.get(stats):
+        part.scored_reached_goal[:] = scored_in_goal
+        part.reached_goal[:] = buffer_in_goal
+    algo.store(algo.generation, transitions, scored, stats)
+    return algo.env_steps
+
+
+def test_a_policy_reaches_the_goal_when_an_archive_episode_does_not_a_noisy_one():
+    algo, _ = run("rollout.archive_episode=noiseless", steps=1_600)
+    assert algo.goal_reached_at is None and algo.exploration_goal_reached_at is None
+    # A noisy buffer episode in the goal is exploration's, not a policy's.
+    noisy_at = _store_with_goals(algo, scored_in_goal=False, buffer_in_goal=True)
+    assert algo.goal_reached_at is None and algo.exploration_goal_reached_at == noisy_at
+    # The archive's (noiseless) episode in the goal: a policy reached it; the first step stays.
+    scored_at = _store_with_goals(algo, scored_in_goal=True, buffer_in_goal=True)
+    assert algo.goal_reached_at == scored_at > noisy_at
+    assert algo.exploration_goal_reached_at == noisy_at
+    _store_with_goals(algo, scored_in_goal=True, buffer_in_goal=True)
+    assert algo.goal_reached_at == scored_at  # the first one, not the latest
+
+
+def test_with_the_noisy_episode_scored_both_goal_steps_are_the_same():
+    algo, _ = run(steps=800)
+    at = _store_with_goals(algo, scored_in_goal=True, buffer_in_goal=True)
+    assert algo.goal_reached_at == algo.exploration_goal_reached_at == at
+    # A real rollout: the scored stats are the buffer's own episodes.
+    [transitions], [scored], [stats] = algo.evaluate(algo.generation)
+    assert transitions is scored
+    np.testing.assert_array_equal(stats.reached_goal, stats.scored_reached_goal)
+
+
+@pytest.mark.parametrize("archive_episode", ["noisy", "noiseless"])
+def test_a_checkpoint_with_one_goal_step_loads_it_as_what_it_counted(archive_episode, capsys):
+    algo, _ = run(f"rollout.archive_episode={archive_episode}", steps=800)
+    state = algo.state_dict()
+    state["counters"].pop("exploration_goal_reached_at")
+    state["counters"]["goal_reached_at"] = 1_234  # counted any episode then
+    again = QDRL(algo.cfg)
+    again.load_state_dict(state)
+    assert again.exploration_goal_reached_at == 1_234
+    if archive_episode == "noisy":  # the scored episode was the buffer's: the same count
+        assert again.goal_reached_at == 1_234
+    else:  # which policy reached it was not kept: counted from here on, and the run says so
+        assert again.goal_reached_at is None
+        assert "counted any episode" in capsys.readouterr().err
+
+
 def test_train_stops_when_the_callback_says_so():
     cfg = load_config(SMOKE)
     seen = []
