@@ -7,6 +7,13 @@ TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 CONFIG ?= experiments/point_maze/qd-td3.toml
 SEED ?= 0
+# `make run`'s preset: qdray-fast (qdray's choices where the paper is silent, with half the
+# gradient steps), whose QD-TD3 on POINT-MAZE ended at 200,000 env steps with a best return of -40
+# or better (the paper: -29 ± 1) on 9 of the 10 seeds measured, in about 5-8 minutes on 2 cores.
+# PRESET=paper runs the paper's algorithm (what the config files and `make submit` run), which
+# at that budget mostly stays at the dead end (about -126; README, "Results so far"). qdray's
+# presets were measured on POINT-MAZE only.
+PRESET ?= qdray-fast
 
 .PHONY: help install run smoke test test-fast lint format bench point-maze-seeds ray-start ray-stop submit \
   submit-sweep reproduce-point-maze reproduce-point-maze-quick reproduce-ant-maze \
@@ -24,8 +31,8 @@ $(BIN)/.installed: pyproject.toml
 	$(BIN)/pip install -q -e ".[dev,analysis]"
 	touch $@
 
-run: install  ## the main job: QD-TD3 on POINT-MAZE, one seed, default budget (CONFIG=, SEED=)
-	$(BIN)/qdray run $(CONFIG) --seed $(SEED)
+run: install  ## the main job: QD-TD3 on POINT-MAZE, one seed, 200,000 steps, preset qdray-fast (PRESET=paper: the paper's algorithm; CONFIG=, SEED=)
+	$(BIN)/qdray run $(CONFIG) --seed $(SEED) --preset $(PRESET)
 
 smoke: install  ## a QD-TD3 run of a few seconds
 	$(BIN)/qdray run experiments/point_maze/smoke.toml

@@ -11,23 +11,128 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from qdray.config import PRESETS, ConfigError, describe_keys, load_config, toml_value
+from qdray.config import (
+    PRESETS,
+    ConfigError,
+    ExperimentConfig,
+    describe_keys,
+    flatten,
+    load_config,
+    preset_values,
+    to_dict,
+    toml_value,
+)
+from qdray.envs import ANT_MAZE_ID, ENVS, POINT_MAZE_ID
 from qdray.experiment import RunOptions, format_duration, load_resume, run_experiment
 from qdray.loop import PartDied
-from qdray.tracking import TrackingError
+from qdray.paper import LABELS, PAPER_TABLE1, PAPER_TABLE2
+from qdray.tracking import TrackingError, tracking_uri
+
+#: What each preset is, in the line a run starts with.
+PRESET_WORDS = {
+    "paper": "the paper's algorithm, everything as it defines it",
+    "qdray": "qdray's choices where the paper is silent",
+    "qdray-fast": "qdray's choices with half the gradient steps",
+}
 
 
-def _print_summary(summary: dict[str, Any]) -> None:
+def preset_line(cfg: ExperimentConfig) -> str:
+    """The run's first line: its preset, what that is, the keys of it that the file or --set
+    changed, and how to run the other kind."""
+    name = cfg.preset
+    values = flatten(to_dict(cfg))
+    changed = [key for key, value in preset_values(name).items() if values[key] != value]
+    mine = f"; the config sets its own {', '.join(changed)}" if changed else ""
+    other = (
+        "--preset qdray-fast (make run's default) for qdray's own choices"
+        if name == "paper"
+        else "--preset paper (make run PRESET=paper) for the paper's algorithm"
+    )
+    return f"qdray: preset {name} ({PRESET_WORDS.get(name, 'see `qdray presets`')}{mine}); {other}"
+
+
+def closing_lines(summary: dict[str, Any], cfg: ExperimentConfig) -> list[str]:
+    """The lines a run ends with: whether and when a policy reached the goal (ANT-MAZE, whose
+    episodes never end at the goal: Table 2's score threshold), the best return or score against
+    the paper's, where the coverage map is, the MLflow run's page."""
+    lines = []
+    env = ENVS[cfg.env.id]
+    label = LABELS.get(cfg.qdrl.variant, cfg.qdrl.variant)
+    if cfg.env.id == POINT_MAZE_ID:
+        reached = summary["goal_reached_at"]
+        explored = summary.get("exploration_goal_reached_at")
+        if reached is not None:
+            lines.append(
+                f"qdray: a policy reached the goal at {reached:,} env steps "
+                "(an archive episode ended in it)"
+            )
+        else:
+            noise = (
+                f"; an exploration episode, its noise included, did at {explored:,}"
+                if explored is not None
+                else ""
+            )
+            lines.append(
+                f"qdray: no policy reached the goal in {summary['env_steps']:,} env steps{noise}"
+            )
+        if cfg.qdrl.variant in PAPER_TABLE1:
+            mean, std = PAPER_TABLE1[cfg.qdrl.variant][3:]
+            lines.append(
+                f"qdray: best return {summary['best_return']:.2f}; the paper's {label} on "
+                f"POINT-MAZE: {mean:.0f} ± {std:.0f} (Table 1)"
+            )
+    elif summary.get("best_score") is not None:
+        if env.score_threshold is not None:
+            at = summary.get("steps_to_threshold")
+            lines.append(
+                f"qdray: the best score first reached {env.score_threshold:g} at {at:,} env steps"
+                if at is not None
+                else f"qdray: the best score never reached {env.score_threshold:g}"
+            )
+        row = next((r for r in PAPER_TABLE2 if r[1] == cfg.qdrl.variant), None)
+        paper = (
+            f"; the paper's {label} on ANT-MAZE: {row[2]:g} ± {row[3]:g} (Table 2)"
+            if row is not None and cfg.env.id == ANT_MAZE_ID
+            else ""
+        )
+        lines.append(f"qdray: best score {summary['best_score']:.2f}{paper}")
+    where = summary.get("coverage_map")
+    lines.append(
+        f"qdray: coverage map: {where}"
+        if where
+        else "qdray: no coverage map (tracking off, no --out)"
+    )
+    url = summary.get("mlflow_run_url")
+    if url:
+        uri = tracking_uri()
+        serves = ""
+        if uri == f"sqlite:///{Path.cwd() / 'mlflow.db'}":
+            serves = " (`make mlflow-ui` serves it)"
+        elif uri.startswith("sqlite:///"):
+            serves = f" (`mlflow ui --backend-store-uri {uri}` serves it)"
+        lines.append(f"qdray: MLflow run: {url}{serves}")
+    elif summary.get("mlflow_run_id"):
+        lines.append(f"qdray: MLflow run {summary['mlflow_run_id']} in {tracking_uri()}")
+    return lines
+
+
+def _print_summary(
+    summary: dict[str, Any], cfg: ExperimentConfig | None = None, quiet: bool = True
+) -> None:
     reached = summary["goal_reached_at"]
+    goal = "no policy at the goal" if reached is None else f"a policy at the goal at {reached:,}"
     score = summary.get("best_score")
     print(
         f"done: {summary['env_steps']:,} env steps "
         f"| best episode return {summary['best_return']:.2f} "
-        f"| goal first reached at {f'{reached:,} env steps' if reached is not None else 'never'} "
+        f"| {goal} "
         f"{'' if score is None else f'| best score {score:.2f} '}"
         f"| wall {format_duration(summary['wall_s'])} ({summary['wall_s']:.1f} s) "
         f"| MLflow run {summary['mlflow_run_id'] or '(tracking off)'}"
     )
+    if cfg is not None and not quiet:
+        for line in closing_lines(summary, cfg):
+            print(line)
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -47,8 +152,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
         stop_at_goal=args.stop_at_goal,
         address=args.address,
     )
+    if not args.quiet:
+        print(preset_line(cfg), flush=True)
     summary = run_experiment(cfg, options)
-    _print_summary(summary)
+    _print_summary(summary, cfg, args.quiet)
     return 0
 
 
@@ -62,8 +169,10 @@ def _cmd_resume(args: argparse.Namespace) -> int:
         output_dir=Path(args.out) if args.out else None,
         address=args.address,
     )
+    if not args.quiet:
+        print(preset_line(cfg), flush=True)
     summary = run_experiment(cfg, options, resume)
-    _print_summary(summary)
+    _print_summary(summary, cfg, args.quiet)
     return 0
 
 

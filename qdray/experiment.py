@@ -311,6 +311,11 @@ def _train_and_record(
         raise
     final = checkpoint()
     table = algo.archive_table()
+    coverage_map = None
+    if options.output_dir is not None:
+        coverage_map = str(options.output_dir / "coverage.png")
+    elif tracker:
+        coverage_map = tracker.artifact_location("coverage.png")
     summary = {
         "env_steps": algo.env_steps,
         "best_return": algo.best_return,
@@ -324,10 +329,13 @@ def _train_and_record(
         "steps_to_threshold": algo.threshold_reached_at,
         "wall_s": round(wall_before + time.perf_counter() - t0, 3),
         "mlflow_run_id": run_id,
+        "mlflow_run_url": tracker.run_url() if tracker else None,
+        "coverage_map": coverage_map,
         "iterations": algo.iteration,
         "gradient_steps": algo.gradient_steps,
         "archive_size": len(table["id"]),
         "variant": cfg.qdrl.variant,
+        "preset": cfg.preset,
         "seed": cfg.seed,
         "checkpoint": str(final),
     }

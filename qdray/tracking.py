@@ -161,6 +161,7 @@ class Tracker:
         self.extra_tags = tags or {}
         self.uri = uri or tracking_uri()
         self.run_id: str | None = None
+        self.experiment_id: str | None = None
         self._pending: list[Any] = []
         # A resumed run: per metric, the last step the run logged before it stopped. The run
         # plays those steps again from its checkpoint (with the same numbers), and they are not
@@ -189,6 +190,7 @@ class Tracker:
         }
         run = self.client.create_run(exp_id, run_name=run_name, tags=tags)
         self.run_id = run.info.run_id
+        self.experiment_id = exp_id
         params = [Param(k, str(v)) for k, v in flatten(to_dict(c)).items()]
         for i in range(0, len(params), 100):  # MLflow takes at most 100 params per batch
             self.client.log_batch(self.run_id, params=params[i : i + 100])
@@ -210,7 +212,30 @@ class Tracker:
         }
         self.client.update_run(run_id, status="RUNNING")
         self.run_id = run_id
+        self.experiment_id = run.info.experiment_id
         return run_id
+
+    def run_url(self) -> str | None:
+        """The run's page in the MLflow UI: on a tracking server (an http(s) URI), that server's;
+        for a local sqlite store, the page of ``mlflow ui`` on that store at its default
+        127.0.0.1:5000 (``make mlflow-ui`` for ./mlflow.db); None for other stores."""
+        page = f"#/experiments/{self.experiment_id}/runs/{self.run_id}"
+        if self.uri.startswith(("http://", "https://")):
+            return f"{self.uri.rstrip('/')}/{page}"
+        if self.uri.startswith("sqlite:///"):
+            return f"http://127.0.0.1:5000/{page}"
+        return None
+
+    def artifact_location(self, name: str) -> str:
+        """Where the run's artifact ``name`` is kept: a path on this machine for a local artifact
+        store, else its URI (``mlflow-artifacts:/...`` on a tracking server)."""
+        from urllib.parse import unquote, urlparse
+
+        uri = f"{self.client.get_run(self.run_id).info.artifact_uri.rstrip('/')}/{name}"
+        parsed = urlparse(uri)
+        if parsed.scheme == "file":
+            return unquote(parsed.path)
+        return uri
 
     def set_tag(self, key: str, value: str) -> None:
         self.client.set_tag(self.run_id, key, value)

@@ -126,7 +126,7 @@ from qdray.cli import main
 sys.exit(main(sys.argv[1:]))
 """
 # What differs between two runs of the same seed: the clock and where things were written.
-_NOT_COMPARED = {"wall_s", "mlflow_run_id", "checkpoint"}
+_NOT_COMPARED = {"wall_s", "mlflow_run_id", "mlflow_run_url", "coverage_map", "checkpoint"}
 
 
 def _subprocess(args: list, cwd: Path, timeout: int = 300):

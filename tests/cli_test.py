@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 from conftest import SMOKE, mlflow_client, no_offscreen_gl
 
-from qdray.cli import main
+from qdray.cli import closing_lines, main, preset_line
+from qdray.config import load_config
 
 
 @pytest.mark.slow  # an embedded Ray
@@ -165,3 +166,101 @@ def test_presets_lists_each_preset_with_its_reasons(capsys):
     assert [line.split()[0] for line in fast[1:]] == ["qdrl.gradient_steps_ratio"]
     qdray = out[out.index("qdray:") : out.index("qdray-fast:")].splitlines()
     assert len(qdray) == 1 + 6 and "rollout.action_noise = 0.7" in qdray[1]
+
+
+QD_TD3 = SMOKE.parent / "qd-td3.toml"
+
+
+def test_the_first_line_names_the_preset_and_the_other_one():
+    fast = preset_line(load_config(QD_TD3, preset="qdray-fast"))
+    assert fast.startswith("qdray: preset qdray-fast (qdray's choices with half the gradient")
+    assert "--preset paper (make run PRESET=paper) for the paper's algorithm" in fast
+    assert "sets its own" not in fast
+    paper = preset_line(load_config(QD_TD3))
+    assert paper.startswith("qdray: preset paper (the paper's algorithm")
+    assert "--preset qdray-fast" in paper
+    # A key of the preset that the file or --set changes is named.
+    mine = preset_line(load_config(QD_TD3, ["rollout.action_noise=0.3"], preset="qdray"))
+    assert "sets its own rollout.action_noise" in mine
+
+
+def _summary(**values):
+    base = {
+        "env_steps": 200_000,
+        "best_return": -45.85,
+        "goal_reached_at": None,
+        "exploration_goal_reached_at": 1_550,
+        "best_score": -0.3,
+        "steps_to_threshold": None,
+        "coverage_map": "/runs/coverage.png",
+        "mlflow_run_url": "http://127.0.0.1:5000/#/experiments/1/runs/abc",
+        "mlflow_run_id": "abc",
+    }
+    return {**base, **values}
+
+
+def test_the_last_lines_say_whether_a_policy_reached_the_goal(workdir):
+    cfg = load_config(QD_TD3, preset="qdray")
+    lines = closing_lines(_summary(), cfg)
+    # Only an exploration episode reached the goal: no policy did, and it says which did.
+    assert lines[0] == (
+        "qdray: no policy reached the goal in 200,000 env steps; an exploration episode, its "
+        "noise included, did at 1,550"
+    )
+    assert lines[1] == (
+        "qdray: best return -45.85; the paper's QD-TD3 on POINT-MAZE: -29 ± 1 (Table 1)"
+    )
+    assert lines[2] == "qdray: coverage map: /runs/coverage.png"
+    assert lines[3].startswith("qdray: MLflow run: http://127.0.0.1:5000/#/experiments/1/runs/abc")
+    assert "make mlflow-ui" in lines[3]  # the store of this folder, which make mlflow-ui serves
+    reached = closing_lines(_summary(goal_reached_at=43_197, best_return=-26.1), cfg)
+    assert reached[0] == (
+        "qdray: a policy reached the goal at 43,197 env steps (an archive episode ended in it)"
+    )
+    d = load_config(SMOKE.parent / "d-td3-pareto.toml")
+    assert "the paper's D-TD3 + PARETO on POINT-MAZE: -35 ± 3" in closing_lines(_summary(), d)[1]
+    # ANT-MAZE's episodes never end at the goal: Table 2's threshold and score instead.
+    ant = closing_lines(
+        _summary(best_score=-12.5), load_config(SMOKE.parents[1] / "ant_maze/qd-td3.toml")
+    )
+    assert ant[:2] == [
+        "qdray: the best score never reached -10",
+        "qdray: best score -12.50; the paper's QD-TD3 on ANT-MAZE: -10 ± 10.1 (Table 2)",
+    ]
+
+
+def test_a_run_starts_with_its_preset_and_ends_with_where_its_results_are(
+    workdir_with_store, capsys
+):
+    workdir = workdir_with_store
+    args = ["run", str(SMOKE), "--local", "--max-env-steps", "800", "--summary", "s.json"]
+    assert main([*args, "--preset", "qdray-fast"]) == 0
+    summary = json.loads((workdir / "s.json").read_text())
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("qdray: preset qdray-fast (")
+    assert summary["preset"] == "qdray-fast"
+    assert {"goal_reached_at", "exploration_goal_reached_at"} <= set(summary)
+    run_id = summary["mlflow_run_id"]
+    client = mlflow_client(workdir)
+    exp_id = client.get_run(run_id).info.experiment_id
+    url = f"http://127.0.0.1:5000/#/experiments/{exp_id}/runs/{run_id}"
+    assert summary["mlflow_run_url"] == url
+    assert f"qdray: MLflow run: {url} (`make mlflow-ui` serves it)" in out
+    # The coverage map is the run's artifact, a file in the folder's store.
+    assert Path(summary["coverage_map"]).is_file()
+    assert f"qdray: coverage map: {summary['coverage_map']}" in out
+    assert any(line.startswith("qdray: best return ") for line in out)
+    # --quiet: the summary line only.
+    assert main([*args, "--quiet"]) == 0
+    assert [line.split(":")[0] for line in capsys.readouterr().out.splitlines()] == ["done"]
+
+
+def test_a_tracking_servers_run_page_is_on_that_server():
+    from qdray.tracking import Tracker
+
+    tracker = Tracker(load_config(SMOKE), uri="http://mlflow.example:5000/")
+    tracker.run_id, tracker.experiment_id = "abc", "7"
+    assert tracker.run_url() == "http://mlflow.example:5000/#/experiments/7/runs/abc"
+    local = Tracker(load_config(SMOKE), uri="sqlite:////tmp/x/mlflow.db")
+    local.run_id, local.experiment_id = "abc", "7"
+    assert local.run_url() == "http://127.0.0.1:5000/#/experiments/7/runs/abc"
