@@ -394,7 +394,8 @@ def population_step(
     terminated: Tensor,
     noise: Tensor | None,
 ) -> Tensor:
-    """One gradient step of every critic and (``with_actor``) every actor, in place.
+    """One gradient step of every critic and (``flags.with_actor``) every actor, in place:
+    :func:`critic_update`, then :func:`actor_update`.
 
     Args:
         spec: the learner's shapes and constants.
@@ -413,12 +414,49 @@ def population_step(
         ``(3, K)``: each kind's critic loss, mean Q at the batches' ``(s, a)`` and mean actor
         loss (zeros without the actor step).
     """
+    stats = critic_update(
+        spec,
+        flags,
+        critic,
+        critic_target,
+        actor[0],
+        actor_target,
+        obs,
+        actions,
+        reward,
+        next_obs,
+        terminated,
+        noise,
+    )
+    if not flags.with_actor:
+        return torch.cat([stats, torch.zeros_like(stats[:1])])
+    losses = actor_update(spec, flags, critic[0], actor, actor_target, obs)
+    return torch.cat([stats, losses.unsqueeze(0)])
+
+
+def critic_update(
+    spec: StepSpec,
+    flags: Flags,
+    critic: tuple[Tensor, Tensor, Tensor, Tensor],
+    critic_target: Tensor,
+    actor_flat: Tensor,
+    actor_target: Tensor | None,
+    obs: Tensor,
+    actions: Tensor,
+    reward: Tensor,
+    next_obs: Tensor,
+    terminated: Tensor,
+    noise: Tensor | None,
+) -> Tensor:
+    """Steps 1-3: the critics' targets, loss, gradient, Adam and target update (arguments as
+    :func:`population_step`'s; ``actor_flat`` the actors' parameters). Returns ``(2, K)``: the
+    critic loss and mean Q of each kind."""
     n_kinds, n_k, a_dim = spec.n_kinds, spec.actors_per_kind, spec.action_dim
     per_actor = flags.per_actor
     batch = obs.shape[-2]
     n = n_kinds * n_k
     critic_layers = split(critic[0], spec.critic_shapes)
-    actor_layers = split(actor[0], spec.actor_shapes)
+    actor_layers = split(actor_flat, spec.actor_shapes)
 
     # 1. targets
     target_actor_layers = (
@@ -469,33 +507,47 @@ def population_step(
     if flags.update_critic_target:
         critic_target.lerp_(critic[0], spec.tau)
 
-    # 4. the delayed actor step against the updated twin 1 of each role
-    actor_losses = torch.zeros_like(losses)
-    if flags.with_actor:
-        actor_in = obs if per_actor else obs.expand(n, batch, spec.obs_dim)
-        policy_actions, inputs = actor_forward(actor_layers, actor_in)  # (n, B, a)
-        q1_layers = [t[0::2] for t in critic_layers]
-        if per_actor:
-            x1 = critic_input(
-                obs.reshape(n_kinds, n_k * batch, spec.obs_dim),
-                policy_actions.reshape(n_kinds, n_k * batch, a_dim),
-            )
-            q1, q1_hidden = critic_forward(q1_layers, x1)
-        else:
-            q1, q1_hidden = critic_forward(
-                q1_layers,
-                obs.unsqueeze(0).expand(n_kinds, batch, spec.obs_dim),
-                policy_actions.reshape(n_kinds, n_k * batch, a_dim),
-                m=n_k,
-            )
-        actor_losses = actor_loss(q1.view(n_kinds, n_k, batch)).mean(dim=1)
-        grad_q1 = torch.full_like(q1, -1.0 / batch)
-        grad_actions = critic_action_grad(q1_layers, q1_hidden, grad_q1).view(n, batch, a_dim)
-        grads = actor_grads(actor_layers, inputs, policy_actions, grad_actions)
-        adam_(actor[0], _flat(grads), actor[1], actor[2], actor[3], spec)
-        if actor_target is not None:
-            actor_target.lerp_(actor[0], spec.tau)
-    return torch.stack([losses, q_mean, actor_losses])
+    return torch.stack([losses, q_mean])
+
+
+def actor_update(
+    spec: StepSpec,
+    flags: Flags,
+    critic_flat: Tensor,
+    actor: tuple[Tensor, Tensor, Tensor, Tensor],
+    actor_target: Tensor | None,
+    obs: Tensor,
+) -> Tensor:
+    """Step 4: each actor against the (updated) twin 1 of its role, Adam, the actor targets
+    (arguments as :func:`population_step`'s). Returns ``(K,)``: each kind's mean actor loss."""
+    n_kinds, n_k, a_dim = spec.n_kinds, spec.actors_per_kind, spec.action_dim
+    batch = obs.shape[-2]
+    n = n_kinds * n_k
+    actor_layers = split(actor[0], spec.actor_shapes)
+    q1_layers = [t[0::2] for t in split(critic_flat, spec.critic_shapes)]
+    actor_in = obs if flags.per_actor else obs.expand(n, batch, spec.obs_dim)
+    policy_actions, inputs = actor_forward(actor_layers, actor_in)  # (n, B, a)
+    if flags.per_actor:
+        x1 = critic_input(
+            obs.reshape(n_kinds, n_k * batch, spec.obs_dim),
+            policy_actions.reshape(n_kinds, n_k * batch, a_dim),
+        )
+        q1, q1_hidden = critic_forward(q1_layers, x1)
+    else:
+        q1, q1_hidden = critic_forward(
+            q1_layers,
+            obs.unsqueeze(0).expand(n_kinds, batch, spec.obs_dim),
+            policy_actions.reshape(n_kinds, n_k * batch, a_dim),
+            m=n_k,
+        )
+    losses = actor_loss(q1.view(n_kinds, n_k, batch)).mean(dim=1)
+    grad_q1 = torch.full_like(q1, -1.0 / batch)
+    grad_actions = critic_action_grad(q1_layers, q1_hidden, grad_q1).view(n, batch, a_dim)
+    grads = actor_grads(actor_layers, inputs, policy_actions, grad_actions)
+    adam_(actor[0], _flat(grads), actor[1], actor[2], actor[3], spec)
+    if actor_target is not None:
+        actor_target.lerp_(actor[0], spec.tau)
+    return losses
 
 
 # --- how the step runs: eager, compiled, captured -------------------------------------------
@@ -561,7 +613,7 @@ class CompiledRunner:
         self._flag_sets = flag_sets
         self._fall_back = fall_back
         self._warm = False
-        self._compiled: dict[Flags, object] | None = {}
+        self._compiled: dict[tuple, object] | None = {}
         _raise_recompile_limit()
 
     def _compile(self, gm, example_inputs):
@@ -570,26 +622,28 @@ class CompiledRunner:
         self.graphs += 1
         return compile_fx(gm, example_inputs)
 
-    def _compiled_step(self, flags: Flags):
-        """``population_step`` for one flag set, compiled: the spec and the flags are the
-        closure's, so that a call passes (and dynamo guards) tensors only."""
+    def _compiled_part(self, part, flags: Flags):
+        """``critic_update`` or ``actor_update`` for one flag set, compiled: the spec and the
+        flags are the closure's, so that a call passes (and dynamo guards) tensors only."""
         spec = self.spec
 
         def step(*args):
-            return population_step(spec, flags, *args)
+            return part(spec, flags, *args)
 
         return torch.compile(step, backend=self._compile, fullgraph=True, dynamic=False)
 
     def warm_up(self, flags: Flags, args: tuple) -> None:
         """Compiles the step for each flag set this learner uses (``flags`` and the others of
-        ``flag_sets``), on clones of the state, and times it."""
+        ``flag_sets``), on clones of the state, and times it: the critic update once per batch
+        mode and target setting, the actor update once per batch mode (two graphs for Table
+        3's settings, each compiled once: less to compile than a graph of the critic update
+        alone and one of both)."""
         import time
 
         started = time.perf_counter()
         try:
             for each in dict.fromkeys([flags, *(self._flag_sets or [])]):
-                self._compiled[each] = self._compiled_step(each)
-                self._compiled[each](*_state_clones(args))
+                self._run(each, _state_clones(args), compiling=True)
         except Exception as err:
             if not self._fall_back:
                 raise
@@ -602,15 +656,30 @@ class CompiledRunner:
         self._warm = True
         self._graphs_warm = self.graphs
 
+    def _run(self, flags: Flags, args: tuple, compiling: bool = False) -> Tensor:
+        critic, critic_target, actor, actor_target, obs, *batch = args
+        critic_key = ("critic", flags.per_actor, flags.update_critic_target)
+        actor_key = ("actor", flags.per_actor)
+        if compiling:
+            for key, part in ((critic_key, critic_update), (actor_key, actor_update)):
+                if key not in self._compiled and (part is critic_update or flags.with_actor):
+                    self._compiled[key] = self._compiled_part(part, flags)
+        critic_fn = self._compiled.get(critic_key)
+        actor_fn = self._compiled.get(actor_key) if flags.with_actor else None
+        if critic_fn is None or (flags.with_actor and actor_fn is None):
+            raise RuntimeError(f"learner step: flags {flags} were not compiled at warm-up")
+        stats = critic_fn(critic, critic_target, actor[0], actor_target, obs, *batch)
+        if actor_fn is None:
+            return torch.cat([stats, torch.zeros_like(stats[:1])])
+        losses = actor_fn(critic[0], actor, actor_target, obs)
+        return torch.cat([stats, losses.unsqueeze(0)])
+
     def __call__(self, flags: Flags, *args: Tensor | tuple | None) -> Tensor:
         if not self._warm:
             self.warm_up(flags, args)
         if self._compiled is None:
             return population_step(self._eager_spec, flags, *args)
-        fn = self._compiled.get(flags)
-        if fn is None:
-            raise RuntimeError(f"learner step: flags {flags} were not compiled at warm-up")
-        out = fn(*args)
+        out = self._run(flags, args)
         if self.graphs != self._graphs_warm:
             # A guard failed (a shape, a stride, a dtype changed) and dynamo compiled again in
             # the middle of the run: said loudly (a `with torch.compiler.set_stance(

@@ -167,7 +167,7 @@ def test_compiled_step_matches_the_eager_step(batch_mode, variant):
     phases = (3, 1, 4)
     runs_e, runs_f = _train(eager, phases, per_actor), _train(fast, phases, per_actor)
     _assert_alike(eager, fast, runs_e, runs_f)
-    # It really ran compiled: one graph per flag set (critic step alone, with the actor step).
+    # It really ran compiled: one graph for the critic update, one for the actor update.
     assert fast.runner.graphs == 2 and fast.runner.compile_seconds > 0
     # The first step moved the actors by about lr: the comparison is not trivially met.
     start = init_actor_params(4, OBS, ACT, HIDDEN, _gen(2))
@@ -188,8 +188,8 @@ def test_compiled_step_keeps_the_policy_delay(policy_delay):
     # first phase with a delay of 3, whose actor loss is then NaN on both paths).
     first = runs_f[0][0]["actor_loss/quality"]
     assert np.isnan(first) == (policy_delay == 3) == np.isnan(runs_e[0][0]["actor_loss/quality"])
-    # Flag sets: with and without the actor step (delay 3), with and without the target move.
-    assert fast.runner.graphs == (2 if policy_delay == 1 else 4)
+    # The critic update with and without the target move (interval 2), the actor update.
+    assert fast.runner.graphs == 3
 
 
 @pytest.mark.slow
