@@ -255,6 +255,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             against=args.against,
             threads=args.threads,
         )
+    elif args.what == "threads":
+        from qdray.bench.learner import bench_threads
+
+        result = bench_threads()
     elif args.what == "ray":
         from qdray.bench.overhead import bench_ray
 
@@ -367,14 +371,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser(
         "bench",
-        help="benchmarks: learner (compiled, eager, an earlier commit's and SB3's TD3), ray "
-        "(overhead), rollout (ANT-MAZE against raw MuJoCo), workers (rollout "
-        "scaling), iteration (ANT-MAZE cost split and budget projection), nodes (a run on two "
+        help="benchmarks: learner (compiled, eager, an earlier commit's and SB3's TD3), threads "
+        "(the learner's step on one torch thread against two), ray (overhead), rollout "
+        "(ANT-MAZE against raw MuJoCo), workers (rollout scaling), iteration (ANT-MAZE cost "
+        "split and budget projection), nodes (a run on two "
         "Ray nodes against one)",
     )
     bench.add_argument(
         "what",
-        choices=["learner", "ray", "rollout", "workers", "iteration", "nodes"],
+        choices=["learner", "threads", "ray", "rollout", "workers", "iteration", "nodes"],
     )
     bench.add_argument("--steps", type=int, default=200, help="gradient steps measured")
     bench.add_argument("--no-baseline", action="store_true", help="skip Stable-Baselines3")

@@ -205,6 +205,13 @@ class CheckpointConfig:
     )
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS tells it)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
 BACKENDS = ("ray", "local")
 LEARNER_BACKENDS = ("auto", "eager", "compile", "cuda_graph")  # qdray.step.BACKENDS
 
@@ -225,10 +232,12 @@ class RuntimeConfig:
         default=0.0,
     )
     torch_threads: int = _help(
-        "torch intra-op threads of the learner; 0: as many as the CPUs the parameter server "
-        "holds (runtime.learner_cpus on Ray, rounded down; 1 in process, so that runs side by "
-        "side do not share cores). A run alone on 2 cores steps its POINT-MAZE learner 1.3x "
-        "faster with 2",
+        "torch intra-op threads of the learner; 0: as many as the CPUs the run holds, capped "
+        "at the cores the learner's process may use: the policy workers' cores idle while the "
+        "learner trains (on Ray runtime.cpus, else the cluster's CPUs; in process runtime.cpus, "
+        "else the machine's cores). Two threads against one, compiled step, 2-core machine: "
+        "POINT-MAZE 1.17x, ANT-MAZE 1.63x (qdray bench threads). Runs side by side on one "
+        "machine (make point-maze-seeds JOBS=2) should set 1",
         default=0,
     )
     learner_cpus: float = _help(
@@ -267,10 +276,17 @@ class RuntimeConfig:
         default="auto",
     )
 
-    def learner_threads(self, cpus: float = 1.0) -> int:
-        """The learner's torch threads when it holds ``cpus`` CPUs: ``torch_threads``, or with
-        0 as many as those CPUs (rounded down, at least 1)."""
-        return self.torch_threads or max(1, int(cpus))
+    def learner_threads(self, cpus: float | None = None) -> int:
+        """The learner's torch threads for a run that holds ``cpus`` CPUs (None: a run in this
+        process, which holds ``runtime.cpus``, else the cores it may use, at most those cores):
+        ``torch_threads``, or with 0 as many as those CPUs, rounded down, at least 1. On Ray
+        the parameter server caps it again at its own node's cores."""
+        if self.torch_threads:
+            return self.torch_threads
+        if cpus is None:
+            cores = usable_cores()
+            cpus = min(self.cpus or cores, cores)
+        return max(1, int(cpus))
 
 
 # Presets: named layers of values between the defaults and a config file. The defaults are the

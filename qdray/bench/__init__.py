@@ -30,6 +30,7 @@ _WHERE = {
     "bench_learner": "learner",
     "bench_ray": "overhead",
     "bench_rollout": "rollout",
+    "bench_threads": "learner",
     "bench_workers": "cluster",
     "project_budget": "cluster",
 }

@@ -439,3 +439,46 @@ def bench_actors(calls: int = 2000, warmup: int = 200) -> dict:
         return results
 
     return _one_thread(run)
+
+
+def bench_threads(
+    threads: tuple[int, ...] = (1, 2), steps: int = 100, warmup: int = 10, rounds: int = 5
+) -> dict:
+    """ms per population gradient step (per-actor batches, ``runtime.learner_backend = auto``)
+    on each of ``threads`` torch threads, one learner per count, interleaved round by round in
+    one process: each learner is built, compiled and timed under its own count (a compiled
+    step's kernels keep the thread count they were compiled with).
+
+    Returns:
+        ``{"point_maze": {"ms_per_step": {1: ..., 2: ...}, "speedup": {2: t1 / t2}, ...}, ...}``.
+    """
+    memory.keep_freed_memory()
+    before = torch.get_num_threads()
+    results = {}
+    try:
+        for name, shape in SHAPES.items():
+            calls = {}
+            for n in threads:
+                torch.set_num_threads(n)
+                call = _ours_call(shape, "cpu", "per_actor", "auto")
+                for _ in range(max(1, warmup // _STEPS_PER_CALL)):
+                    call()  # compiles under n threads
+                calls[n] = call
+            per_round = max(1, steps // _STEPS_PER_CALL // rounds)
+            times: dict[int, list[float]] = {n: [] for n in threads}
+            for _ in range(rounds):
+                for n, call in calls.items():
+                    torch.set_num_threads(n)
+                    for _ in range(per_round):
+                        start = time.perf_counter()
+                        call()
+                        times[n].append(time.perf_counter() - start)
+            ms = {n: 1e3 * statistics.median(t) / _STEPS_PER_CALL for n, t in times.items()}
+            results[name] = {
+                "backend": calls[threads[0]].learner.backend,
+                "ms_per_step": ms,
+                "speedup": {n: ms[threads[0]] / ms[n] for n in threads},
+            }
+    finally:
+        torch.set_num_threads(before)
+    return results

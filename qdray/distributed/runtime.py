@@ -24,7 +24,9 @@ class _ParameterServer(Learner):
     node_id = _node_id
 
     def __init__(self, cfg: ExperimentConfig, seeds: RunSeeds, threads: int):
-        torch.set_num_threads(threads)
+        from qdray.config import usable_cores
+
+        torch.set_num_threads(min(threads, usable_cores()))
         super().__init__(cfg, seeds)
 
 
@@ -166,7 +168,9 @@ class RayParts:
         cluster = ray.cluster_resources()
         cpus = plan_resources(rt.cpus or cluster.get("CPU", 1.0), n_workers, rt.learner_cpus)
         gpus = parameter_server_gpus(rt.device, cluster.get("GPU", 0.0))
-        threads = rt.learner_threads(cpus["parameter_server"])
+        # The update phase leaves the workers' cores idle: the learner takes the run's CPUs
+        # (capped again at its own node's cores where it starts).
+        threads = rt.learner_threads(rt.cpus or cluster.get("CPU", 1.0))
         # Ray places each actor on a node with room for it: the parameter server where a GPU
         # is, when it asks for one. The workers are spread over the nodes (SPREAD), so a run
         # larger than a node spans several, and a smaller one still uses every node's cores;
