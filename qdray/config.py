@@ -241,8 +241,8 @@ class RuntimeConfig:
         default=0,
     )
     learner_cpus: float = _help(
-        "CPUs the parameter server asks for (Ray backend), where the cluster has them to spare; "
-        "its torch threads follow them (runtime.torch_threads = 0)",
+        "CPUs the parameter server asks for (Ray backend), where the cluster has them to spare "
+        "(its placement; its torch threads are runtime.torch_threads')",
         default=1.0,
     )
     keep_freed_memory: bool = _help(
