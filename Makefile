@@ -134,7 +134,7 @@ gpu-check:  ## on the CUDA machine, in its own python3 (no install): learner equ
 	    --target $(GPU_SITE) $(GPU_WHEELS)/*.whl || exit 1; \
 	else echo "gpu-check: no wheels in $(GPU_WHEELS)/ (make gpu-wheels): MuJoCo and gymnasium must be $(GPU_PYTHON)'s own"; fi
 	@$(GPU_RUN) -m qdray.bench.gpu_check modules $(GPU_OUT)
-	QDRAY_REQUIRE_GPU=1 $(GPU_RUN) -m pytest -q -p no:cacheprovider tests/td3_test.py -k gpu \
+	QDRAY_REQUIRE_GPU=1 $(GPU_RUN) -m pytest -q -p no:cacheprovider tests/td3_test.py tests/step_test.py -k gpu \
 	  $(call GPU_STEP,equality.txt,the CPU-against-CUDA learner test,2>&1)
 	$(GPU_RUN) -m qdray.cli bench learner --device cuda --no-baseline $(GPU_LEARNER_ARGS) \
 	  $(call GPU_STEP,learner.json,bench learner)

@@ -277,3 +277,28 @@ def test_unknown_backend_is_refused():
         _learner("fast")
     with pytest.raises(ValueError, match="needs a CUDA device"):
         _learner("cuda_graph")
+
+
+@pytest.mark.parametrize("backend", ["cuda_graph", "compile"])
+def test_the_step_on_a_gpu_matches_the_eager_cpu_step(backend):
+    """On a GPU (make gpu-check): the captured and the compiled step against the CPU's eager
+    one, without target noise (the devices draw different noise), across a checkpoint."""
+    from conftest import no_gpu
+
+    if not torch.cuda.is_available():
+        no_gpu("needs a GPU")
+    global _ROLES
+    _ROLES = _roles((QUALITY, DIVERSITY))
+    config = TD3Config(actor_hidden=HIDDEN, critic_hidden=HIDDEN, batch_size=BATCH, target_noise=0)
+    cpu = PopulationLearner(config, OBS, ACT, 4, (QUALITY, DIVERSITY), 3, backend="eager")
+    gpu = PopulationLearner(
+        config, OBS, ACT, 4, (QUALITY, DIVERSITY), 3, device="cuda", backend=backend
+    )
+    assert gpu.backend == backend
+    runs_c, runs_g = _train(cpu, (3, 4), True), _train(gpu, (3, 4), True)
+    _assert_alike(cpu, gpu, runs_c, runs_g)
+    # Its checkpoint holds CPU tensors and continues on the CPU as the CPU learner does.
+    cpu.load_state_dict(gpu.state_dict())
+    back = PopulationLearner(config, OBS, ACT, 4, (QUALITY, DIVERSITY), 3, backend="eager")
+    back.load_state_dict(gpu.state_dict())
+    _assert_alike(cpu, back, _train(cpu, (2,), True, 9), _train(back, (2,), True, 9))
