@@ -242,7 +242,7 @@ class RuntimeConfig:
     )
     learner_cpus: float = _help(
         "CPUs the parameter server asks for (Ray backend), where the cluster has them to spare "
-        "(its placement; its torch threads are runtime.torch_threads')",
+        "(its placement; its torch threads are runtime.torch_threads)",
         default=1.0,
     )
     keep_freed_memory: bool = _help(

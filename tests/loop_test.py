@@ -421,3 +421,17 @@ def test_phase_novelty_is_each_drawn_outcome_scored_alone():
     scores = learner._novelty_at(idx, reference)
     assert scores.shape == idx.shape and scores.dtype == np.float32
     np.testing.assert_array_equal(scores.reshape(-1), expected.astype(np.float32))
+
+
+@pytest.mark.slow
+def test_a_run_with_the_default_backend_compiles_once_and_logs_it():
+    # runtime.learner_backend = auto: compiled here (g++ and a supported torch), timed once.
+    algo, reports = run("runtime.learner_backend=auto", "td3.actor_hidden=[8, 8]")
+    runner = algo.parts.learner.learner.runner
+    assert runner.backend == "compile" and runner.graphs == 2
+    trained = [r.metrics for r in reports if "learner/compiled" in r.metrics]  # not the first
+    assert len(trained) == len(reports) - 1
+    compiled = [m["learner/compiled"] for m in trained]
+    compile_s = [m["time/compile_s"] for m in trained]
+    assert compiled == [1.0] * len(trained)
+    assert compile_s[0] > 0 and len(set(compile_s)) == 1  # paid in the first phase, never again
