@@ -426,7 +426,8 @@ def test_phase_novelty_is_each_drawn_outcome_scored_alone():
 @pytest.mark.slow
 def test_a_run_with_the_default_backend_compiles_once_and_logs_it():
     # runtime.learner_backend = auto: compiled here (g++ and a supported torch), timed once.
-    algo, reports = run("runtime.learner_backend=auto", "td3.actor_hidden=[8, 8]")
+    settings = ("runtime.learner_backend=auto", "td3.actor_hidden=[8, 8]", "seed=5")
+    algo, reports = run(*settings)
     runner = algo.parts.learner.learner.runner
     assert runner.backend == "compile" and runner.graphs == 2
     trained = [r.metrics for r in reports if "learner/compiled" in r.metrics]  # not the first
@@ -435,3 +436,7 @@ def test_a_run_with_the_default_backend_compiles_once_and_logs_it():
     compile_s = [m["time/compile_s"] for m in trained]
     assert compiled == [1.0] * len(trained)
     assert compile_s[0] > 0 and len(set(compile_s)) == 1  # paid in the first phase, never again
+    # The same seed on the compiled step gives the same run, metric for metric.
+    again, reports_again = run(*settings)
+    assert _metrics_without_time(reports) == _metrics_without_time(reports_again)
+    np.testing.assert_array_equal(algo.generation.params, again.generation.params)
