@@ -2,8 +2,9 @@
 
 Every actor of a generation and every critic of the active kinds (quality, diversity) are stored
 as stacked tensors, one per layer (``(n, in, out)`` weights, ``(n, 1, out)`` biases), so that one
-population gradient step is a handful of batched matmuls (``torch.baddbmm``) whatever the
-population size: no Python loop runs over actors or kinds inside a step.
+population gradient step is a handful of batched matmuls whatever the population size: no Python
+loop runs over actors or kinds inside a step. The step itself, its gradients written out by
+hand, is :func:`qdray.step.population_step`, run eagerly or compiled (``backend``).
 
 Shapes used below: ``n`` actors, ``K`` active kinds, ``n_k = n / K`` actors per kind,
 ``C = 2K`` critics (the twin Q1, Q2 of each kind, ordered ``[k0.Q1, k0.Q2, k1.Q1, k1.Q2]``),
