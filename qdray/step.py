@@ -32,7 +32,7 @@ against a plain per-actor TD3 written with ``torch.nn``):
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import torch
@@ -602,10 +602,8 @@ class CompiledRunner:
     def __init__(
         self, spec: StepSpec, flag_sets: list[Flags] | None = None, fall_back: bool = False
     ) -> None:
-        import dataclasses
-
         # The fused Adam kernel cannot be traced: inside the graph Adam is its formulas.
-        self.spec = dataclasses.replace(spec, fused_adam=False)
+        self.spec = replace(spec, fused_adam=False)
         self._eager_spec = spec
         self.compile_seconds = 0.0
         self.graphs = 0
@@ -716,14 +714,17 @@ class CudaGraphRunner:
     def __init__(
         self, spec: StepSpec, compiled: bool = True, flag_sets=None, fall_back: bool = False
     ) -> None:
-        import dataclasses
-
-        self.spec = dataclasses.replace(spec, fused_adam=False)
+        self.spec = replace(spec, fused_adam=False)
         self._inner = CompiledRunner(spec, flag_sets, fall_back) if compiled else None
         self.graphs = 0
-        self.compile_seconds = 0.0
+        self._capture_seconds = 0.0
         self.fallback_reason = None
         self._captured: dict[Flags, tuple] = {}
+
+    @property
+    def compile_seconds(self) -> float:
+        """Every capture's time, the inner step's compile included (it happens in the first)."""
+        return self._capture_seconds
 
     def _step(self, flags: Flags, *args) -> Tensor:
         if self._inner is None:
@@ -749,9 +750,7 @@ class CudaGraphRunner:
             out = self._step(flags, critic, critic_target, actor, actor_target, *static)
         torch.cuda.synchronize()
         self.graphs += 1
-        self.compile_seconds = (
-            time.perf_counter() - started + (self._inner.compile_seconds if self._inner else 0)
-        )
+        self._capture_seconds += time.perf_counter() - started
         return graph, static, out, _pointers(args[:4])
 
     def __call__(self, flags: Flags, *args: Tensor | tuple | None) -> Tensor:
