@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import ROOT
+from td3_test import _phase as td3_phase
 
 from qdray import step
 from qdray.td3 import DIVERSITY, QUALITY, PopulationLearner, TD3Config, init_actor_params
@@ -101,16 +102,7 @@ def _learner(backend="eager", kinds=(QUALITY, DIVERSITY), seed=3, **cfg) -> Popu
 
 
 def _phase(g: int, seed: int, per_actor: bool) -> tuple[np.ndarray, ...]:
-    rng = np.random.default_rng(seed)
-    lead = (g, 4, BATCH) if per_actor else (g, BATCH)
-    return (
-        rng.normal(size=(*lead, OBS)).astype(np.float32),
-        rng.uniform(-1, 1, (*lead, ACT)).astype(np.float32),
-        rng.normal(size=lead).astype(np.float32),
-        rng.random(lead).astype(np.float32),
-        rng.normal(size=(*lead, OBS)).astype(np.float32),
-        rng.random(lead) < 0.2,
-    )
+    return td3_phase(g, seed, batch=BATCH, actors=4 if per_actor else None)
 
 
 def _roles(kinds) -> np.ndarray:
@@ -119,14 +111,11 @@ def _roles(kinds) -> np.ndarray:
 
 def _train(learner: PopulationLearner, phases, per_actor: bool, seed: int = 0):
     """Phases of the given lengths, each a fresh generation; their losses and final actors."""
-    out = []
+    out, roles = [], _roles(learner.kinds)
     for i, g in enumerate(phases):
-        learner.set_generation(init_actor_params(4, OBS, ACT, HIDDEN, _gen(seed + i)), _ROLES)
+        learner.set_generation(init_actor_params(4, OBS, ACT, HIDDEN, _gen(seed + i)), roles)
         out.append((learner.update(*_phase(g, seed + i, per_actor)), learner.actor_params()))
     return out
-
-
-_ROLES = None
 
 
 def _assert_alike(a: PopulationLearner, b: PopulationLearner, runs_a, runs_b) -> None:
@@ -156,9 +145,7 @@ KIND_SETS = {"qd-td3": (QUALITY, DIVERSITY), "d-td3": (DIVERSITY,), "q-td3": (QU
     [("per_actor", "qd-td3"), ("per_actor", "d-td3"), ("per_actor", "q-td3"), ("shared", "qd-td3")],
 )
 def test_compiled_step_matches_the_eager_step(batch_mode, variant):
-    global _ROLES
     kinds = KIND_SETS[variant]
-    _ROLES = _roles(kinds)
     per_actor = batch_mode == "per_actor"
     eager = _learner("eager", kinds, batch_mode=batch_mode)
     fast = _learner("compile", kinds, batch_mode=batch_mode)
@@ -177,8 +164,6 @@ def test_compiled_step_matches_the_eager_step(batch_mode, variant):
 @pytest.mark.slow
 @pytest.mark.parametrize("policy_delay", [3])
 def test_compiled_step_keeps_the_policy_delay(policy_delay):
-    global _ROLES
-    _ROLES = _roles((QUALITY, DIVERSITY))
     cfg = dict(policy_delay=policy_delay, target_update_interval=2)
     eager, fast = _learner("eager", **cfg), _learner("compile", **cfg)
     phases = (2, 5)
@@ -194,8 +179,6 @@ def test_compiled_step_keeps_the_policy_delay(policy_delay):
 
 @pytest.mark.slow
 def test_checkpoint_saved_on_one_path_loads_on_the_other():
-    global _ROLES
-    _ROLES = _roles((QUALITY, DIVERSITY))
     eager, fast = _learner("eager"), _learner("compile")
     _train(eager, (3,), True)
     _train(fast, (3,), True)
@@ -209,8 +192,6 @@ def test_checkpoint_saved_on_one_path_loads_on_the_other():
 
 @pytest.mark.slow
 def test_no_recompilation_across_phases_of_other_lengths():
-    global _ROLES
-    _ROLES = _roles((QUALITY, DIVERSITY))
     fast = _learner("compile")
     _train(fast, (2,), True)
     graphs = fast.runner.graphs
@@ -218,7 +199,7 @@ def test_no_recompilation_across_phases_of_other_lengths():
     _train(fast, (1, 7, 3, 12), True, seed=20)
     assert fast.runner.graphs == graphs  # no compile after the warm-up
     # A change the warm-up did not see is refused loudly, not compiled in the middle of a run.
-    fast.set_generation(init_actor_params(4, OBS, ACT, HIDDEN, _gen(0)), _ROLES)
+    fast.set_generation(init_actor_params(4, OBS, ACT, HIDDEN, _gen(0)), _roles(fast.kinds))
     with pytest.raises(RuntimeError, match="recompiled after warm-up|not compiled"):
         fast.update(*_phase(2, 0, per_actor=False))  # a shared batch: another graph
 
@@ -227,8 +208,6 @@ def test_no_recompilation_across_phases_of_other_lengths():
 def test_auto_compiles_where_a_compiler_is_and_does_not_fall_back_silently():
     """On this machine (gcc, a supported torch) "auto" must be the compiled step: if it fell
     back to eager without a reason, the learner would be silently slower."""
-    global _ROLES
-    _ROLES = _roles((QUALITY, DIVERSITY))
     assert step.compile_unavailable() is None
     fast = _learner("auto")
     _train(fast, (2,), True)
@@ -287,8 +266,6 @@ def test_the_step_on_a_gpu_matches_the_eager_cpu_step(backend):
 
     if not torch.cuda.is_available():
         no_gpu("needs a GPU")
-    global _ROLES
-    _ROLES = _roles((QUALITY, DIVERSITY))
     config = TD3Config(actor_hidden=HIDDEN, critic_hidden=HIDDEN, batch_size=BATCH, target_noise=0)
     cpu = PopulationLearner(config, OBS, ACT, 4, (QUALITY, DIVERSITY), 3, backend="eager")
     gpu = PopulationLearner(
