@@ -245,7 +245,10 @@ RUN_ARGS ?=
 # Runs already summarised in $(OUT) are skipped, and a run stopped part-way (the session ended,
 # the machine rebooted) continues from its last checkpoint, kept in
 # $(OUT)/<variant>-seed<seed>/checkpoints: an interrupted sweep picks up where it stopped.
-# Each run is in-process (--local), JOBS at a time.
+# Each run is in-process (--local), JOBS at a time, its learner on THREADS torch threads: the
+# machine's cores shared between the jobs, at least one (runs that each take every core wait on
+# each other's threads, 6x slower on two cores).
+THREADS ?= $(shell n=$$(( $$(nproc) / $(JOBS) )); [ $$n -ge 1 ] && echo $$n || echo 1)
 point-maze-seeds: install  ## every variant x SEEDS at the default budget, JOBS at a time; table in $(OUT)/results.md
 	@mkdir -p $(OUT)
 	@for s in $(SEEDS); do for v in $(VARIANTS); do echo "$$v $$s"; done; done | \
@@ -255,8 +258,8 @@ point-maze-seeds: install  ## every variant x SEEDS at the default budget, JOBS 
 	      echo "$$0 seed $$1: continuing from $$saved"; \
 	      $(BIN)/qdray resume $$(dirname $$saved) --quiet --summary $$run.json --out $$run; \
 	    else \
-	      $(BIN)/qdray run experiments/point_maze/$$0.toml --seed $$1 --quiet --local $(RUN_ARGS) \
-	        --set checkpoint.dir=$$run/checkpoints --summary $$run.json --out $$run; \
+	      $(BIN)/qdray run experiments/point_maze/$$0.toml --seed $$1 --quiet --local \
+	        --set runtime.torch_threads=$(THREADS) $(RUN_ARGS) --set checkpoint.dir=$$run/checkpoints --summary $$run.json --out $$run; \
 	    fi'
 	$(BIN)/python analysis/point_maze_seeds.py $(OUT) | tee $(OUT)/results.md
 

@@ -205,6 +205,17 @@ class CheckpointConfig:
     )
 
 
+def _env_threads() -> int:
+    """``runtime.torch_threads``'s default: ``QDRAY_TORCH_THREADS``, else 0."""
+    text = os.environ.get("QDRAY_TORCH_THREADS", "0")
+    try:
+        return int(text)
+    except ValueError:
+        raise ConfigError(
+            f"QDRAY_TORCH_THREADS: expected a whole number of threads, got {text!r}"
+        ) from None
+
+
 def usable_cores() -> int:
     """The cores this process may run on (its CPU affinity where the OS tells it)."""
     if hasattr(os, "sched_getaffinity"):
@@ -237,8 +248,11 @@ class RuntimeConfig:
         "learner trains (on Ray runtime.cpus, else the cluster's CPUs; in process runtime.cpus, "
         "else the machine's cores). Two threads against one, compiled step, 2-core machine: "
         "POINT-MAZE 1.17x, ANT-MAZE 1.63x (qdray bench threads). Runs side by side on one "
-        "machine (make point-maze-seeds JOBS=2) should set 1",
-        default=0,
+        "machine (make point-maze-seeds JOBS=2) should set 1: two runs of two threads each on "
+        "two cores are 6x slower than two of one (OpenMP's threads spin waiting for each "
+        "other). A sweep member in process holds its cpus_per_member. QDRAY_TORCH_THREADS sets "
+        "this default (the test suite's is 1, since its files run two at a time)",
+        default_factory=_env_threads,
     )
     learner_cpus: float = _help(
         "CPUs the parameter server asks for (Ray backend), where the cluster has them to spare "

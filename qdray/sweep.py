@@ -184,7 +184,12 @@ def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
         m.cfg.tracking.experiment = experiment
         m.cfg.tracking.run_name = m.key
         m.cfg.runtime.backend = backend
-        if backend == "ray":
+        if backend == "local" and not m.cfg.runtime.cpus:
+            # A member in process holds its trial's CPUs: its learner takes that many torch
+            # threads (runtime.learner_threads), not the machine's cores, which members running
+            # side by side would each take and then wait on each other for.
+            m.cfg.runtime.cpus = float(cpus)
+        elif backend == "ray":
             # The member's actors share its placement group, less its driver's share.
             m.cfg.runtime.cpus = float(cpus) - MEMBER_DRIVER_CPUS
             try:

@@ -155,6 +155,21 @@ def test_odd_population_is_fine_for_single_role_variants():
     assert cfg.qdrl.n_actors == 3
 
 
+def test_the_environment_sets_the_learners_defaults(monkeypatch):
+    monkeypatch.setenv("QDRAY_TORCH_THREADS", "3")
+    monkeypatch.setenv("QDRAY_LEARNER_BACKEND", "compile")
+    cfg = load_config(None)
+    assert (cfg.runtime.torch_threads, cfg.runtime.learner_backend) == (3, "compile")
+    assert load_config(None, ["runtime.torch_threads=2"]).runtime.torch_threads == 2
+    monkeypatch.delenv("QDRAY_TORCH_THREADS")
+    monkeypatch.delenv("QDRAY_LEARNER_BACKEND")
+    cfg = load_config(None)
+    assert (cfg.runtime.torch_threads, cfg.runtime.learner_backend) == (0, "auto")
+    monkeypatch.setenv("QDRAY_TORCH_THREADS", "two")
+    with pytest.raises(ConfigError, match="QDRAY_TORCH_THREADS: expected a whole number"):
+        load_config(None)
+
+
 def test_missing_file_and_bad_toml(tmp_path):
     with pytest.raises(ConfigError, match="config file not found"):
         load_config(tmp_path / "nope.toml")

@@ -40,6 +40,10 @@ os.environ["RAY_TMPDIR"] = str(RAY_TMPDIR)
 #: each new process and shape; the tests of the compiled step ask for it (tests/step_test.py,
 #: and a short run in tests/loop_test.py).
 os.environ.setdefault("QDRAY_LEARNER_BACKEND", "eager")
+#: The learner's torch threads in the tests' runs: one, since ``make test`` runs two test files
+#: at a time on a machine that may have two cores; two threads each would spin waiting for each
+#: other (6x slower).
+os.environ.setdefault("QDRAY_TORCH_THREADS", "1")
 RAY_TMPDIR.mkdir(exist_ok=True)
 
 

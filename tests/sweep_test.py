@@ -53,6 +53,18 @@ def test_the_grid_is_the_product_of_its_axes(tmp_path):
     assert m.cfg.tracking.run_name == m.key
 
 
+def test_a_member_in_process_holds_its_cpus_as_learner_threads(tmp_path, monkeypatch):
+    # Not the machine's cores, which members side by side would each take (6x slower on two).
+    monkeypatch.setattr("qdray.config.usable_cores", lambda: 16)
+    m = load_sweep(sweep_file(tmp_path, extra="cpus_per_member = 4"), ["runtime.torch_threads=0"])
+    assert m.members[0].cfg.runtime.cpus == 4.0
+    assert m.members[0].cfg.runtime.learner_threads() == 4
+    one = load_sweep(sweep_file(tmp_path, grid="seed = [0]"), ["runtime.torch_threads=0"])
+    assert one.members[0].cfg.runtime.learner_threads() == 1  # the default cpus_per_member
+    mine = load_sweep(sweep_file(tmp_path, extra="cpus_per_member = 4"), ["runtime.cpus=2"])
+    assert mine.members[0].cfg.runtime.cpus == 2.0  # a member's own runtime.cpus is kept
+
+
 def test_order_makes_its_keys_vary_slowest_and_keeps_the_keys(tmp_path):
     (tmp_path / "cfg").mkdir()
     for name in ("a", "b"):
