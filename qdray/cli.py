@@ -24,7 +24,7 @@ from qdray.config import (
 )
 from qdray.envs import ANT_MAZE_ID, ENVS, POINT_MAZE_ID
 from qdray.experiment import RunOptions, format_duration, load_resume, run_experiment
-from qdray.loop import PartDied
+from qdray.loop import PartDied, score_mark_key
 from qdray.paper import LABELS, PAPER_TABLE1, PAPER_TABLE2
 from qdray.tracking import TrackingError, tracking_uri
 
@@ -82,13 +82,22 @@ def closing_lines(summary: dict[str, Any], cfg: ExperimentConfig) -> list[str]:
                 f"POINT-MAZE: {mean:.0f} ± {std:.0f} (Table 1)"
             )
     elif summary.get("best_score") is not None:
-        if env.score_threshold is not None:
-            at = summary.get("steps_to_threshold")
-            lines.append(
-                f"qdray: the best score first reached {env.score_threshold:g} at {at:,} env steps"
-                if at is not None
-                else f"qdray: the best score never reached {env.score_threshold:g}"
-            )
+        marks = env.score_marks or (
+            (env.score_threshold,) if env.score_threshold is not None else ()
+        )
+        if marks:
+            # A summary from before the marks carries the threshold's step only.
+            old = {}
+            if env.score_threshold is not None:
+                old[score_mark_key(env.score_threshold)] = summary.get("steps_to_threshold")
+            reached = []
+            for mark in marks:
+                key = score_mark_key(mark)
+                at = summary[key] if key in summary else old.get(key)
+                reached.append(
+                    f"{mark:g} at {at:,} env steps" if at is not None else f"{mark:g} never"
+                )
+            lines.append(f"qdray: the best score first reached {', '.join(reached)}")
         row = next((r for r in PAPER_TABLE2 if r[1] == cfg.qdrl.variant), None)
         paper = (
             f"; the paper's {label} on ANT-MAZE: {row[2]:g} ± {row[3]:g} (Table 2)"

@@ -93,7 +93,9 @@ class QDRLConfig:
         "population size N (Table 3: 4 for POINT-MAZE, 20 for ANT-MAZE)", default=4
     )
     gradient_steps_ratio: float = _help(
-        "gradient steps per env step of the previous evaluation (Table 3)", default=1.0
+        "gradient steps per env step of the previous evaluation (Table 3); 0: none, the "
+        "policies stay as initialised (the floor of untrained policies, make ant-maze-floor)",
+        default=1.0,
     )
     max_env_steps: int = _help(
         "env-step budget of the run (evaluation episodes counted)", default=200_000
@@ -486,7 +488,7 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
             f"qdrl.n_actors: {cfg.qdrl.variant} splits the population half/half, "
             f"so N must be even, got {cfg.qdrl.n_actors}"
         )
-    _check_positive("qdrl.gradient_steps_ratio", cfg.qdrl.gradient_steps_ratio)
+    _check_positive("qdrl.gradient_steps_ratio", cfg.qdrl.gradient_steps_ratio, strict=False)
     _check_positive("qdrl.max_env_steps", cfg.qdrl.max_env_steps)
     _check_positive("rollout.action_noise", cfg.rollout.action_noise, strict=False)
     if not 0 <= cfg.rollout.noise_correlation < 1:

@@ -241,7 +241,7 @@ def _train_and_record(
     """Trains, with progress lines, MLflow metrics, checkpoints, outputs and the summary."""
     from qdray.checkpoint import save_checkpoint
     from qdray.config import to_toml
-    from qdray.loop import QDRL, PartDied, train
+    from qdray.loop import QDRL, PartDied, coverage, train
 
     run_id = tracker.run_id if tracker else None
     t0 = time.perf_counter()
@@ -327,6 +327,13 @@ def _train_and_record(
         # last_scores of its own, but its best score is in its counters).
         "best_score": algo.best_score if algo.env_info.goal is not None else None,
         "steps_to_threshold": algo.threshold_reached_at,
+        # ANT-MAZE's score marks (-30, -20, -10): the first env step the best score reached each.
+        **algo.score_reached_at,
+        # The share of a 10 x 10 grid over the outcome space that the archive's outcomes reach.
+        "archive_coverage": coverage(
+            np.stack([table["outcome_0"], table["outcome_1"]], axis=1),
+            algo.env_info.outcome_bounds,
+        ),
         "wall_s": round(wall_before + time.perf_counter() - t0, 3),
         "mlflow_run_id": run_id,
         "mlflow_run_url": tracker.run_url() if tracker else None,

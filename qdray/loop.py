@@ -400,6 +400,12 @@ class ArchiveKeeper:
         return out
 
 
+def score_mark_key(mark: float) -> str:
+    """The summary key of the first env step at which the best score reached ``mark``:
+    ``steps_to_score_-30`` for -30."""
+    return f"steps_to_score_{mark:g}"
+
+
 def coverage(outcomes: np.ndarray, bounds, bins: int = 10) -> float:
     """Share of the cells of a ``bins × bins`` grid over the outcome space (first two dimensions)
     that hold an outcome."""
@@ -572,6 +578,11 @@ class QDRL:
         self.exploration_goal_reached_at: int | None = None
         self.best_score = -np.inf
         self.threshold_reached_at: int | None = None
+        # The env step at which the population's best score first reached each of the env's
+        # score marks (keys as formatted by score_mark_key).
+        self.score_reached_at: dict[str, int | None] = {
+            score_mark_key(m): None for m in self.env_info.score_marks
+        }
         self.last_scores: np.ndarray | None = None
 
     @property
@@ -643,6 +654,10 @@ class QDRL:
                 and self.last_scores.max() >= threshold
             ):
                 self.threshold_reached_at = self.env_steps
+            for mark in self.env_info.score_marks:
+                key = score_mark_key(mark)
+                if self.score_reached_at.get(key) is None and self.last_scores.max() >= mark:
+                    self.score_reached_at[key] = self.env_steps
         return statuses, stats
 
     def report(self, statuses, stats: EpisodeStats, losses, iteration_s: float):
@@ -704,6 +719,7 @@ class QDRL:
         "exploration_goal_reached_at",
         "best_score",
         "threshold_reached_at",
+        "score_reached_at",
     )
 
     def state_dict(self) -> dict:
@@ -731,6 +747,8 @@ class QDRL:
                 f"{p.n_evaluators}: resume with the same runtime.workers"
             )
         counters = dict(state["counters"])
+        # A checkpoint from before the score marks: they are counted from the resume on.
+        counters.setdefault("score_reached_at", dict(self.score_reached_at))
         if "exploration_goal_reached_at" not in counters:
             counters.update(self._goal_counters_of_old(counters["goal_reached_at"]))
         for k, v in counters.items():

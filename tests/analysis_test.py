@@ -486,3 +486,57 @@ def test_seed_table_counts_a_policy_at_the_goal_and_marks_older_summaries():
     assert "| 1/1 † | 900 † |" in rows["d-td3-pareto"]
     assert text.splitlines()[-1] == script.ANY_EPISODE
     assert script.ANY_EPISODE not in script.table({"qd-td3": runs["qd-td3"]})
+
+
+def _one_machine_run(client, exp, variant, seed, summary, params):
+    from mlflow.entities import Metric, Param
+
+    tags = {"variant": variant, "env": ANT, "seed": str(seed)}
+    rid = client.create_run(exp, run_name=f"{variant}-seed{seed}", tags=tags).info.run_id
+    metrics = [Metric(f"summary/{k}", float(v), 0, 0) for k, v in summary.items()]
+    metrics.append(Metric("score/best", summary["best_score"], 0, 100))
+    client.log_batch(rid, metrics=metrics, params=[Param(k, str(v)) for k, v in params.items()])
+    client.set_terminated(rid)
+
+
+def test_table2_seed_sets_gives_each_set_its_column_and_the_floor_its_rows(tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.create_experiment("one-machine", artifact_location=(tmp_path / "a").as_uri())
+    preset = {"preset": "qdray-ant", "qdrl.max_env_steps": 6_000_000}
+    trained = {**preset, "qdrl.gradient_steps_ratio": 0.05}
+    base = {"env_steps": 6_000_000, "archive_coverage": 0.1, "wall_s": 5400.0}
+    scores = {0: -28.0, 1: -32.0, 2: -27.0, 100: -29.0, 101: -26.0, 102: -40.0, 7: 0.0}
+    for seed, score in scores.items():
+        reached = {"steps_to_score_-30": 1e6 * (1 + seed % 3)} if score >= -30 else {}
+        summary = {**base, "best_score": score, **reached}
+        _one_machine_run(client, exp, "q-td3", seed, summary, trained)
+    for seed in (0, 100):  # the floor: no gradient step, a short run
+        floor = {**base, "env_steps": 240_000, "best_score": -59.0, "archive_coverage": 0.01}
+        params = {**preset, "qdrl.max_env_steps": 240_000, "qdrl.gradient_steps_ratio": 0.0}
+        _one_machine_run(client, exp, "qd-td3", seed, floor, params)
+    t = qa.table2_seed_sets(qa.load_runs("one-machine", tracking_uri=uri))
+    shown = t.display.set_index(["Algorithm", "Measure"])
+    q = "Q-TD3 (preset qdray-ant, 6e6 steps)"
+    floor = "QD-TD3 (untrained, preset qdray-ant, 2.4e5 steps)"
+    tuning, confirmation = "tuning seeds 0, 1, 2", "confirmation seeds 100, 101, 102"
+    # The floor's rows come first (the variants in the paper's order).
+    assert t.display["Algorithm"].iloc[0] == floor
+    assert shown.loc[(q, "best final distance"), tuning] == "-29.0 ± 2.2 (-28.0, -32.0, -27.0)"
+    assert shown.loc[(q, "best final distance"), confirmation] == (
+        "-31.7 ± 6.0 (-29.0, -26.0, -40.0)"
+    )
+    assert shown.loc[(q, "best final distance"), "Paper"] == "-26 ± 2"
+    assert shown.loc[(q, "first reached -30"), tuning] == "2/3: 1e6, never, 3e6"
+    assert shown.loc[(q, "first reached -30"), confirmation] == "2/3: 2e6, 3e6, never"
+    assert shown.loc[(q, "first reached -20"), tuning] == "0/3: never, never, never"
+    assert shown.loc[(q, "wall time, min"), tuning] == "90 ± 0 (90, 90, 90)"
+    assert shown.loc[(floor, "best final distance"), tuning] == "-59.0"
+    assert shown.loc[(floor, "best final distance"), "Paper"] == qa.DASH
+    assert shown.loc[(floor, "archive coverage"), confirmation] == "0.01"
+    assert any("seeds outside the sets left out: 7" in n for n in t.notes)
+    assert any("2 of these runs are quick runs" in n for n in t.notes)  # the floor's
+    per_seed = t.data[(t.data["measure"] == "best final distance") & (t.data["variant"] == "q-td3")]
+    assert sorted(per_seed["seed"]) == [0, 1, 2, 100, 101, 102]

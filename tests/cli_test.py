@@ -151,6 +151,11 @@ def test_an_ant_maze_run_logs_a_picture_of_its_best_episode(workdir_with_store, 
     no_gl = "qdray: no episode picture: " in capsys.readouterr().err
     assert ("episode.gif" in artifacts) != no_gl
     assert summary["steps_to_threshold"] is None and -62 < summary["best_score"] < -58
+    assert summary["steps_to_score_-30"] is None and summary["steps_to_score_-20"] is None
+    # Its archive holds outcomes near the start: a cell or two of the 10 x 10 grid.
+    assert summary["archive_coverage"] in (0.01, 0.02)
+    run = client.get_run(summary["mlflow_run_id"])
+    assert run.data.metrics["summary/archive_coverage"] == summary["archive_coverage"]
     if no_gl:
         no_offscreen_gl("the run logged no episode.gif")
 
@@ -224,9 +229,26 @@ def test_the_last_lines_say_whether_a_policy_reached_the_goal(workdir):
         _summary(best_score=-12.5), load_config(SMOKE.parents[1] / "ant_maze/qd-td3.toml")
     )
     assert ant[:2] == [
-        "qdray: the best score never reached -10",
+        "qdray: the best score first reached -30 never, -20 never, -10 never",
         "qdray: best score -12.50; the paper's QD-TD3 on ANT-MAZE: -10 ± 10.1 (Table 2)",
     ]
+    marks = {"steps_to_score_-30": 1_200_000, "steps_to_score_-20": 3_000_000}
+    ant = closing_lines(
+        _summary(best_score=-12.5, **marks, **{"steps_to_score_-10": None}),
+        load_config(SMOKE.parents[1] / "ant_maze/q-td3.toml"),
+    )
+    assert ant[0] == (
+        "qdray: the best score first reached -30 at 1,200,000 env steps, -20 at 3,000,000 env "
+        "steps, -10 never"
+    )
+    # A summary from before the marks: the threshold's own step.
+    older = closing_lines(
+        _summary(best_score=-9.0, steps_to_threshold=5_000_000),
+        load_config(SMOKE.parents[1] / "ant_maze/q-td3.toml"),
+    )
+    assert older[0] == (
+        "qdray: the best score first reached -30 never, -20 never, -10 at 5,000,000 env steps"
+    )
 
 
 def test_a_run_starts_with_its_preset_and_ends_with_where_its_results_are(

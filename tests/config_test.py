@@ -126,7 +126,7 @@ def test_overrides_apply_in_order_and_parse_toml_values():
             ["qdrl.n_actors=5"],
             "qdrl.n_actors: qd-td3 splits the population half/half, so N must be even",
         ),
-        (["qdrl.gradient_steps_ratio=0"], "qdrl.gradient_steps_ratio: must be > 0"),
+        (["qdrl.gradient_steps_ratio=-1"], "qdrl.gradient_steps_ratio: must be >= 0"),
         (["env.reward=cubic"], "env.reward: 'cubic' is not allowed (allowed: distance, squared)"),
         (["env.id=qdray/Nowhere-v0"], "env.id: 'qdray/Nowhere-v0' is not allowed"),
         (["td3.gamma=1.5"], "td3.gamma: must be in (0, 1]"),

@@ -6,7 +6,7 @@ from conftest import SMOKE
 
 from qdray.archive import novelty
 from qdray.config import PARTITION_RULES, ROLE_ASSIGNMENTS, load_config
-from qdray.loop import QDRL, _unique_rows, drawn_rows, train
+from qdray.loop import QDRL, _unique_rows, drawn_rows, score_mark_key, train
 from qdray.selection import deal_roles
 from qdray.td3 import DIVERSITY, QUALITY, BatchedActors
 
@@ -343,9 +343,26 @@ def test_score_is_minus_the_final_distance_to_the_goal():
     threshold = float(np.median(best))
     crossing = next(r.env_steps for r in reports if r.metrics["score/best"] >= threshold)
     again = QDRL(cfg)
-    again.env_info = dataclasses.replace(again.env_info, score_threshold=threshold)
+    marks = (threshold, 0.5)  # one crossed part-way, one above any score (minus a distance)
+    again.env_info = dataclasses.replace(
+        again.env_info, score_threshold=threshold, score_marks=marks
+    )
+    again.score_reached_at = {score_mark_key(m): None for m in marks}
     train(again, cfg.qdrl.max_env_steps)
     assert again.threshold_reached_at == crossing
+    assert again.score_reached_at == {
+        score_mark_key(threshold): crossing,
+        "steps_to_score_0.5": None,
+    }
+    # Kept by a checkpoint; a checkpoint from before the marks counts them from the resume on.
+    state = again.state_dict()
+    resumed = QDRL(cfg)
+    resumed.load_state_dict(state)
+    assert resumed.score_reached_at == again.score_reached_at
+    del state["counters"]["score_reached_at"]
+    older = QDRL(cfg)
+    older.load_state_dict(state)
+    assert older.score_reached_at == {}  # POINT-MAZE has no marks
 
 
 ANT_QUICK = SMOKE.parents[1] / "ant_maze" / "quick.toml"

@@ -11,6 +11,9 @@ the member runs of one sweep, as a pandas DataFrame, one row a run, with its tag
   paper's.
 - :func:`table2`: ANT-MAZE (the paper's Table 2): final score, sampled steps, steps to -10 and the
   ratio to QD-TD3 of our runs, with the paper's rows quoted.
+- :func:`table2_seed_sets`: qdray's ANT-MAZE rows on one machine, one column per seed set
+  (tuning, confirmation): best final distance, env steps to -30/-20/-10, archive coverage, wall
+  time; :func:`with_budget_labels` tells runs of other presets or budgets apart.
 - :func:`figure3`: learning curves, one panel per maze (the paper's Figure 3).
 - :func:`figure5`: coverage maps of each variant from the runs' ``archive.csv`` (Figure 5).
 - :func:`run_notebooks`: executes the notebooks headless (``python -m qdray.analysis
@@ -56,12 +59,22 @@ from qdray.analysis.runs import (
     output_dir,
     representative_run,
     source_from_env,
+    with_budget_labels,
 )
-from qdray.analysis.tables import Table, table1, table2
+from qdray.analysis.tables import (
+    CONFIRMATION_SEEDS,
+    QUICK_BELOW_ENV_STEPS,
+    TUNING_SEEDS,
+    Table,
+    table1,
+    table2,
+    table2_seed_sets,
+)
 from qdray.paper import LABELS, PAPER_SEEDS, PAPER_TABLE1, PAPER_TABLE2
 
 __all__ = [
     "ANT_MAZE",
+    "CONFIRMATION_SEEDS",
     "DASH",
     "DEFAULT_EXPERIMENTS",
     "ENV_LABELS",
@@ -72,11 +85,13 @@ __all__ = [
     "PAPER_TABLE1",
     "PAPER_TABLE2",
     "POINT_MAZE",
+    "QUICK_BELOW_ENV_STEPS",
     "REPO",
     "SCORE_METRIC",
     "STD_DDOF",
     "TABLE1_METRIC",
     "THRESHOLD",
+    "TUNING_SEEDS",
     "VARIANTS",
     "AnalysisError",
     "Table",
@@ -101,4 +116,6 @@ __all__ = [
     "source_from_env",
     "table1",
     "table2",
+    "table2_seed_sets",
+    "with_budget_labels",
 ]

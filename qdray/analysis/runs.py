@@ -145,8 +145,10 @@ def load_runs(
     the archive its returns: ``noisy`` or ``noiseless``) and ``role_assignment`` (how QD-TD3's
     roles were dealt; ``random`` for runs older than the knob), ``batch_mode`` (``per_actor`` or
     ``shared``; ``shared`` for runs older than the knob), ``preset`` (``paper``, ``qdray``,
-    ``qdray-fast``; none for runs older than presets), and one column per metric holding
-    its last value (``summary/best_return``, ``archive/best_return``, ``score/best``, ...).
+    ``qdray-fast``; none for runs older than presets), the params ``max_env_steps``,
+    ``gradient_steps_ratio`` and ``n_actors`` (floats; NaN where absent), and one column per
+    metric holding its last value (``summary/best_return``, ``archive/best_return``,
+    ``score/best``, ...).
 
     Args:
         experiment: an experiment name, or several; names that do not exist are skipped as long as
@@ -195,6 +197,10 @@ def load_runs(
         # Runs from before per-actor batches shared one batch a step; before presets, none.
         row["batch_mode"] = run.data.params.get("td3.batch_mode", "shared")
         row["preset"] = run.data.params.get("preset")
+        # The budget and the gradient ratio (0: an untrained floor run), for the tables' labels.
+        for key in ("qdrl.max_env_steps", "qdrl.gradient_steps_ratio", "qdrl.n_actors"):
+            value = run.data.params.get(key)
+            row[key.split(".", 1)[1]] = float(value) if value is not None else np.nan
         row.update(run.data.metrics)
         rows.append(row)
     if not rows:
@@ -249,6 +255,37 @@ def latest_per_seed(runs: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:
             "present were left out; the latest run of each counts."
         )
     return kept.sort_values(key), notes
+
+
+def _short_steps(x: float) -> str:
+    """``6e6`` for 6,000,000 env steps, ``2.4e5`` for 240,000."""
+    text = f"{x:.2g}"
+    if "e" not in text:
+        return f"{x:,.0f}"
+    mantissa, exponent = text.split("e")
+    return f"{mantissa}e{int(exponent)}"
+
+
+def with_budget_labels(runs: pd.DataFrame) -> pd.DataFrame:
+    """``runs`` with each run's preset and budget added to its ``setting`` (``preset qdray-ant,
+    6e6 steps``), and ``untrained`` for a run of no gradient steps (``gradient_steps_ratio`` 0:
+    the floor of untrained policies): runs of one variant at different presets or budgets, which
+    one experiment may hold, are then rows and curves of their own, each saying what it ran."""
+    runs = _with_setting(runs)
+    settings = []
+    for r in runs.itertuples():
+        parts = [r.setting] if r.setting else []
+        ratio = getattr(r, "gradient_steps_ratio", np.nan)
+        if ratio == 0:
+            parts.insert(0, "untrained")
+        preset = getattr(r, "preset", None)
+        if isinstance(preset, str) and preset:
+            parts.append(f"preset {preset}")
+        budget = getattr(r, "max_env_steps", np.nan)
+        if isinstance(budget, float) and not np.isnan(budget):
+            parts.append(f"{_short_steps(budget)} steps")
+        settings.append(", ".join(parts))
+    return runs.assign(setting=settings)
 
 
 def label(variant: str, setting: str = "") -> str:

@@ -25,6 +25,7 @@ from qdray.analysis.runs import (
     groups,
     label,
     latest_per_seed,
+    with_budget_labels,
 )
 from qdray.config import Q_TD3, QD_TD3
 from qdray.paper import PAPER_SEEDS, PAPER_TABLE1, PAPER_TABLE2
@@ -347,3 +348,125 @@ def _ratio_of(steps: float, qd_steps: float) -> float:
     if math.isnan(steps) or math.isnan(qd_steps) or math.isinf(qd_steps) or qd_steps <= 0:
         return math.nan
     return math.inf if math.isinf(steps) else steps / qd_steps
+
+
+#: The tuning seeds and the confirmation seeds of a preset chosen by measurement: the choice is
+#: made on the first, reported on the second (seeds nothing was tuned on).
+TUNING_SEEDS = (0, 1, 2)
+CONFIRMATION_SEEDS = (100, 101, 102)
+#: Runs shorter than this are quick runs, which check the path: their numbers mean nothing.
+QUICK_BELOW_ENV_STEPS = 1_000_000
+
+
+def _score_marks(env: str) -> tuple[float, ...]:
+    from qdray.envs import ENVS
+
+    return ENVS[env].score_marks
+
+
+def _cells_of(values: list[float], digits: int = 1) -> str:
+    """``mean ± std (v1, v2, v3)`` of one seed set; – for none."""
+    v = [x for x in values if x is not None and not math.isnan(x)]
+    if not v:
+        return DASH
+    each = ", ".join(f"{x:.{digits}f}" for x in values)
+    mean, std = _mean_std(pd.Series(v))
+    return f"{_pm(mean, std, digits)} ({each})" if len(values) > 1 else f"{v[0]:.{digits}f}"
+
+
+def _reached_cell(steps: list[float]) -> str:
+    """``2/3: 1.2e6, 3.4e6, never``: how many seeds reached a mark, and at which env step."""
+    if not steps:
+        return DASH
+    hit = sum(not math.isnan(s) for s in steps)
+    each = ", ".join("never" if math.isnan(s) else _steps(s) for s in steps)
+    return f"{hit}/{len(steps)}: {each}"
+
+
+def table2_seed_sets(
+    runs: pd.DataFrame,
+    env: str = ANT_MAZE,
+    sets: dict[str, tuple[int, ...]] | None = None,
+) -> Table:
+    """qdray's ANT-MAZE rows per seed set. For each variant and setting (its preset and budget,
+    and ``untrained`` for the floor's runs of no gradient step: :func:`with_budget_labels`), the
+    best final distance to the goal (``summary/best_score``, the paper's measure as a negative
+    number), the env step at which it first reached each of the environment's score marks
+    (-30, -20, -10: ``summary/steps_to_score_<mark>``), the archive's coverage
+    (``summary/archive_coverage``) and the wall time (``summary/wall_s``), one column per seed
+    set (default :data:`TUNING_SEEDS` and :data:`CONFIRMATION_SEEDS`), and the paper's number
+    where it has one. Runs of other seeds are left out with a note; runs shorter than
+    :data:`QUICK_BELOW_ENV_STEPS` env steps are flagged as quick runs."""
+    sets = sets or {"tuning": TUNING_SEEDS, "confirmation": CONFIRMATION_SEEDS}
+    picked, notes = _env_runs(with_budget_labels(runs), env)
+    wanted = {s for seeds in sets.values() for s in seeds}
+    others = sorted({int(s) for s in picked["seed"].dropna()} - wanted)
+    if others:
+        notes.append(f"runs of seeds outside the sets left out: {', '.join(map(str, others))}.")
+    picked = picked[picked["seed"].isin(wanted)]
+    columns = {name: f"{name} seeds {', '.join(map(str, seeds))}" for name, seeds in sets.items()}
+    paper = {v: (m, sd) for _, v, m, sd, *_ in PAPER_TABLE2 if v}
+    rows, data = [], []
+    for variant, setting in groups(picked) if len(picked) else []:
+        mine = picked[(picked["variant"] == variant) & (picked["setting"] == setting)]
+        name = label(variant, setting)
+        per_set = {
+            k: mine[mine["seed"].isin(seeds)].sort_values("seed") for k, seeds in sets.items()
+        }
+
+        def values(key, per_set=per_set):
+            return {k: [float(x) for x in _metric(r, key)] for k, r in per_set.items()}
+
+        measures = [("best final distance", values("summary/best_score"), _cells_of)]
+        for mark in _score_marks(env):
+            steps = values(f"summary/steps_to_score_{mark:g}")
+            measures.append((f"first reached {mark:g}", steps, _reached_cell))
+        measures.append(("archive coverage", values("summary/archive_coverage"), _cells_with(2)))
+        wall = {k: [x / 60 for x in v] for k, v in values("summary/wall_s").items()}
+        measures.append(("wall time, min", wall, _cells_with(0)))
+        untrained = setting.startswith("untrained")
+        for measure, by_set, cell in measures:
+            shown = {"Algorithm": name, "Measure": measure}
+            for k, col in columns.items():
+                shown[col] = cell(by_set[k]) if by_set[k] else DASH
+            quoted = paper.get(variant) if measure == "best final distance" else None
+            shown["Paper"] = _pm(*quoted, digits=0) if quoted and not untrained else DASH
+            rows.append(shown)
+            for k in sets:
+                for seed, value in zip(per_set[k]["seed"], by_set[k], strict=True):
+                    data.append(
+                        {
+                            "algorithm": name,
+                            "variant": variant,
+                            "setting": setting,
+                            "measure": measure,
+                            "seed_set": k,
+                            "seed": int(seed),
+                            "value": value,
+                        }
+                    )
+    steps = _metric(picked, "summary/env_steps")
+    quick = int((steps.fillna(0) < QUICK_BELOW_ENV_STEPS).sum())
+    if quick:
+        notes.append(
+            f"{quick} of these runs are quick runs (under {QUICK_BELOW_ENV_STEPS:,} env steps): "
+            "they check the path, and their numbers mean nothing."
+        )
+    if not rows:
+        notes.append(f"no runs of {ENV_LABELS.get(env, env)} with seeds in the sets.")
+    notes.insert(
+        0,
+        "Best final distance: minus the smallest distance to the goal at the end of an archive "
+        "episode of the population, the best over the run (the paper's measure), mean ± std "
+        f"over the set (ddof={STD_DDOF}) and each seed's value. First reached: how many seeds' "
+        "best score reached the mark, and at which env step. Archive coverage: the share of a "
+        "10 × 10 grid over the arena that holds an archive outcome. Paper: Table 2 (5 seeds; "
+        "6e8 env steps for QD-TD3, 3e8 for Q-TD3).",
+    )
+    shown = pd.DataFrame(rows) if rows else pd.DataFrame(columns=["Algorithm", "Measure"])
+    title = f"Table 2 per seed set: {ENV_LABELS.get(env, env)}"
+    return Table("table2_seed_sets", title, pd.DataFrame(data), shown, notes)
+
+
+def _cells_with(digits: int):
+    return lambda values: _cells_of(values, digits)

@@ -51,6 +51,8 @@ class EnvInfo:
             (minus the final distance to the goal's centre).
         score_threshold: the score whose first crossing a run reports as
             `threshold_reached_at` (Table 2's "steps to -10"); None where the paper gives none.
+        score_marks: scores whose first crossing a run's summary reports as
+            `steps_to_score_<mark>` (ANT-MAZE: -30, the dead end's mouth; -20, past it; -10).
         config_keys: the `env.*` config keys the environment takes, each with the keyword of
             `make_vec` it sets (a key left at its false default, 0, is not passed); the other
             `env.*` keys are refused for it when set.
@@ -67,6 +69,7 @@ class EnvInfo:
     walls: tuple[tuple[float, float, float, float], ...] = ()
     goal: tuple[float, float, float] | None = None
     score_threshold: float | None = None
+    score_marks: tuple[float, ...] = ()
     config_keys: dict[str, str] = field(default_factory=dict)
     episode_picture: bool = False
 
@@ -119,6 +122,9 @@ ENVS: dict[str, EnvInfo] = {
         goal=(float(ant_maze.GOAL[0]), float(ant_maze.GOAL[1]), ant_maze.GOAL_HALF_SIZE),
         # Table 2's "steps to -10": the population's best final distance to the goal under 10.
         score_threshold=-10.0,
+        # The trap against wall C scores about -25 (the paper's Q-TD3: -26): -30 is reaching
+        # it, -20 is leaving it on the real route, -10 is Table 2's threshold.
+        score_marks=(-30.0, -20.0, -10.0),
         config_keys={"max_episode_steps": "max_episode_steps"},
         episode_picture=True,
     ),
