@@ -390,6 +390,16 @@ def test_notebooks_run_headless(store, tmp_path, monkeypatch):
     assert "| NSRA-ES (paper) | quoted from the paper |" in md2
     for png in ("figure3.png", "figure5_point_maze.png", "figure5_ant_maze.png"):
         assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
+    # Table 2's notebook: its per-seed-set table, Figure 3b, the coverage maps, and a store of
+    # quick runs only (500 env steps each) says that their numbers mean nothing.
+    for png in ("figure3b.png", "coverage_ant_maze.png"):
+        assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
+    seed_sets = _csv(tmp_path / "table2_seed_sets.csv")
+    assert set(seed_sets["variant"]) == {"qd-td3", "q-td3"}
+    assert set(seed_sets["seed_set"]) == {"tuning"}  # seeds 0 and 1 only
+    executed = (tmp_path / "table2_ant_maze.ipynb").read_text()
+    assert "QUICK RUNS ONLY" in executed and "their numbers mean nothing" in executed
+    assert "logged no episode.gif" in executed  # the test runs log none
     for name in qa.NOTEBOOKS:
         assert (tmp_path / f"{name}.ipynb").exists()
     # A sweep: the POINT-MAZE table from its two members.

@@ -58,6 +58,7 @@ from qdray.analysis.runs import (
     metric_history,
     output_dir,
     representative_run,
+    run_artifact,
     source_from_env,
     with_budget_labels,
 )
@@ -112,6 +113,7 @@ __all__ = [
     "metric_history",
     "output_dir",
     "representative_run",
+    "run_artifact",
     "run_notebooks",
     "source_from_env",
     "table1",

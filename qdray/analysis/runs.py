@@ -346,6 +346,24 @@ def archive_table(run: pd.Series | dict) -> pd.DataFrame | None:
         return pd.read_csv(local)
 
 
+def run_artifact(run: pd.Series | dict, name: str, directory: str | Path) -> Path | None:
+    """Downloads the artifact ``name`` of a run (a row of :func:`load_runs`) into ``directory``
+    (e.g. ``episode.gif``, the best member's episode an ANT-MAZE run logs); None when the run
+    has none."""
+    from mlflow.exceptions import MlflowException
+
+    client = _client(run["tracking_uri"])
+    Path(directory).mkdir(parents=True, exist_ok=True)
+    try:
+        return Path(client.download_artifacts(run["run_id"], name, str(directory)))
+    except (MlflowException, OSError) as err:
+        if getattr(err, "error_code", None) == "RESOURCE_DOES_NOT_EXIST" or isinstance(
+            err, OSError
+        ):
+            return None
+        raise
+
+
 def representative_run(runs: pd.DataFrame, metric: str) -> pd.Series:
     """The run whose ``metric`` is nearest the median over the runs (the lowest seed on ties or
     when no run has the metric): the paper shows "the most representative" seed."""
