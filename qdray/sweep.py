@@ -22,7 +22,9 @@ Every member is one Tune trial running one ``qdray run``, which logs its own MLf
 of the sweep's parent run. By default the member runs in process (``runtime.backend = "local"``)
 on the CPUs Tune gives it; with ``member_backend = "ray"`` its parameter server, archive and
 ``runtime.workers`` policy workers are Ray actors inside the trial's placement group of
-``cpus_per_member`` CPUs (for ANT-MAZE, whose rollouts want many cores).
+``cpus_per_member`` CPUs (for ANT-MAZE, whose rollouts want many cores): one bundle for the trial
+itself and one per actor, packed onto as few nodes as hold them (PACK), so that a member larger
+than a node spans several.
 
 A member is known by its key (``qd-td3,seed=0,lr=0.001``) through the tags ``sweep_id`` and
 ``qdray.member``, so running the same sweep again skips the members that finished, resumes from
@@ -37,6 +39,7 @@ import math
 import re
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -195,7 +198,8 @@ def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
             try:
                 from qdray.distributed.runtime import plan_resources
 
-                plan_resources(m.cfg.runtime.cpus, m.cfg.runtime.workers)
+                rt = m.cfg.runtime
+                plan_resources(rt.cpus, rt.workers, rt.learner_cpus)
             except ValueError as err:
                 raise ConfigError(f"member {m.key}: cpus_per_member: {err}") from None
     return Sweep(name, path, experiment, members, float(cpus), concurrent, grid, backend)
@@ -357,25 +361,130 @@ def run_sweep(
     connected = init_ray(address) if pending else False
     try:
         if pending:
-            _check_resources(sweep)  # before anything is written
+            _check_resources(sweep, pending)  # before anything is written
         return _run_pending(sweep, client, experiment_id, todo, pending, quiet, storage)
     finally:
         if connected:
             ray.shutdown()
 
 
-def _check_resources(sweep: Sweep) -> None:
+def member_bundles(sweep: Sweep, member: Member, cluster: dict[str, float]) -> list[dict]:
+    """The placement bundles of a member's trial (``cluster``: ``ray.cluster_resources()``). In
+    process, one of ``cpus_per_member`` CPUs. On Ray, the trial's own (``MEMBER_DRIVER_CPUS``),
+    then one per actor, each exactly what that actor asks for
+    (:func:`qdray.distributed.runtime.actor_requests`: the parameter server's, with its GPU where
+    it takes one, the archive's, one per policy worker), so every actor has a bundle to start in
+    and a member may span nodes."""
+    if sweep.member_backend != "ray":
+        return [{"CPU": sweep.cpus_per_member}]
+    from qdray.distributed.runtime import actor_requests
+
+    return [{"CPU": MEMBER_DRIVER_CPUS}, *actor_requests(member.cfg, cluster)]
+
+
+# Ray counts resources in units of 1e-4, rounding requests down.
+_RESOURCE_UNITS = 10_000
+
+
+def _packs(bundles: list[dict[str, float]], nodes: list[dict[str, float]]) -> bool:
+    """Whether ``bundles`` can all be placed on ``nodes`` (their total resources) at once, each
+    bundle on one node. Exact: the most common bundle (a member's policy workers) is counted into
+    the room every node has left, after the few others are tried on every kind of node."""
+    keys = sorted({k for b in bundles for k in b})
+
+    def units(resources: dict[str, float]) -> tuple[int, ...]:
+        return tuple(int(resources.get(k, 0.0) * _RESOURCE_UNITS) for k in keys)
+
+    counts = Counter(units(b) for b in bundles)
+    common, n_common = counts.most_common(1)[0]
+    others = sorted((b for b, n in counts.items() if b != common for _ in range(n)), reverse=True)
+
+    def holds(room: tuple[int, ...]) -> int:  # how many of the common bundle fit in ``room``
+        return min((r // u for r, u in zip(room, common, strict=True) if u), default=n_common)
+
+    def place(i: int, rooms: tuple[tuple[int, ...], ...]) -> bool:
+        if i == len(others):
+            return sum(map(holds, rooms)) >= n_common
+        for room in set(rooms):
+            left = tuple(r - u for r, u in zip(room, others[i], strict=True))
+            j = rooms.index(room)
+            if min(left) >= 0 and place(i + 1, (*rooms[:j], left, *rooms[j + 1 :])):
+                return True
+        return False
+
+    return place(0, tuple(units(n) for n in nodes))
+
+
+def _sizes(bundles: list[dict[str, float]]) -> str:
+    """``0.25 + 1 + 0.25 + 15 x 0.9667 CPUs``: each bundle's CPUs (and the GPUs, where any)."""
+    counts = Counter(b.get("CPU", 0.0) for b in bundles)
+    cpus = " + ".join(f"{c:.4g}" if n == 1 else f"{n} x {c:.4g}" for c, n in counts.items())
+    gpus = sum(b.get("GPU", 0.0) for b in bundles)
+    return f"{cpus} CPUs" + (f" and {gpus:g} GPU" if gpus else "")
+
+
+# What the first bundles of a member on Ray are for (member_bundles' order).
+_BUNDLE_OWNERS = ("the trial itself", "its parameter server", "its archive actor")
+
+
+def placement_error(
+    sweep: Sweep, members: list[Member], nodes: list[dict[str, float]], cluster: dict[str, float]
+) -> str | None:
+    """Why a member of ``members`` could never start on a Ray cluster of ``nodes`` (each node's
+    total resources; ``cluster``: their sum), in one line, or None: a bundle larger than every
+    node, a member larger than the whole cluster, or bundles that no placement fits on its
+    nodes."""
+    bigger = "or run the sweep on a bigger cluster with --address"
+    largest = max((n.get("CPU", 0.0) for n in nodes), default=0.0)
+    total = cluster.get("CPU", 0.0)
+    seen = []
+    for m in members:
+        bundles = member_bundles(sweep, m, cluster)
+        if bundles in seen:  # members of a grid mostly ask for the same
+            continue
+        seen.append(bundles)
+        for i, b in enumerate(bundles):
+            if any(all(n.get(k, 0.0) >= v for k, v in b.items()) for n in nodes):
+                continue
+            if sweep.member_backend != "ray":
+                return (
+                    f"cpus_per_member = {sweep.cpus_per_member:g}, but the largest node of this "
+                    f"Ray cluster has {largest:g} CPUs: a member in process runs on one node "
+                    '(lower cpus_per_member, set member_backend = "ray" so that a member\'s '
+                    f"actors may span nodes, {bigger})"
+                )
+            owner = _BUNDLE_OWNERS[i] if i < len(_BUNDLE_OWNERS) else "each policy worker"
+            knob = "runtime.learner_cpus" if i == 1 else "cpus_per_member"
+            return (
+                f"member {m.key}: {owner} asks for {_sizes([b])} on one node, but no node of "
+                f"this Ray cluster has that (the largest has {largest:g} CPUs): lower {knob}, "
+                f"{bigger}"
+            )
+        if sum(b.get("CPU", 0.0) for b in bundles) > total + 1 / _RESOURCE_UNITS:
+            return (
+                f"cpus_per_member = {sweep.cpus_per_member:g}, but this Ray cluster has "
+                f"{total:g} CPUs in all: no member could start (lower cpus_per_member, {bigger})"
+            )
+        if not _packs(bundles, nodes):
+            counts = Counter(n.get("CPU", 0.0) for n in nodes)
+            shape = " + ".join(f"{n} x {c:g}" for c, n in sorted(counts.items(), reverse=True))
+            return (
+                f"member {m.key}: its bundles ({_sizes(bundles)}) fit in this Ray cluster's "
+                f"{total:g} CPUs but on no placement over its nodes ({shape} CPUs): lower "
+                f"cpus_per_member or runtime.workers, {bigger}"
+            )
+    return None
+
+
+def _check_resources(sweep: Sweep, members: list[Member]) -> None:
+    """Refuses, in one line, a sweep whose members could never start on this Ray cluster
+    (:func:`placement_error`)."""
     import ray
 
-    largest = max(
-        (n["Resources"].get("CPU", 0.0) for n in ray.nodes() if n.get("Alive")), default=0.0
-    )
-    if largest < sweep.cpus_per_member:
-        raise ConfigError(
-            f"cpus_per_member = {sweep.cpus_per_member:g}, but the largest node of this Ray "
-            f"cluster has {largest:g} CPUs: no member could start (lower cpus_per_member, "
-            "or run the sweep on a bigger cluster with --address)"
-        )
+    nodes = [n["Resources"] for n in ray.nodes() if n.get("Alive")]
+    problem = placement_error(sweep, members, nodes, ray.cluster_resources())
+    if problem:
+        raise ConfigError(problem)
 
 
 def _run_pending(sweep, client, experiment_id, todo, pending, quiet, storage) -> dict[str, Any]:
@@ -435,15 +544,19 @@ def _fit(sweep, pending, todo, runs, parent, quiet, storage, uri) -> None:
         _run_member, members=specs, tracking=uri, checkpoint_root=checkpoint_root
     )
     if sweep.member_backend == "ray":
-        # The trial (the member's driver) takes the first bundle; the member's actors are
-        # placed in the second (Tune captures a trial's child actors in its group).
-        resources = tune.PlacementGroupFactory(
-            [
-                {"CPU": MEMBER_DRIVER_CPUS},
-                {"CPU": sweep.cpus_per_member - MEMBER_DRIVER_CPUS},
-            ],
-            strategy="PACK",
-        )
+        import ray
+
+        # The trial (the member's driver) takes the first bundle, each of the member's actors
+        # its own (qdray.distributed.runtime.actor_placements). PACK fills a node before the
+        # next: a member stays on one node where one holds it, and spans several where not.
+        cluster = ray.cluster_resources()
+        groups = {
+            m.key: tune.PlacementGroupFactory(member_bundles(sweep, m, cluster), strategy="PACK")
+            for m in pending
+        }
+
+        def resources(config: dict) -> Any:
+            return groups[config["member"]]
     else:
         resources = {"cpu": sweep.cpus_per_member}
     trainable = tune.with_resources(trainable, resources)

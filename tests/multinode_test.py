@@ -1,7 +1,8 @@
 """A run over two Ray nodes started the way users start them (``ray start --head``, then
 ``ray start --address=...`` with its own CPUs), on free ports: its workers on both nodes, its
-metrics those of the one-node run; ``qdray run`` joining that head, or not, and saying which;
-``qdray ray-stop`` stopping that cluster and nothing else."""
+metrics those of the one-node run; a sweep's member larger than a node placed across both;
+``qdray run`` joining that head, or not, and saying which; ``qdray ray-stop`` stopping that
+cluster and nothing else."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import subprocess
 
 import pytest
 import ray
-from conftest import BIN, ROOT, SMOKE, free_port, scrubbed_environ
+from conftest import BIN, ROOT, SMOKE, free_port, mlflow_client, scrubbed_environ
 
 from qdray.config import load_config
 from qdray.distributed import RayParts
@@ -130,6 +131,51 @@ def test_qdray_run_joins_the_head_started_here_and_says_so(two_nodes, tmp_path):
     assert embedded.returncode == 0, embedded.stderr[-3000:]
     assert "joined the Ray cluster" not in embedded.stderr
     assert "Started a local Ray instance" in embedded.stderr
+
+
+def test_a_sweep_member_larger_than_a_node_runs_across_both(two_nodes, tmp_store):
+    # 5 CPUs on nodes of 3: the trial's bundle (0.25), the parameter server's (1), the
+    # archive's (0.25) and four workers' of 0.875 CPUs, which no node holds all four of. (Two
+    # bundles, the trial's and 4.75 CPUs for its actors, would fit on no node: the sweep was
+    # refused, and without that check it waits for ever.)
+    path = tmp_store / "span.toml"
+    path.write_text(
+        f"""name = "span"
+experiment = "qdray-sweep-test"
+cpus_per_member = 5
+member_backend = "ray"
+
+[grid]
+config = ["{SMOKE}"]
+seed = [0]
+
+[set]
+"qdrl.max_env_steps" = 1200
+"runtime.workers" = 4
+"""
+    )
+    ray.init(address=f"127.0.0.1:{two_nodes}", log_to_driver=False)
+    try:
+        before = set(ray._private.state.actors())
+        done = subprocess.run(
+            [BIN / "qdray", "sweep", path, "--quiet", "--address", f"127.0.0.1:{two_nodes}"],
+            cwd=tmp_store,
+            env=scrubbed_environ(),
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        actors = [a for i, a in ray._private.state.actors().items() if i not in before]
+    finally:
+        ray.shutdown()
+    assert done.returncode == 0, done.stderr[-3000:]
+    client = mlflow_client(tmp_store)
+    experiment = client.get_experiment_by_name("qdray-sweep-test").experiment_id
+    (run,) = client.search_runs([experiment], filter_string="tags.`qdray.role` = 'member'")
+    assert run.info.status == "FINISHED" and run.data.metrics["summary/env_steps"] >= 1200
+    workers = [a for a in actors if a["ActorClassName"].endswith("PolicyWorker")]
+    assert len(workers) == 4
+    assert len({a["Address"]["NodeID"] for a in workers}) == 2  # the member spans both nodes
 
 
 def test_ray_stop_stops_that_cluster_and_no_other(two_nodes):

@@ -3,16 +3,17 @@ started again."""
 
 import json
 import os
+import re
 import signal
 import subprocess
 import time
 from pathlib import Path
 
 import pytest
-from conftest import BIN, SMOKE, mlflow_client, scrubbed_environ
+from conftest import BIN, ROOT, SMOKE, mlflow_client, scrubbed_environ
 
 from qdray.config import ConfigError
-from qdray.sweep import load_sweep, plan
+from qdray.sweep import load_sweep, member_bundles, placement_error, plan
 
 # Starts a Ray cluster or runs experiments end to end: `make test-fast` skips it.
 pytestmark = pytest.mark.slow
@@ -299,12 +300,93 @@ def test_members_on_ray_need_a_backend_and_cpus_that_fit(tmp_path, extra, messag
 
 
 @pytest.mark.usefixtures("tmp_store")
-def test_members_larger_than_any_node_stop_the_sweep_before_anything_is_written(tmp_path):
-    path = sweep_file(tmp_path, extra="cpus_per_member = 64")
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        # In process, a member is one bundle: it must fit on one node.
+        ("", r"cpus_per_member = 64, but the largest node of this Ray cluster has \d+ CPUs: "),
+        # On Ray, its actors may span nodes, but not more CPUs than the cluster has.
+        (
+            'member_backend = "ray"',
+            r"cpus_per_member = 64, but this Ray cluster has \d+ CPUs in all",
+        ),
+    ],
+    ids=["in process", "on Ray"],
+)
+def test_members_that_cannot_be_placed_stop_the_sweep_before_anything_is_written(
+    tmp_path, extra, message
+):
+    path = sweep_file(tmp_path, extra=f"cpus_per_member = 64\n{extra}")
     done = qdray("sweep", path, "--quiet", cwd=tmp_path)
     assert done.returncode == 2
-    assert "cpus_per_member = 64, but the largest node of this Ray cluster has" in done.stderr
+    assert re.search(message, done.stderr), done.stderr[-3000:]
     assert store_runs(tmp_path) == []  # no parent run, no member run
+
+
+TABLE2 = ROOT / "experiments" / "ant_maze" / "table2.toml"
+
+
+def _nodes(*cpus, gpus=()):
+    nodes = [{"CPU": float(c), "memory": 1e9} for c in cpus]
+    for node, g in zip(nodes, gpus, strict=False):
+        node["GPU"] = float(g)
+    total = {k: sum(n.get(k, 0.0) for n in nodes) for k in ("CPU", "GPU")}
+    return nodes, total
+
+
+@pytest.mark.parametrize(
+    ("node_cpus", "overrides", "message"),
+    [
+        ((16,), [], None),
+        ((8, 8, 8), [], None),  # a member spans three 8-core nodes
+        ((4,) * 5, [], None),
+        ((8,), [], "cpus_per_member = 16, but this Ray cluster has 8 CPUs in all"),
+        # 16 CPUs, but 15 workers of 0.97 CPUs leave too little room beside them on two nodes.
+        (
+            (8, 8),
+            [],
+            "member qd-td3,seed=0: its bundles (2 x 0.25 + 1 + 15 x 0.9667 CPUs) fit in this Ray "
+            "cluster's 16 CPUs but on no placement over its nodes (2 x 8 CPUs)",
+        ),
+        ((8, 8), ["runtime.workers=14"], None),  # 14 workers of one CPU do
+        (
+            (8, 8, 8),
+            ["runtime.learner_cpus=10"],
+            "member qd-td3,seed=0: its parameter server asks for 10 CPUs on one node, but no node "
+            "of this Ray cluster has that (the largest has 8 CPUs): lower runtime.learner_cpus",
+        ),
+    ],
+)
+def test_a_member_on_ray_is_refused_only_where_its_bundles_cannot_be_placed(
+    node_cpus, overrides, message
+):
+    sweep = load_sweep(TABLE2, overrides)
+    nodes, cluster = _nodes(*node_cpus)
+    error = placement_error(sweep, sweep.members, nodes, cluster)
+    if message is None:
+        assert error is None
+    else:
+        assert error is not None and error.startswith(message) and "\n" not in error
+
+
+def test_a_member_on_ray_has_one_bundle_per_actor_and_its_gpu(tmp_path):
+    sweep = load_sweep(TABLE2)
+    m = sweep.members[0]
+    bundles = member_bundles(sweep, m, {"CPU": 24.0})
+    assert len(bundles) == 1 + 2 + 15  # the trial, the parameter server, the archive, workers
+    assert bundles[:3] == [{"CPU": 0.25}, {"CPU": 1.0}, {"CPU": 0.25}]
+    assert bundles[3:] == [{"CPU": pytest.approx(14.5 / 15)}] * 15
+    assert sum(b["CPU"] for b in bundles) == pytest.approx(16)
+    # The parameter server's GPU is in its bundle, where the cluster has one; a member needs a
+    # node with that GPU and a CPU beside it.
+    assert member_bundles(sweep, m, {"CPU": 24.0, "GPU": 1.0})[1] == {"CPU": 1.0, "GPU": 1.0}
+    nodes, cluster = _nodes(8, 8, 8, gpus=(1,))
+    assert placement_error(sweep, sweep.members, nodes, cluster) is None
+    nodes, cluster = _nodes(8, 8, 8, 0.5, gpus=(0, 0, 0, 1))
+    error = placement_error(sweep, sweep.members, nodes, cluster)
+    assert "its parameter server asks for 1 CPUs and 1 GPU on one node" in error
+    local = load_sweep(sweep_file(tmp_path, extra="cpus_per_member = 3"))
+    assert member_bundles(local, local.members[0], cluster) == [{"CPU": 3.0}]
 
 
 @pytest.mark.usefixtures("tmp_store")

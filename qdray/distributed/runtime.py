@@ -151,6 +151,54 @@ def parameter_server_gpus(device: str, cluster_gpus: float) -> float:
     return 0.0
 
 
+def actor_requests(cfg: ExperimentConfig, cluster: dict[str, float]) -> list[dict[str, float]]:
+    """What each of a run's actors asks Ray for, in the order :class:`RayParts` creates them:
+    the parameter server (its CPUs, and its GPU where :func:`parameter_server_gpus` gives it
+    one), the archive, then one per policy worker; ``cluster`` is ``ray.cluster_resources()``.
+    A sweep's member on Ray gets one placement bundle per actor, each exactly this
+    (``qdray.sweep``)."""
+    rt = cfg.runtime
+    cpus = plan_resources(rt.cpus or cluster.get("CPU", 1.0), rt.workers, rt.learner_cpus)
+    gpus = parameter_server_gpus(rt.device, cluster.get("GPU", 0.0))
+    learner = {"CPU": cpus["parameter_server"], **({"GPU": gpus} if gpus else {})}
+    return [
+        learner,
+        {"CPU": cpus["archive"]},
+        *({"CPU": cpus["worker"]} for _ in range(rt.workers)),
+    ]
+
+
+def _same_bundle(a: dict[str, float], b: dict[str, float]) -> bool:
+    """Whether two resource bundles are the same, to Ray's precision (1e-4 of a unit)."""
+    return all(abs(a.get(k, 0.0) - b.get(k, 0.0)) < 1e-4 for k in {*a, *b})
+
+
+def actor_placements(requests: list[dict[str, float]]) -> list[dict[str, Any]]:
+    """Ray options that place each actor of ``requests`` (:func:`actor_requests`' order).
+
+    In a placement group whose last bundles are exactly ``requests`` (a sweep's member, which
+    has the trial's own bundle first), each actor goes into its own bundle, so that the group's
+    strategy decides which node each one runs on, and no actor takes another's room. In
+    another placement group, Ray puts each in any bundle with room. Outside one, the workers
+    are spread over the nodes (SPREAD), so that a run larger than a node spans several, and a
+    smaller one still uses every node's cores.
+    """
+    from ray.util import get_current_placement_group
+    from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
+
+    group = get_current_placement_group()
+    if group is None:
+        return [{}, {}, *({"scheduling_strategy": "SPREAD"} for _ in requests[2:])]
+    bundles = group.bundle_specs
+    first = len(bundles) - len(requests)
+    if first < 0 or not all(map(_same_bundle, bundles[first:], requests)):
+        return [{} for _ in requests]
+    return [
+        {"scheduling_strategy": PlacementGroupSchedulingStrategy(group, first + i)}
+        for i in range(len(requests))
+    ]
+
+
 class RayParts:
     """The parts of the loop as Ray actors (:class:`qdray.loop.Parts`); its methods return object
     refs.
@@ -166,22 +214,27 @@ class RayParts:
         n_workers = rt.workers
         bounds = slice_bounds(cfg.qdrl.n_actors, n_workers)
         cluster = ray.cluster_resources()
-        cpus = plan_resources(rt.cpus or cluster.get("CPU", 1.0), n_workers, rt.learner_cpus)
-        gpus = parameter_server_gpus(rt.device, cluster.get("GPU", 0.0))
+        requests = actor_requests(cfg, cluster)
+        placements = actor_placements(requests)
+        learner, archive, worker = requests[:3]
+        cpus = {
+            "parameter_server": learner["CPU"],
+            "archive": archive["CPU"],
+            "worker": worker["CPU"],
+        }
+        gpus = learner.get("GPU", 0.0)
         # The update phase leaves the workers' cores idle: the learner takes the run's CPUs
         # (capped again at its own node's cores where it starts).
         threads = rt.learner_threads(rt.cpus or cluster.get("CPU", 1.0))
         # Ray places each actor on a node with room for it: the parameter server where a GPU
-        # is, when it asks for one. The workers are spread over the nodes (SPREAD), so a run
-        # larger than a node spans several, and a smaller one still uses every node's cores;
-        # inside a placement group (a sweep's member) they stay in the group's CPUs.
-        from ray.util import get_current_placement_group
-
-        spread = {} if get_current_placement_group() else {"scheduling_strategy": "SPREAD"}
+        # is, when it asks for one; the workers over the nodes, or in a sweep member's
+        # placement group each in its own bundle (actor_placements).
         self.learner = ParameterServer.options(
-            num_cpus=cpus["parameter_server"], num_gpus=gpus
+            num_cpus=cpus["parameter_server"], num_gpus=gpus, **placements[0]
         ).remote(cfg, seeds, threads)
-        self.archive = ArchiveActor.options(num_cpus=cpus["archive"]).remote(cfg, seeds)
+        self.archive = ArchiveActor.options(num_cpus=cpus["archive"], **placements[1]).remote(
+            cfg, seeds
+        )
         # A worker that dies is restarted (at most runtime.max_worker_restarts times) and Ray
         # runs its unfinished task again on it, with the same arguments: the same actors and
         # the random state the worker started the phase with (see evaluate_from).
@@ -190,9 +243,11 @@ class RayParts:
                 num_cpus=cpus["worker"],
                 max_restarts=rt.max_worker_restarts,
                 max_task_retries=-1,
-                **spread,
+                **placement,
             ).remote(cfg, int(b - a), seed)
-            for a, b, seed in zip(bounds[:-1], bounds[1:], seeds.rollout(n_workers), strict=True)
+            for a, b, seed, placement in zip(
+                bounds[:-1], bounds[1:], seeds.rollout(n_workers), placements[2:], strict=True
+            )
         ]
         self.n_evaluators = n_workers
         self.max_worker_restarts = rt.max_worker_restarts
