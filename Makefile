@@ -15,7 +15,8 @@ SEED ?= 0
 # presets were measured on POINT-MAZE only.
 PRESET ?= qdray-fast
 
-.PHONY: help install run smoke test test-fast lint format bench point-maze-seeds ray-start ray-stop submit \
+.PHONY: help install run smoke test test-fast lint format bench point-maze-seeds ant-maze-seeds \
+  ant-maze-floor ray-start ray-stop submit \
   submit-sweep reproduce-point-maze reproduce-point-maze-quick reproduce-ant-maze \
   reproduce-ant-maze-quick tables mlflow-ui mlflow-server gpu-check gpu-wheels clean
 
@@ -262,6 +263,44 @@ point-maze-seeds: install  ## every variant x SEEDS at the default budget, JOBS 
 	        --set runtime.torch_threads=$(THREADS) $(RUN_ARGS) --set checkpoint.dir=$$run/checkpoints --summary $$run.json --out $$run; \
 	    fi'
 	$(BIN)/python analysis/point_maze_seeds.py $(OUT) | tee $(OUT)/results.md
+
+# ANT-MAZE on one machine (the qdray-ant preset: experiments/ant_maze/qdray-ant-*.toml), every
+# variant x ANT_SEEDS (tuning seeds 0-2, then confirmation seeds 100-102), one run at a time on an
+# embedded Ray (two policy workers; the learner on both cores' threads), at most 90 minutes a
+# run alone on two cores. Logged to MLflow experiment qdray-ant-maze-one-machine; a run stopped
+# part-way continues from its last checkpoint (every 10 iterations), a run summarised in
+# $(ANT_OUT) is skipped. Then Table 2's notebook on that experiment.
+ANT_SEEDS ?= 0 1 2 100 101 102
+ANT_VARIANTS ?= q-td3 qd-td3
+ANT_OUT ?= outputs/ant_maze
+ANT_RUN_ARGS ?=
+ant-maze-seeds: install  ## ANT-MAZE Table 2 on one machine: the qdray-ant preset, ANT_VARIANTS x ANT_SEEDS, resumable; then the notebook
+	@mkdir -p $(ANT_OUT)
+	@for s in $(ANT_SEEDS); do for v in $(ANT_VARIANTS); do \
+	  run=$(ANT_OUT)/$$v-seed$$s; test -f $$run.json && continue; \
+	  saved=$$(ls -t $$run/checkpoints/*/checkpoint.pt 2>/dev/null | head -n 1); \
+	  if [ -n "$$saved" ]; then \
+	    echo "$$v seed $$s: continuing from $$saved"; \
+	    $(BIN)/qdray resume $$(dirname $$saved) --quiet --summary $$run.json --out $$run || exit 1; \
+	  else \
+	    echo "$$v seed $$s"; \
+	    $(BIN)/qdray run experiments/ant_maze/qdray-ant-$$v.toml --seed $$s --quiet $(ANT_RUN_ARGS) \
+	      --set checkpoint.dir=$$run/checkpoints --summary $$run.json --out $$run || exit 1; \
+	  fi; done; done
+	$(ANALYSIS) table2_ant_maze --experiment qdray-ant-maze-one-machine --out $(ANT_OUT)/analysis
+
+# The floor that "learned" is measured against: the qdray-ant preset's QD-TD3 with no gradient
+# step (untrained policies, the archive's selection alone) for FLOOR_STEPS env steps (20
+# iterations of 4 episodes) on every ANT_SEEDS, into the same experiment: about a minute a seed.
+FLOOR_STEPS ?= 240000
+ant-maze-floor: install  ## the floor of untrained policies on ANT-MAZE (qdray-ant's sizes, no gradient step) on ANT_SEEDS
+	@mkdir -p $(ANT_OUT)
+	@for s in $(ANT_SEEDS); do run=$(ANT_OUT)/floor-seed$$s; test -f $$run.json && continue; \
+	  echo "floor seed $$s"; \
+	  $(BIN)/qdray run experiments/ant_maze/qdray-ant-qd-td3.toml --seed $$s --quiet \
+	    --max-env-steps $(FLOOR_STEPS) --set qdrl.gradient_steps_ratio=0 --set checkpoint.every=0 \
+	    --set tracking.run_name=floor-seed$$s --set checkpoint.dir=$$run/checkpoints \
+	    --summary $$run.json --out $$run || exit 1; done
 
 clean:  ## remove the virtual environment and caches (keeps mlflow.db and mlruns/)
 	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info

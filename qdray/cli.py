@@ -33,6 +33,7 @@ PRESET_WORDS = {
     "paper": "the paper's algorithm, everything as it defines it",
     "qdray": "qdray's choices where the paper is silent",
     "qdray-fast": "qdray's choices with half the gradient steps",
+    "qdray-ant": "the paper's ANT-MAZE algorithm sized for one machine",
 }
 
 
@@ -43,11 +44,12 @@ def preset_line(cfg: ExperimentConfig) -> str:
     values = flatten(to_dict(cfg))
     changed = [key for key, value in preset_values(name).items() if values[key] != value]
     mine = f"; the config sets its own {', '.join(changed)}" if changed else ""
-    other = (
-        "--preset qdray-fast (make run's default) for qdray's own choices"
-        if name == "paper"
-        else "--preset paper (make run PRESET=paper) for the paper's algorithm"
-    )
+    if name == "paper":
+        other = "--preset qdray-fast (make run's default) for qdray's own choices"
+    elif name == "qdray-ant":
+        other = "experiments/ant_maze/qd-td3.toml and q-td3.toml run the paper's sizes"
+    else:
+        other = "--preset paper (make run PRESET=paper) for the paper's algorithm"
     return f"qdray: preset {name} ({PRESET_WORDS.get(name, 'see `qdray presets`')}{mine}); {other}"
 
 
@@ -242,7 +244,12 @@ def _cmd_presets(args: argparse.Namespace) -> int:
             if other != name and theirs and theirs.items() <= keys.items()
         ]
         base = max(bases, key=lambda other: len(PRESETS[other]), default=None)
-        print(f"{name}: the {base} preset and" if base else f"{name}: the paper's defaults except")
+        if base:
+            print(f"{name}: the {base} preset and")
+        elif name == "qdray-ant":  # over the paper's ANT-MAZE files, which set Table 3's sizes
+            print(f"{name}: experiments/ant_maze/qdray-ant-*.toml, the paper's ANT-MAZE except")
+        else:
+            print(f"{name}: the paper's defaults except")
         for key, (value, why) in keys.items():
             if base is None or key not in PRESETS[base]:
                 print(f"  {key + ' = ' + toml_value(value):40s} {why}")

@@ -356,13 +356,47 @@ PRESETS["qdray-fast"] = {
     ),
 }
 
+# ANT-MAZE on one machine: the paper's algorithm and environment, sized for one 2-core machine
+# and a run of at most 90 minutes alone (docs/results.md, "ANT-MAZE on one machine"); the config
+# files experiments/ant_maze/qdray-ant-*.toml are the paper's ANT-MAZE files less these keys.
+PRESETS["qdray-ant"] = {
+    "qdrl.n_actors": (
+        4,
+        "Table 3's 20 actors make a population step 4x dearer (105 ms against 25 ms at 256/256, "
+        "two threads) and an iteration 60,000 env steps; with 4, as on POINT-MAZE, a 90-minute "
+        "run plays hundreds of iterations",
+    ),
+    "td3.actor_hidden": (
+        (128, 128),
+        "half of Table 3's 256/256: 4 actors' step costs 8 ms against 25 ms, and the critic's "
+        "values converge at the same rate per gradient step at either width (tuning seed 0), "
+        "so a 90-minute run takes 3x the gradient steps",
+    ),
+    "td3.critic_hidden": ((128, 128), "as td3.actor_hidden"),
+    "qdrl.gradient_steps_ratio": (
+        0.1,
+        "20x Table 3's 0.005 (TD3's own is 1): the critic needs tens of thousands of gradient "
+        "steps before its values reach the size of ANT-MAZE's returns (the target's lag: "
+        "1 / (tau (1 - gamma)) = 20,000 steps), which at 0.005 would be most of a 90-minute "
+        "run; at 0.1 the update is three quarters of an iteration and the rollouts still give "
+        "hundreds of iterations of selection",
+    ),
+    "qdrl.max_env_steps": (
+        4_000_000,
+        "about 70 minutes alone on a 2-core machine (12.5 s an iteration of 12,000 env steps "
+        "and 1,200 gradient steps, measured by qdray bench iteration), under 90 with the "
+        "machine's drift; 0.7% of the paper's 6e8, 400,000 gradient steps",
+    ),
+}
+
 
 @dataclass
 class ExperimentConfig:
     preset: str = _help(
         "'paper' (the defaults: everything as the paper defines it), 'qdray' (qdray's own "
-        "choices where the paper is silent) or 'qdray-fast' (qdray's with half the gradient "
-        "steps); `qdray presets` lists them; the file's own keys and --set win over it",
+        "choices where the paper is silent), 'qdray-fast' (qdray's with half the gradient "
+        "steps) or 'qdray-ant' (ANT-MAZE sized for one machine); `qdray presets` lists them; "
+        "the file's own keys and --set win over it",
         default="paper",
     )
     seed: int = _help("root seed; every component gets its own child seed", default=0)

@@ -8,7 +8,7 @@ import pytest
 from conftest import SMOKE, mlflow_client, no_offscreen_gl
 
 from qdray.cli import closing_lines, main, preset_line
-from qdray.config import load_config
+from qdray.config import PRESETS, load_config
 
 
 @pytest.mark.slow  # an embedded Ray
@@ -80,7 +80,7 @@ def test_run_logs_to_mlflow_and_writes_the_summary(workdir, capsys):
     [
         (["--set", "td3.lrr=1"], "unknown key 'td3.lrr'"),
         (["--set", "qdrl.n_actors=3"], "N must be even"),
-        (["--set", "qdrl.gradient_steps_ratio=0"], "must be > 0"),
+        (["--set", "qdrl.gradient_steps_ratio=-0.5"], "must be >= 0"),
         (["--set", "td3.batch_size=1.5"], "expected an integer"),
     ],
 )
@@ -164,13 +164,16 @@ def test_presets_lists_each_preset_with_its_reasons(capsys):
     assert main(["presets"]) == 0
     out = capsys.readouterr().out
     blocks = {b.split(":", 1)[0]: b for b in out.split("\n") if b and not b.startswith(" ")}
-    assert set(blocks) == {"paper", "qdray", "qdray-fast"}
-    fast = out[out.index("qdray-fast:") :].splitlines()
+    assert set(blocks) == {"paper", "qdray", "qdray-fast", "qdray-ant"}
+    fast = out[out.index("qdray-fast:") : out.index("qdray-ant:")].splitlines()
     # A preset that holds another whole names it and lists only its own keys.
     assert fast[0] == "qdray-fast: the qdray preset and"
     assert [line.split()[0] for line in fast[1:]] == ["qdrl.gradient_steps_ratio"]
     qdray = out[out.index("qdray:") : out.index("qdray-fast:")].splitlines()
     assert len(qdray) == 1 + 6 and "rollout.action_noise = 0.7" in qdray[1]
+    ant = out[out.index("qdray-ant:") :].splitlines()
+    assert ant[0].startswith("qdray-ant: experiments/ant_maze/qdray-ant-*.toml, the paper's")
+    assert [line.split()[0] for line in ant[1:]] == list(PRESETS["qdray-ant"])
 
 
 QD_TD3 = SMOKE.parent / "qd-td3.toml"
@@ -181,6 +184,9 @@ def test_the_first_line_names_the_preset_and_the_other_one():
     assert fast.startswith("qdray: preset qdray-fast (qdray's choices with half the gradient")
     assert "--preset paper (make run PRESET=paper) for the paper's algorithm" in fast
     assert "sets its own" not in fast
+    ant = preset_line(load_config(SMOKE.parents[1] / "ant_maze" / "qdray-ant-q-td3.toml"))
+    assert ant.startswith("qdray: preset qdray-ant (the paper's ANT-MAZE algorithm sized for")
+    assert "experiments/ant_maze/qd-td3.toml and q-td3.toml run the paper's sizes" in ant
     paper = preset_line(load_config(QD_TD3))
     assert paper.startswith("qdray: preset paper (the paper's algorithm")
     assert "--preset qdray-fast" in paper

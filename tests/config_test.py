@@ -71,10 +71,31 @@ def test_presets_differ_only_in_the_keys_they_document(path, name):
     assert all(why for _, why in PRESETS[name].values())  # each key says why
 
 
+@pytest.mark.parametrize("variant", ["qd-td3", "q-td3"])
+def test_the_one_machine_ant_maze_files_are_the_papers_under_the_qdray_ant_preset(variant):
+    mine = flatten(to_dict(load_config(ANT / f"qdray-ant-{variant}.toml")))
+    paper = flatten(to_dict(load_config(ANT / f"{variant}.toml")))
+    differ = {k for k in paper if paper[k] != mine[k]}
+    # The algorithm's keys that differ are the preset's, each documented; the others name the
+    # run's MLflow experiment and how often it draws a coverage map.
+    keys = set(PRESETS["qdray-ant"])
+    assert {k for k in differ if not k.startswith("tracking.")} == {"preset", *keys}
+    assert differ - keys - {"preset"} == {"tracking.experiment", "tracking.coverage_every"}
+    assert all(
+        mine[k] == (list(v) if isinstance(v, tuple) else v)
+        for k, (v, _) in PRESETS["qdray-ant"].items()
+    )
+    assert all(why for _, why in PRESETS["qdray-ant"].values())
+    own = flatten(tomllib.loads((ANT / f"qdray-ant-{variant}.toml").read_text()))
+    assert not own.keys() & keys  # the file leaves them to the preset
+
+
 def test_point_maze_files_leave_every_preset_key_to_the_preset():
     for variant in VARIANTS:
         own = flatten(tomllib.loads((EXPERIMENTS / f"{variant}.toml").read_text()))
-        assert not own.keys() & {k for keys in PRESETS.values() for k in keys}, variant
+        # qdray-ant is ANT-MAZE's, whose sizes POINT-MAZE's files set themselves.
+        point = {k for name, keys in PRESETS.items() if name != "qdray-ant" for k in keys}
+        assert not own.keys() & point, variant
 
 
 def test_qdray_fast_is_the_qdray_preset_with_half_the_gradient_steps():

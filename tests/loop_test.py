@@ -397,6 +397,22 @@ def test_ant_maze_runs_with_short_episodes(quality):
         assert (algo.archive.quality < 10 * final_scores).all()
 
 
+@pytest.mark.parametrize("variant", ["qd-td3", "q-td3"])
+def test_a_short_run_of_the_qdray_ant_preset_learns_and_fills_its_archive(variant):
+    # The one-machine preset's path: its sizes (4 actors, 128/128, ratio 0.05), short episodes.
+    path = ANT_QUICK.parent / f"qdray-ant-{variant}.toml"
+    cfg = load_config(path, ["env.max_episode_steps=50", "qdrl.max_env_steps=800"])
+    assert (cfg.preset, cfg.qdrl.n_actors, cfg.td3.critic_hidden) == ("qdray-ant", 4, (128, 128))
+    reports = []
+    algo = train(QDRL(cfg), cfg.qdrl.max_env_steps, reports.append)
+    assert [r.env_steps for r in reports] == [200, 400, 600, 800]
+    assert algo.gradient_steps == 3 * int(200 * cfg.qdrl.gradient_steps_ratio) > 0
+    sizes = [r.metrics["archive/size"] for r in reports]
+    assert sizes[-1] > sizes[0] and sizes == sorted(sizes)  # a growing archive
+    assert np.isfinite(algo.best_score) and -65 < algo.best_score < 0
+    assert all(np.isfinite(r.metrics["critic_loss/quality"]) for r in reports[1:])
+
+
 def test_drawn_rows_are_each_drawn_row_once():
     """The update phase queries novelty once for each buffer row its batches drew: the distinct
     indices, in order, whatever the indices' shape and however often a row was drawn."""

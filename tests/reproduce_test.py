@@ -31,7 +31,8 @@ TABLE2_SWEEP = ROOT / "experiments" / "ant_maze" / "table2-quick.toml"
 
 # The row labels of qdray.analysis (the paper's names), in the paper's order.
 TABLE1_ROWS = ["QD-TD3", "D-TD3 + PARETO", "D-TD3", "Q-TD3 + PARETO", "Q-TD3"]
-TABLE2_OURS = ["QD-TD3", "Q-TD3"]
+# Table 2's rows of ours name their preset and budget (the quick sweep's 24,000 env steps).
+TABLE2_OURS = ["QD-TD3 (preset paper, 2.4e4 steps)", "Q-TD3 (preset paper, 2.4e4 steps)"]
 TABLE2_PAPER = [
     "QD-TD3",
     "NS-ES",
