@@ -139,8 +139,10 @@ def provenance_tags() -> dict[str, str]:
 @contextlib.contextmanager
 def _fail_fast():
     """MLflow's HTTP retries off and a short timeout while inside, where the user set neither;
-    the process's environment is as it was afterwards."""
-    defaults = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "10"}
+    the process's environment is as it was afterwards. 30 s: a port where nothing listens is
+    refused at once, and a tracking server of one worker on a busy machine (a sweep logging to
+    it, every core taken) took over 10 s to answer its first request."""
+    defaults = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "30"}
     added = [k for k in defaults if k not in os.environ]
     os.environ.update({k: defaults[k] for k in added})
     try:
