@@ -548,5 +548,10 @@ def test_table2_seed_sets_gives_each_set_its_column_and_the_floor_its_rows(tmp_p
     assert shown.loc[(floor, "archive coverage"), confirmation] == "0.01"
     assert any("seeds outside the sets left out: 7" in n for n in t.notes)
     assert any("2 of these runs are quick runs" in n for n in t.notes)  # the floor's
+    # Runs already labelled (as the notebook passes them) give the same table.
+    again = qa.table2_seed_sets(
+        qa.with_budget_labels(qa.load_runs("one-machine", tracking_uri=uri))
+    )
+    pd.testing.assert_frame_equal(again.display, t.display)
     per_seed = t.data[(t.data["measure"] == "best final distance") & (t.data["variant"] == "q-td3")]
     assert sorted(per_seed["seed"]) == [0, 1, 2, 100, 101, 102]

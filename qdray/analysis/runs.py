@@ -270,11 +270,14 @@ def with_budget_labels(runs: pd.DataFrame) -> pd.DataFrame:
     """``runs`` with each run's preset and budget added to its ``setting`` (``preset qdray-ant,
     6e6 steps``), and ``untrained`` for a run of no gradient steps (``gradient_steps_ratio`` 0:
     the floor of untrained policies): runs of one variant at different presets or budgets, which
-    one experiment may hold, are then rows and curves of their own, each saying what it ran."""
+    one experiment may hold, are then rows and curves of their own, each saying what it ran.
+    Each label is built from the run's sweep setting (its ``member`` key), so labelling twice
+    gives the same labels."""
     runs = _with_setting(runs)
     settings = []
     for r in runs.itertuples():
-        parts = [r.setting] if r.setting else []
+        own = member_setting(getattr(r, "member", None)) if "member" in runs else r.setting
+        parts = [own] if own else []
         ratio = getattr(r, "gradient_steps_ratio", np.nan)
         if ratio == 0:
             parts.insert(0, "untrained")
