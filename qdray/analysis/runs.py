@@ -145,10 +145,9 @@ def load_runs(
     the archive its returns: ``noisy`` or ``noiseless``) and ``role_assignment`` (how QD-TD3's
     roles were dealt; ``random`` for runs older than the knob), ``batch_mode`` (``per_actor`` or
     ``shared``; ``shared`` for runs older than the knob), ``preset`` (``paper``, ``qdray``,
-    ``qdray-fast``; none for runs older than presets), the params ``max_env_steps``,
-    ``gradient_steps_ratio`` and ``n_actors`` (floats; NaN where absent), and one column per
-    metric holding its last value (``summary/best_return``, ``archive/best_return``,
-    ``score/best``, ...).
+    ``qdray-fast``; none for runs older than presets), the params ``max_env_steps`` and
+    ``gradient_steps_ratio`` (floats; NaN where absent), and one column per metric holding its
+    last value (``summary/best_return``, ``archive/best_return``, ``score/best``, ...).
 
     Args:
         experiment: an experiment name, or several; names that do not exist are skipped as long as
@@ -198,7 +197,7 @@ def load_runs(
         row["batch_mode"] = run.data.params.get("td3.batch_mode", "shared")
         row["preset"] = run.data.params.get("preset")
         # The budget and the gradient ratio (0: an untrained floor run), for the tables' labels.
-        for key in ("qdrl.max_env_steps", "qdrl.gradient_steps_ratio", "qdrl.n_actors"):
+        for key in ("qdrl.max_env_steps", "qdrl.gradient_steps_ratio"):
             value = run.data.params.get(key)
             row[key.split(".", 1)[1]] = float(value) if value is not None else np.nan
         row.update(run.data.metrics)
@@ -257,8 +256,9 @@ def latest_per_seed(runs: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:
     return kept.sort_values(key), notes
 
 
-def _short_steps(x: float) -> str:
-    """``6e6`` for 6,000,000 env steps, ``2.4e5`` for 240,000."""
+def short_steps(x: float) -> str:
+    """Env steps as the paper writes them: ``6e6`` for 6,000,000, ``2.4e5`` for 240,000 (and
+    ``400`` below a thousand)."""
     text = f"{x:.2g}"
     if "e" not in text:
         return f"{x:,.0f}"
@@ -286,7 +286,7 @@ def with_budget_labels(runs: pd.DataFrame) -> pd.DataFrame:
             parts.append(f"preset {preset}")
         budget = getattr(r, "max_env_steps", np.nan)
         if isinstance(budget, float) and not np.isnan(budget):
-            parts.append(f"{_short_steps(budget)} steps")
+            parts.append(f"{short_steps(budget)} steps")
         settings.append(", ".join(parts))
     return runs.assign(setting=settings)
 
@@ -336,17 +336,9 @@ def _metric(runs: pd.DataFrame, key: str) -> pd.Series:
 
 def archive_table(run: pd.Series | dict) -> pd.DataFrame | None:
     """The ``archive.csv`` artifact of a run (a row of :func:`load_runs`), None when it has none."""
-    from mlflow.exceptions import MlflowException
-
-    client = _client(run["tracking_uri"])
     with tempfile.TemporaryDirectory() as tmp:
-        try:
-            local = client.download_artifacts(run["run_id"], "archive.csv", tmp)
-        except MlflowException as err:
-            if err.error_code == "RESOURCE_DOES_NOT_EXIST":  # a run that logged none
-                return None
-            raise
-        return pd.read_csv(local)
+        local = run_artifact(run, "archive.csv", tmp)
+        return None if local is None else pd.read_csv(local)
 
 
 def run_artifact(run: pd.Series | dict, name: str, directory: str | Path) -> Path | None:
@@ -359,10 +351,8 @@ def run_artifact(run: pd.Series | dict, name: str, directory: str | Path) -> Pat
     Path(directory).mkdir(parents=True, exist_ok=True)
     try:
         return Path(client.download_artifacts(run["run_id"], name, str(directory)))
-    except (MlflowException, OSError) as err:
-        if getattr(err, "error_code", None) == "RESOURCE_DOES_NOT_EXIST" or isinstance(
-            err, OSError
-        ):
+    except MlflowException as err:
+        if err.error_code == "RESOURCE_DOES_NOT_EXIST":  # a run that logged none
             return None
         raise
 

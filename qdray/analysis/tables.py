@@ -25,9 +25,11 @@ from qdray.analysis.runs import (
     groups,
     label,
     latest_per_seed,
+    short_steps,
     with_budget_labels,
 )
 from qdray.config import Q_TD3, QD_TD3
+from qdray.envs import ENVS
 from qdray.paper import PAPER_SEEDS, PAPER_TABLE1, PAPER_TABLE2
 
 
@@ -77,13 +79,7 @@ def _steps(x: float) -> str:
     """Steps as the paper writes them (6e8, 5.6e5); ∞ for never, – for unknown."""
     if x is None or math.isnan(x):
         return DASH
-    if math.isinf(x):
-        return "∞"
-    text = f"{x:.2g}"
-    if "e" not in text:
-        return f"{x:,.0f}"
-    mantissa, exponent = text.split("e")
-    return f"{mantissa}e{int(exponent)}"
+    return "∞" if math.isinf(x) else short_steps(x)
 
 
 def _ratio(x: float) -> str:
@@ -358,12 +354,6 @@ CONFIRMATION_SEEDS = (100, 101, 102)
 QUICK_BELOW_ENV_STEPS = 1_000_000
 
 
-def _score_marks(env: str) -> tuple[float, ...]:
-    from qdray.envs import ENVS
-
-    return ENVS[env].score_marks
-
-
 def _cells_of(values: list[float], digits: int = 1) -> str:
     """``mean ± std (v1, v2, v3)`` of one seed set; – for none."""
     v = [x for x in values if x is not None and not math.isnan(x)]
@@ -418,7 +408,7 @@ def table2_seed_sets(
             return {k: [float(x) for x in _metric(r, key)] for k, r in per_set.items()}
 
         measures = [("best final distance", values("summary/best_score"), _cells_of)]
-        for mark in _score_marks(env):
+        for mark in ENVS[env].score_marks:
             steps = values(f"summary/steps_to_score_{mark:g}")
             measures.append((f"first reached {mark:g}", steps, _reached_cell))
         measures.append(("archive coverage", values("summary/archive_coverage"), _cells_with(2)))
