@@ -577,11 +577,10 @@ class QDRL:
         # (noisy ones included) ended in the goal; noise alone may have carried it there.
         self.exploration_goal_reached_at: int | None = None
         self.best_score = -np.inf
-        self.threshold_reached_at: int | None = None
         # The env step at which the population's best score first reached each of the env's
-        # score marks (keys as formatted by score_mark_key).
+        # score marks and its score threshold (keys as formatted by score_mark_key).
         self.score_reached_at: dict[str, int | None] = {
-            score_mark_key(m): None for m in self.env_info.score_marks
+            score_mark_key(m): None for m in self._score_marks()
         }
         self.last_scores: np.ndarray | None = None
 
@@ -647,18 +646,23 @@ class QDRL:
         self.last_scores = self.scores(stats.scored_final_outcomes)
         if self.last_scores is not None:
             self.best_score = max(self.best_score, float(self.last_scores.max()))
-            threshold = self.env_info.score_threshold
-            if (
-                threshold is not None
-                and self.threshold_reached_at is None
-                and self.last_scores.max() >= threshold
-            ):
-                self.threshold_reached_at = self.env_steps
-            for mark in self.env_info.score_marks:
+            for mark in self._score_marks():
                 key = score_mark_key(mark)
                 if self.score_reached_at.get(key) is None and self.last_scores.max() >= mark:
                     self.score_reached_at[key] = self.env_steps
         return statuses, stats
+
+    def _score_marks(self) -> tuple[float, ...]:
+        """The env's score marks, and its score threshold where that is not one of them."""
+        marks, threshold = self.env_info.score_marks, self.env_info.score_threshold
+        return marks if threshold is None or threshold in marks else (*marks, threshold)
+
+    @property
+    def threshold_reached_at(self) -> int | None:
+        """The env step at which the best score first reached the env's score threshold (Table
+        2's "steps to -10"); None before, and for an env without one."""
+        threshold = self.env_info.score_threshold
+        return None if threshold is None else self.score_reached_at.get(score_mark_key(threshold))
 
     def report(self, statuses, stats: EpisodeStats, losses, iteration_s: float):
         """Step 5: the iteration's metrics. Phase times are measured where the phases run;
@@ -718,7 +722,6 @@ class QDRL:
         "goal_reached_at",
         "exploration_goal_reached_at",
         "best_score",
-        "threshold_reached_at",
         "score_reached_at",
     )
 
@@ -747,8 +750,14 @@ class QDRL:
                 f"{p.n_evaluators}: resume with the same runtime.workers"
             )
         counters = dict(state["counters"])
-        # A checkpoint from before the score marks: they are counted from the resume on.
-        counters.setdefault("score_reached_at", dict(self.score_reached_at))
+        # A checkpoint from before the score marks kept the threshold's step alone: the other
+        # marks are counted from the resume on.
+        threshold_at = counters.pop("threshold_reached_at", None)
+        if "score_reached_at" not in counters:
+            marks = dict(self.score_reached_at)
+            if self.env_info.score_threshold is not None:
+                marks[score_mark_key(self.env_info.score_threshold)] = threshold_at
+            counters["score_reached_at"] = marks
         if "exploration_goal_reached_at" not in counters:
             counters.update(self._goal_counters_of_old(counters["goal_reached_at"]))
         for k, v in counters.items():

@@ -363,6 +363,13 @@ def test_score_is_minus_the_final_distance_to_the_goal():
     older = QDRL(cfg)
     older.load_state_dict(state)
     assert older.score_reached_at == {}  # POINT-MAZE has no marks
+    # One from before the marks with a threshold step: that step is kept.
+    state["counters"]["threshold_reached_at"] = crossing
+    oldest = QDRL(cfg)
+    oldest.env_info = again.env_info
+    oldest.load_state_dict(state)
+    assert oldest.threshold_reached_at == crossing
+    assert oldest.score_reached_at[score_mark_key(threshold)] == crossing
 
 
 ANT_QUICK = SMOKE.parents[1] / "ant_maze" / "quick.toml"

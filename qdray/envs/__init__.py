@@ -50,7 +50,8 @@ class EnvInfo:
         goal: `(x, y, half_size)` of the goal square, for pictures of the maze and the score
             (minus the final distance to the goal's centre).
         score_threshold: the score whose first crossing a run reports as
-            `threshold_reached_at` (Table 2's "steps to -10"); None where the paper gives none.
+            `threshold_reached_at` (Table 2's "steps to -10", counted as one more score mark);
+            None where the paper gives none.
         score_marks: scores whose first crossing a run's summary reports as
             `steps_to_score_<mark>` (ANT-MAZE: -30, the dead end's mouth; -20, past it; -10).
         config_keys: the `env.*` config keys the environment takes, each with the keyword of
