@@ -35,6 +35,14 @@ PRESET_WORDS = {
     "qdray-fast": "qdray's choices with half the gradient steps",
     "qdray-ant": "the paper's ANT-MAZE algorithm sized for one machine",
 }
+#: What a preset's first line offers instead (the paper's algorithm unless listed).
+PRESET_OTHER = {
+    "paper": "--preset qdray-fast (make run's default) for qdray's own choices",
+    "qdray-ant": "experiments/ant_maze/qd-td3.toml and q-td3.toml run the paper's sizes",
+}
+#: What a preset's keys are set over, for `qdray presets` (the paper's defaults unless listed):
+#: qdray-ant's over the paper's ANT-MAZE files, which set Table 3's sizes themselves.
+PRESET_OVER = {"qdray-ant": "experiments/ant_maze/qdray-ant-*.toml, the paper's ANT-MAZE"}
 
 
 def preset_line(cfg: ExperimentConfig) -> str:
@@ -44,12 +52,9 @@ def preset_line(cfg: ExperimentConfig) -> str:
     values = flatten(to_dict(cfg))
     changed = [key for key, value in preset_values(name).items() if values[key] != value]
     mine = f"; the config sets its own {', '.join(changed)}" if changed else ""
-    if name == "paper":
-        other = "--preset qdray-fast (make run's default) for qdray's own choices"
-    elif name == "qdray-ant":
-        other = "experiments/ant_maze/qd-td3.toml and q-td3.toml run the paper's sizes"
-    else:
-        other = "--preset paper (make run PRESET=paper) for the paper's algorithm"
+    other = PRESET_OTHER.get(
+        name, "--preset paper (make run PRESET=paper) for the paper's algorithm"
+    )
     return f"qdray: preset {name} ({PRESET_WORDS.get(name, 'see `qdray presets`')}{mine}); {other}"
 
 
@@ -246,10 +251,9 @@ def _cmd_presets(args: argparse.Namespace) -> int:
         base = max(bases, key=lambda other: len(PRESETS[other]), default=None)
         if base:
             print(f"{name}: the {base} preset and")
-        elif name == "qdray-ant":  # over the paper's ANT-MAZE files, which set Table 3's sizes
-            print(f"{name}: experiments/ant_maze/qdray-ant-*.toml, the paper's ANT-MAZE except")
         else:
-            print(f"{name}: the paper's defaults except")
+            over = PRESET_OVER.get(name, "the paper's defaults")
+            print(f"{name}: {over} except")
         for key, (value, why) in keys.items():
             if base is None or key not in PRESETS[base]:
                 print(f"  {key + ' = ' + toml_value(value):40s} {why}")
