@@ -58,6 +58,19 @@ VARIANTS: dict[str, Variant] = {
     Q_TD3: Variant(quality_fraction=1.0, pareto=False),
 }
 
+#: The evolution-strategy family (Table 2's other rows), run by qdray.es: plain ES (Salimans et
+#: al. 2017), NS-ES, NSR-ES and NSRA-ES (Conti et al. 2018), ME-ES (Colas et al. 2020).
+ES, NS_ES, NSR_ES, NSRA_ES = "es", "ns-es", "nsr-es", "nsra-es"
+ME_ES_EXPLORE, ME_ES_EXPLOIT, ME_ES_EXPLORE_EXPLOIT = (
+    "me-es-explore",
+    "me-es-exploit",
+    "me-es-explore-exploit",
+)
+ME_ES_VARIANTS = (ME_ES_EXPLORE, ME_ES_EXPLOIT, ME_ES_EXPLORE_EXPLOIT)
+ES_VARIANTS = (ES, NS_ES, NSR_ES, NSRA_ES, *ME_ES_VARIANTS)
+ES_FITNESS = ("return", "final")
+NOVELTY_DISTANCES = ("auto", "euclidean", "squared")
+
 SELECTION_QUALITY = ("discounted", "undiscounted", "final")
 ARCHIVE_EPISODES = ("noisy", "noiseless")
 # The rules that split the selection into two disjoint halves, as the paper does, first; then
@@ -172,6 +185,78 @@ class RolloutConfig:
 class ReplayConfig:
     capacity: int = _help(
         "replay buffer size (Table 3: 1e6 POINT-MAZE, 5e5 ANT-MAZE)", default=1_000_000
+    )
+
+
+@dataclass
+class ESConfig:
+    """The ES family's settings (qdrl.variant one of ES_VARIANTS); the defaults are the ES, NS-ES
+    and ME-ES papers' public code's, where they give one."""
+
+    pairs: int = _help(
+        "mirrored perturbation pairs an iteration (each plays theta + sigma eps and theta - sigma "
+        "eps): 5000, the ME-ES paper's 10,000 episodes a generation",
+        default=5000,
+    )
+    batch_pairs: int = _help(
+        "pairs a worker steps together, one vectorised env and one batched policy inference for "
+        "their 2 x batch_pairs episodes (the unit of work; es.pairs must be a multiple of it)",
+        default=500,
+    )
+    sigma: float = _help("noise standard deviation (0.02 in the ES codes)", default=0.02)
+    lr: float = _help("Adam step size on the mean (0.01 in the ES codes)", default=0.01)
+    l2coeff: float = _help(
+        "weight decay: the optimiser descends -g + l2coeff theta (0.005 in the ES codes)",
+        default=0.005,
+    )
+    noise_table_size: int = _help(
+        "float32 numbers in the shared noise table (the ES codes: 250,000,000, 1 GB; qdray's "
+        "default 25,000,000 holds 10,000 distinct offsets of an ANT-MAZE policy)",
+        default=25_000_000,
+    )
+    noise_seed: int = _help("seed of the noise table, the same on every worker", default=42)
+    eval_episodes: int = _help(
+        "episodes of the updated mean each iteration; their mean outcome joins the novelty "
+        "archive, their mean fitness is its performance (30 in the ME-ES code)",
+        default=30,
+    )
+    fitness: str = _help(
+        "an episode's fitness: 'return' (the sum of its rewards) or 'final' (its last reward: "
+        "minus the final distance to the goal, the ME-ES code's ANT-MAZE fitness)",
+        default="return",
+    )
+    k: int = _help(
+        "nearest neighbours of the novelty (10 in the NS-ES and ME-ES codes)", default=10
+    )
+    novelty_distance: str = _help(
+        "novelty: the mean 'euclidean' distance to the k nearest (the NS-ES code) or the mean "
+        "'squared' one (the ME-ES code); 'auto': each variant its own code's",
+        default="auto",
+    )
+    meta_population: int = _help(
+        "NS-ES, NSR-ES, NSRA-ES: members of the meta-population, each with its own Adam (5 in "
+        "the NS-ES code's humanoid runs and the ME-ES code)",
+        default=5,
+    )
+    nsra_initial_weight: float = _help(
+        "NSRA-ES: the starting weight of the reward (0.5 in the ME-ES code)", default=0.5
+    )
+    nsra_delta: float = _help("NSRA-ES: the weight's step (0.05)", default=0.05)
+    nsra_patience: int = _help(
+        "NSRA-ES: iterations without improvement before the weight goes down (20)", default=20
+    )
+    nsra_increase_ratio: float = _help(
+        "NSRA-ES: an improvement beats the best score by this share of its magnitude (0.1)",
+        default=0.1,
+    )
+    grid_bins: int = _help(
+        "ME-ES: grid cells per outcome dimension over the env's outcome bounds (10, the ME-ES "
+        "code's ANT-MAZE grid)",
+        default=10,
+    )
+    cell_generations: int = _help(
+        "ME-ES: consecutive generations spent from one selected cell, with one Adam (10)",
+        default=10,
     )
 
 
@@ -409,10 +494,16 @@ class ExperimentConfig:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    es: ESConfig = field(default_factory=ESConfig)
 
     @property
     def variant(self) -> Variant:
         return VARIANTS[self.qdrl.variant]
+
+    @property
+    def is_es(self) -> bool:
+        """Whether the run is one of the ES family (qdray.es) rather than QD-RL."""
+        return self.qdrl.variant in ES_VARIANTS
 
 
 # ---------------------------------------------------------------------------------------------
@@ -500,7 +591,10 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     takes = ENVS[cfg.env.id].config_keys
     if cfg.env.max_episode_steps and "max_episode_steps" not in takes:
         raise ConfigError(f"env.max_episode_steps: {cfg.env.id} does not take it")
-    _check_choice("qdrl.variant", cfg.qdrl.variant, VARIANTS)
+    _check_choice("qdrl.variant", cfg.qdrl.variant, (*VARIANTS, *ES_VARIANTS))
+    if cfg.is_es:
+        _validate_es(cfg)
+        return cfg
     _check_choice("qdrl.selection_quality", cfg.qdrl.selection_quality, SELECTION_QUALITY)
     _check_choice("rollout.archive_episode", cfg.rollout.archive_episode, ARCHIVE_EPISODES)
     _check_choice("qdrl.role_assignment", cfg.qdrl.role_assignment, ROLE_ASSIGNMENTS)
@@ -561,6 +655,43 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
         )
     _check_positive("tracking.flush_every_s", cfg.tracking.flush_every_s)
     return cfg
+
+
+def _validate_es(cfg: ExperimentConfig) -> None:
+    """The checks of an ES run (qdray.es): its own section, and the shared keys it reads."""
+    e = cfg.es
+    for key in ("pairs", "batch_pairs", "sigma", "lr", "noise_table_size", "eval_episodes", "k"):
+        _check_positive(f"es.{key}", getattr(e, key))
+    for key in ("meta_population", "grid_bins", "cell_generations", "nsra_patience"):
+        _check_positive(f"es.{key}", getattr(e, key))
+    _check_positive("es.l2coeff", e.l2coeff, strict=False)
+    _check_positive("es.nsra_delta", e.nsra_delta, strict=False)
+    _check_positive("es.nsra_increase_ratio", e.nsra_increase_ratio, strict=False)
+    if not 0 <= e.nsra_initial_weight <= 1:
+        raise ConfigError(f"es.nsra_initial_weight: must be in [0, 1], got {e.nsra_initial_weight}")
+    if e.pairs % e.batch_pairs:
+        raise ConfigError(
+            f"es.pairs: must be a multiple of es.batch_pairs ({e.batch_pairs}), got {e.pairs}"
+        )
+    _check_choice("es.fitness", e.fitness, ES_FITNESS)
+    _check_choice("es.novelty_distance", e.novelty_distance, NOVELTY_DISTANCES)
+    _check_choice("preset", cfg.preset, PRESETS)
+    _check_positive("qdrl.max_env_steps", cfg.qdrl.max_env_steps)
+    _check_choice("runtime.backend", cfg.runtime.backend, BACKENDS)
+    _check_positive("runtime.cpus", cfg.runtime.cpus, strict=False)
+    _check_positive("runtime.max_worker_restarts", cfg.runtime.max_worker_restarts, strict=False)
+    _check_positive("checkpoint.every", cfg.checkpoint.every, strict=False)
+    _check_positive("tracking.flush_every_s", cfg.tracking.flush_every_s)
+    if not 1 <= cfg.runtime.workers <= e.pairs // e.batch_pairs:
+        raise ConfigError(
+            f"runtime.workers: must be in 1..es.pairs / es.batch_pairs "
+            f"({e.pairs // e.batch_pairs} chunks), got {cfg.runtime.workers}"
+        )
+    sizes = cfg.td3.actor_hidden
+    if not sizes or any(s <= 0 for s in sizes):
+        raise ConfigError(
+            f"td3.actor_hidden: must be a non-empty list of positive sizes, got {sizes!r}"
+        )
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:

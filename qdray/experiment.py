@@ -143,7 +143,7 @@ def log_episode(tracker, algo, table: dict) -> None:
 
     outcomes = table_outcomes(table)
     best = int(np.argmax(algo.scores(outcomes)))
-    params = algo.parts.get(algo.parts.member_params(best))
+    params = algo.member_params(best)
     with tempfile.TemporaryDirectory() as tmp:
         try:
             gif = render_in_subprocess(
@@ -221,7 +221,12 @@ def _parts_for(cfg: ExperimentConfig, address: str | None):
     from qdray.loop import RunSeeds
 
     connected = init_ray(address)
-    parts = RayParts(cfg, RunSeeds(cfg.seed))
+    if cfg.is_es:
+        from qdray.es.distributed import ESRayParts
+
+        parts = ESRayParts(cfg)
+    else:
+        parts = RayParts(cfg, RunSeeds(cfg.seed))
     try:
         yield parts
     finally:
@@ -246,7 +251,12 @@ def _train_and_record(
     run_id = tracker.run_id if tracker else None
     t0 = time.perf_counter()
     wall_before = resume["wall_s"] if resume else 0.0
-    algo = QDRL(cfg, parts)
+    if cfg.is_es:
+        from qdray.es.algorithms import ESRun, train_es
+
+        algo, train = ESRun(cfg, parts), train_es
+    else:
+        algo = QDRL(cfg, parts)
     if resume:
         algo.load_state_dict(resume["state"])
     # Speed and time left from this process's own steps: a resumed run's earlier steps are not.
@@ -272,7 +282,11 @@ def _train_and_record(
                     f"qdray: policy worker {worker} died and was restarted "
                     f"({parts.worker_restarts} of runtime.max_worker_restarts = "
                     f"{cfg.runtime.max_worker_restarts} restarts used); its episodes were "
-                    "played again from the random state of the start of the phase",
+                    "played again from the random state of the start of the phase"
+                    if not cfg.is_es
+                    else f"({parts.worker_restarts} of runtime.max_worker_restarts = "
+                    f"{cfg.runtime.max_worker_restarts} restarts used); its chunks were "
+                    "played again with the same arguments",
                     file=sys.stderr,
                     flush=True,
                 )
@@ -323,6 +337,8 @@ def _train_and_record(
         "goal_reached_at": algo.goal_reached_at,
         # Exploration's: the first at which any episode of the buffer did, noisy ones included.
         "exploration_goal_reached_at": algo.exploration_goal_reached_at,
+        # ES: the first env step at which the search distribution's mean itself did.
+        **({"mean_goal_reached_at": algo.mean_goal_reached_at} if cfg.is_es else {}),
         # Where the env has a goal (a resumed run that plays no more iterations has no
         # last_scores of its own, but its best score is in its counters).
         "best_score": algo.best_score if algo.env_info.goal is not None else None,

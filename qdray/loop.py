@@ -784,6 +784,10 @@ class QDRL:
         )
         return {"goal_reached_at": None, "exploration_goal_reached_at": any_episode_at}
 
+    def member_params(self, index: int) -> np.ndarray:
+        """The parameters of the archive member at row ``index`` of :meth:`archive_table`."""
+        return self.parts.get(self.parts.member_params(index))
+
     def generation_params(self) -> np.ndarray:
         """The current generation's parameters, fetched if they live in an actor."""
         return self.parts.get(self.generation.params)

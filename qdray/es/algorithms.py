@@ -1,0 +1,503 @@
+"""The ES family's driver: ES, NS-ES, NSR-ES, NSRA-ES and ME-ES (explore, exploit,
+explore-exploit), one iteration at a time over the workers that play the episodes.
+
+An iteration, for every variant:
+
+1. pick the policy to move (``theta``): the one mean of ES; a member of NS-ES's meta-population,
+   drawn with probability proportional to its novelty; ME-ES's current grid cell's policy;
+2. draw ``es.pairs`` noise offsets and have the workers play every mirrored pair;
+3. turn the pairs' episodes into weights: centred ranks of the fitness (ES, ME-ES exploit), of the
+   novelty of their outcomes against the archive (NS-ES, ME-ES explore), their mean (NSR-ES) or
+   NSRA-ES's adaptive mix;
+4. one Adam step of ``theta`` up the estimated gradient, with weight decay;
+5. play ``es.eval_episodes`` episodes of the new ``theta``; its mean outcome joins the novelty
+   archive (and ME-ES's grid, when it beats the cell's elite), and NSRA-ES adapts its weight.
+
+The driver holds all the state (the workers are stateless), so a checkpoint is the driver's
+state, and a worker that dies is replaced and given its chunks again.
+
+The object offers what :mod:`qdray.experiment` reads of a QD-TD3 run (:class:`qdray.loop.QDRL`):
+counters, ``archive_table``, ``scores``, ``member_params``, ``state_dict``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from qdray.config import (
+    ES_VARIANTS,
+    ME_ES_EXPLORE,
+    ME_ES_EXPLORE_EXPLOIT,
+    ME_ES_VARIANTS,
+    NS_ES,
+    NSR_ES,
+    NSRA_ES,
+    ExperimentConfig,
+)
+from qdray.envs import ENVS
+from qdray.es.core import (
+    Adam,
+    Grid,
+    NoiseTable,
+    NSRAWeight,
+    ascent_update,
+    centered_ranks,
+    es_gradient,
+    meta_population_probabilities,
+    novelty,
+)
+from qdray.es.evaluate import ESEvaluator, Played, chunk_count, pairs_of
+from qdray.loop import IterationReport, score_mark_key
+from qdray.td3 import actor_param_dim, init_actor_params
+
+
+def explore_probabilities(novelties: np.ndarray, top: int = 5) -> np.ndarray:
+    """ME-ES explore's draw of a cell: the ``top`` most novel cells keep their novelty, the others
+    get 0, then ``p = 0.1 / n + 0.9 novelty / sum`` (every cell keeps a small chance)."""
+    nov = np.asarray(novelties, dtype=np.float64)
+    n = len(nov)
+    kept = np.zeros(n)
+    best = np.argsort(-nov, kind="stable")[:top]
+    kept[best] = nov[best]
+    total = kept.sum()
+    share = kept / total if total > 0 else np.full(n, 1.0 / n)
+    return 0.1 / n + 0.9 * share
+
+
+def exploit_choice(rng: np.random.Generator, values: np.ndarray) -> int:
+    """ME-ES exploit's draw of a cell; ``values`` in the order the cells were discovered.
+
+    With probability 0.5, or when fewer than 5 cells exist, the best cell. Otherwise one of the
+    two best among the last five discovered (from index ``max(n // 2, n - 5)`` on), drawn in
+    proportion to their values shifted to be positive (``v + 1 - min v``)."""
+    v = np.asarray(values, dtype=np.float64)
+    n = len(v)
+    if n < 5 or rng.random() < 0.5:
+        return int(np.argmax(v))
+    recent = np.arange(max(n // 2, n - 5), n)
+    shifted = v[recent] + 1.0 - v.min()
+    top2 = recent[np.argsort(-shifted, kind="stable")[:2]]
+    w = shifted[np.argsort(-shifted, kind="stable")[:2]]
+    return int(rng.choice(top2, p=w / w.sum()))
+
+
+class ESRun:
+    """One run of a variant of the ES family.
+
+    Args:
+        cfg: a validated config whose ``qdrl.variant`` is one of ``ES_VARIANTS``.
+        parts: where episodes are played (:class:`ESLocalParts` or the Ray runtime's
+            ``ESRayParts``); default: in this process.
+    """
+
+    def __init__(self, cfg: ExperimentConfig, parts=None):
+        if cfg.qdrl.variant not in ES_VARIANTS:
+            raise ValueError(f"{cfg.qdrl.variant} is not an ES variant ({', '.join(ES_VARIANTS)})")
+        self.cfg, self.es = cfg, cfg.es
+        self.variant = cfg.qdrl.variant
+        self.env_info = ENVS[cfg.env.id]
+        info = self.env_info
+        self.hidden = tuple(cfg.td3.actor_hidden)
+        self.dim = actor_param_dim(info.obs_dim, info.action_dim, self.hidden)
+        self.parts = parts or ESLocalParts(cfg)
+        self.table = NoiseTable(cfg.es.noise_seed, cfg.es.noise_table_size)
+        self.n_chunks = chunk_count(cfg.es.pairs, cfg.es.batch_pairs)
+        init_seed, run_seed = np.random.SeedSequence(cfg.seed).spawn(2)
+        self.rng = np.random.default_rng(run_seed)
+        n_members = cfg.es.meta_population if self.variant in (NS_ES, NSR_ES, NSRA_ES) else 1
+        generator = torch.Generator().manual_seed(int(init_seed.generate_state(1)[0]))
+        init = init_actor_params(n_members, info.obs_dim, info.action_dim, self.hidden, generator)
+        self.members = [m.copy() for m in init]
+        self.optimizers = [self._adam() for _ in self.members]
+        self.member_outcomes: list[np.ndarray | None] = [None] * n_members
+        self.nsra = NSRAWeight(
+            cfg.es.nsra_initial_weight,
+            cfg.es.nsra_delta,
+            cfg.es.nsra_patience,
+            cfg.es.nsra_increase_ratio,
+        )
+        self.grid = Grid(info.outcome_bounds, cfg.es.grid_bins)
+        # ME-ES: the cell being followed, the generations left in its block, and the mode.
+        self.cell: int | None = None
+        self.block_left = 0
+        self.explore = self.variant == ME_ES_EXPLORE
+        self.cell_launch_best: dict[int, float] = {}
+        self.cell_order: list[int] = []
+        # The novelty archive: the mean outcome of every evaluated mean, with its numbers.
+        self.history: dict[str, list] = {
+            "outcome": [],
+            "fitness": [],
+            "return": [],
+            "iteration": [],
+            "params": [],
+        }
+        self.iteration = 0
+        self.env_steps = 0
+        self.gradient_steps = 0  # ES takes no gradient steps of a network (Table 2's columns)
+        self.best_return = -np.inf
+        self.best_score = -np.inf
+        self.best_fitness = -np.inf
+        # Any evaluated policy (a perturbation or a mean) ended an episode in the goal; and the
+        # search distribution's mean itself did.
+        self.goal_reached_at: int | None = None
+        self.exploration_goal_reached_at: int | None = None
+        self.mean_goal_reached_at: int | None = None
+        self.score_reached_at: dict[str, int | None] = {
+            score_mark_key(m): None for m in self._score_marks()
+        }
+        self.last_scores: np.ndarray | None = None
+        self.restored = False
+
+    # --- pieces ----------------------------------------------------------------------------
+
+    def _adam(self) -> Adam:
+        return Adam(self.dim, stepsize=self.es.lr)
+
+    def _squared(self) -> bool:
+        distance = self.es.novelty_distance
+        if distance == "auto":
+            return self.variant in ME_ES_VARIANTS
+        return distance == "squared"
+
+    def _archive(self) -> np.ndarray:
+        if not self.history["outcome"]:
+            return np.zeros((0, self.env_info.outcome_dim))
+        return np.stack(self.history["outcome"])
+
+    def _novelty(self, points: np.ndarray) -> np.ndarray:
+        return novelty(points, self._archive(), self.es.k, squared=self._squared())
+
+    def fitness(self, played: Played) -> np.ndarray:
+        """Each episode's fitness: its return, or (``es.fitness = "final"``) its last reward,
+        minus the final distance to the goal on the mazes."""
+        if self.es.fitness == "final":
+            return self.scores(played.final_outcomes)
+        return played.returns
+
+    def scores(self, final_outcomes: np.ndarray) -> np.ndarray | None:
+        """The paper's score: minus the distance from each final outcome to the goal."""
+        goal = self.env_info.goal
+        if goal is None:
+            return None
+        return -np.linalg.norm(np.asarray(final_outcomes)[:, :2] - np.asarray(goal[:2]), axis=1)
+
+    def _score_marks(self) -> tuple[float, ...]:
+        marks, threshold = self.env_info.score_marks, self.env_info.score_threshold
+        return marks if threshold is None or threshold in marks else (*marks, threshold)
+
+    @property
+    def threshold_reached_at(self) -> int | None:
+        threshold = self.env_info.score_threshold
+        return None if threshold is None else self.score_reached_at.get(score_mark_key(threshold))
+
+    # --- the iteration ---------------------------------------------------------------------
+
+    def _evaluate_mean(self, theta: np.ndarray) -> tuple[Played, np.ndarray, float]:
+        played = self.parts.get(self.parts.centre(theta, self.es.eval_episodes, self.iteration))
+        self._count(played, mean=True)
+        outcome = played.final_outcomes.mean(axis=0)
+        return played, outcome, float(self.fitness(played).mean())
+
+    def _record(self, theta, outcome, fitness, played: Played) -> None:
+        h = self.history
+        h["outcome"].append(outcome)
+        h["fitness"].append(fitness)
+        h["return"].append(float(played.returns.mean()))
+        h["iteration"].append(self.iteration)
+        h["params"].append(np.asarray(theta, dtype=np.float32).copy())
+
+    def _count(self, played: Played, mean: bool = False) -> None:
+        self.env_steps += int(played.lengths.sum())
+        self.best_return = max(self.best_return, float(played.returns.max()))
+        scores = self.scores(played.final_outcomes)
+        if played.reached_goal.any():
+            if self.goal_reached_at is None:
+                self.goal_reached_at = self.env_steps
+            if self.exploration_goal_reached_at is None:
+                self.exploration_goal_reached_at = self.env_steps
+            if mean and self.mean_goal_reached_at is None:
+                self.mean_goal_reached_at = self.env_steps
+        if scores is not None:
+            self.last_scores = scores
+            self.best_score = max(self.best_score, float(scores.max()))
+            for mark in self._score_marks():
+                key = score_mark_key(mark)
+                if self.score_reached_at.get(key) is None and scores.max() >= mark:
+                    self.score_reached_at[key] = self.env_steps
+
+    def start(self) -> None:
+        """Evaluates the initial members: their outcomes start the archive (and ME-ES's grid)."""
+        for i, theta in enumerate(self.members):
+            played, outcome, fit = self._evaluate_mean(theta)
+            self.member_outcomes[i] = outcome
+            self._record(theta, outcome, fit, played)
+            if self.variant in ME_ES_VARIANTS:
+                self._insert(outcome, fit, theta)
+            self.best_fitness = max(self.best_fitness, fit)
+
+    def _insert(self, outcome, fit: float, theta) -> None:
+        cell = self.grid.cell(outcome)
+        if self.grid.insert(outcome, fit, theta, iteration=self.iteration) and (
+            cell not in self.cell_order
+        ):
+            self.cell_order.append(cell)
+
+    def _pick(self) -> int:
+        """The member (ES, NS-ES family) to move this iteration; ME-ES moves ``members[0]``,
+        its current cell's policy, and picks a new cell when the block of
+        ``es.cell_generations`` generations is over."""
+        if self.variant in ME_ES_VARIANTS:
+            if self.block_left == 0:
+                if self.variant == ME_ES_EXPLORE_EXPLOIT:
+                    self.explore = not self.explore  # starts with exploit, as the ME-ES code
+                cells = self.cell_order
+                if self.explore:
+                    outcomes = np.stack([self.grid.elites[c]["outcome"] for c in cells])
+                    p = explore_probabilities(self._novelty(outcomes))
+                    self.cell = cells[int(self.rng.choice(len(cells), p=p))]
+                else:
+                    values = [
+                        max(self.grid.elites[c]["fitness"], self.cell_launch_best.get(c, -np.inf))
+                        for c in cells
+                    ]
+                    self.cell = cells[exploit_choice(self.rng, np.asarray(values))]
+                self.members[0] = self.grid.elites[self.cell]["params"].copy()
+                self.optimizers[0] = self._adam()  # a fresh optimiser for each block
+                self.block_left = self.es.cell_generations
+            self.block_left -= 1
+            return 0
+        if len(self.members) == 1:
+            return 0
+        p = meta_population_probabilities(self._novelty(np.stack(self.member_outcomes)))
+        return int(self.rng.choice(len(self.members), p=p))
+
+    def _weights(self, pairs: dict[str, np.ndarray], fit: np.ndarray) -> np.ndarray:
+        """The pairs' ``(n, 2)`` weights: centred ranks of fitness, novelty, or their mix."""
+        uses_novelty = self.variant in (NS_ES, NSR_ES, NSRA_ES) or (
+            self.variant in (ME_ES_EXPLORE, ME_ES_EXPLORE_EXPLOIT) and self.explore
+        )
+        if not uses_novelty:
+            return centered_ranks(fit)
+        n, two, d = pairs["outcomes"].shape
+        nov = self._novelty(pairs["outcomes"].reshape(n * two, d)).reshape(n, two)
+        if self.variant == NSR_ES:
+            return (centered_ranks(fit) + centered_ranks(nov)) / 2.0
+        if self.variant == NSRA_ES:
+            w = self.nsra.w
+            return w * centered_ranks(fit) + (1.0 - w) * centered_ranks(nov)
+        return centered_ranks(nov)
+
+    def step(self) -> dict[str, float]:
+        """One iteration; returns its metrics."""
+        times: dict[str, float] = {}
+        self.iteration += 1
+        i = self._pick()
+        theta = self.members[i]
+        offsets = self.table.sample_offsets(self.rng, self.dim, self.es.pairs)
+        t0 = time.perf_counter()
+        chunks = self.parts.get(self.parts.perturbed(theta, offsets, self.iteration, self.n_chunks))
+        times["time/rollout_s"] = time.perf_counter() - t0
+        for played in chunks:
+            self._count(played)
+        pairs = pairs_of(chunks, self.es.batch_pairs)
+        flat = Played(
+            pairs["returns"].ravel(),
+            pairs["outcomes"].reshape(-1, pairs["outcomes"].shape[-1]),
+            pairs["lengths"].ravel(),
+            pairs["reached"].ravel(),
+        )
+        fit = self.fitness(flat).reshape(-1, 2)
+        t0 = time.perf_counter()
+        weights = self._weights(pairs, fit)
+        g = es_gradient(weights, offsets, self.table, self.dim)
+        theta = ascent_update(theta, g, self.optimizers[i], self.es.l2coeff)
+        self.members[i] = theta
+        times["time/update_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        played, outcome, mean_fit = self._evaluate_mean(theta)
+        times["time/eval_s"] = time.perf_counter() - t0
+        self.member_outcomes[i] = outcome
+        self._record(theta, outcome, mean_fit, played)
+        if self.variant in ME_ES_VARIANTS:
+            self.cell_launch_best[self.cell] = max(
+                self.cell_launch_best.get(self.cell, -np.inf), float(fit.max())
+            )
+            self._insert(outcome, mean_fit, theta)
+        if self.variant == NSRA_ES:
+            self.nsra.update(mean_fit)
+        self.best_fitness = max(self.best_fitness, mean_fit)
+        mean_scores = self.scores(played.final_outcomes)
+        metrics = {
+            "return/best": float(flat.returns.max()),
+            "return/mean": float(flat.returns.mean()),
+            "return/best_so_far": self.best_return,
+            "es/mean_return": float(played.returns.mean()),
+            "es/mean_fitness": mean_fit,
+            "es/best_mean_fitness": self.best_fitness,
+            "es/gradient_norm": float(np.linalg.norm(g)),
+            "es/theta_norm": float(np.linalg.norm(theta)),
+            "es/member": float(i),
+            "goal/episodes_in_goal": float(flat.reached_goal.sum() + played.reached_goal.sum()),
+            "archive/size": float(len(self.history["outcome"])),
+            "archive/coverage": self.coverage(),
+            **times,
+        }
+        if self.variant == NSRA_ES:
+            metrics["es/nsra_weight"] = self.nsra.w
+        if self.variant in ME_ES_VARIANTS:
+            metrics["es/grid_cells"] = float(len(self.grid))
+            metrics["es/explore"] = float(self.explore)
+        if mean_scores is not None:
+            metrics["score/best"] = float(
+                max(self.scores(flat.final_outcomes).max(), mean_scores.max())
+            )
+            metrics["score/mean_policy"] = float(mean_scores.mean())
+            metrics["score/best_so_far"] = self.best_score
+        return metrics
+
+    def coverage(self) -> float:
+        from qdray.loop import coverage
+
+        table = self.archive_table()
+        outcomes = np.stack([table["outcome_0"], table["outcome_1"]], axis=1)
+        return coverage(outcomes, self.env_info.outcome_bounds)
+
+    # --- what a run's record reads ---------------------------------------------------------
+
+    def _is_me_es(self) -> bool:
+        return self.variant in ME_ES_VARIANTS
+
+    def archive_table(self) -> dict[str, np.ndarray]:
+        """ME-ES: the grid's elites; the others: every evaluated mean (the novelty archive)."""
+        if self._is_me_es():
+            cells = sorted(self.grid.elites)
+            elites = [self.grid.elites[c] for c in cells]
+            outcomes = np.array([e["outcome"] for e in elites]).reshape(len(elites), -1)
+            table = {
+                "id": np.asarray(cells, dtype=np.int64),
+                "fitness": np.array([e["fitness"] for e in elites]),
+                "iteration": np.array([e["iteration"] for e in elites], dtype=np.int64),
+            }
+        else:
+            outcomes = self._archive()
+            table = {
+                "id": np.arange(len(outcomes), dtype=np.int64),
+                "fitness": np.asarray(self.history["fitness"]),
+                "return": np.asarray(self.history["return"]),
+                "iteration": np.asarray(self.history["iteration"], dtype=np.int64),
+            }
+        for j in range(outcomes.shape[1] if outcomes.size else self.env_info.outcome_dim):
+            table[f"outcome_{j}"] = outcomes[:, j] if outcomes.size else np.zeros(0)
+        return table
+
+    def member_params(self, index: int) -> np.ndarray:
+        """The parameters of row ``index`` of :meth:`archive_table`."""
+        if self._is_me_es():
+            return self.grid.elites[sorted(self.grid.elites)[index]]["params"]
+        return self.history["params"][index]
+
+    _COUNTERS = (
+        "iteration",
+        "env_steps",
+        "best_return",
+        "best_score",
+        "best_fitness",
+        "goal_reached_at",
+        "exploration_goal_reached_at",
+        "mean_goal_reached_at",
+        "score_reached_at",
+        "cell",
+        "block_left",
+        "explore",
+        "cell_launch_best",
+        "cell_order",
+    )
+
+    def state_dict(self) -> dict:
+        return {
+            "counters": {k: getattr(self, k) for k in self._COUNTERS},
+            "rng": self.rng.bit_generator.state,
+            "members": [m.copy() for m in self.members],
+            "member_outcomes": list(self.member_outcomes),
+            "optimizers": [o.state_dict() for o in self.optimizers],
+            "nsra": self.nsra.state_dict(),
+            "grid": self.grid.state_dict(),
+            "history": {k: list(v) for k, v in self.history.items()},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for k, v in state["counters"].items():
+            setattr(self, k, v)
+        self.rng.bit_generator.state = state["rng"]
+        self.members = [np.asarray(m).copy() for m in state["members"]]
+        self.member_outcomes = list(state["member_outcomes"])
+        self.optimizers = [self._adam() for _ in self.members]
+        for o, s in zip(self.optimizers, state["optimizers"], strict=True):
+            o.load_state_dict(s)
+        self.nsra.load_state_dict(state["nsra"])
+        self.grid.load_state_dict(state["grid"])
+        self.history = {k: list(v) for k, v in state["history"].items()}
+        self.restored = True
+
+
+def train_es(
+    algo: ESRun,
+    max_env_steps: int,
+    on_iteration: Callable[[IterationReport], bool | None] = lambda report: None,
+) -> ESRun:
+    """Evaluates the initial members, then iterates until ``max_env_steps`` env steps have been
+    played, or until ``on_iteration`` returns True (the same contract as
+    :func:`qdray.loop.train`)."""
+    if algo.env_steps == 0:
+        t0 = time.perf_counter()
+        algo.start()
+        metrics = {
+            "archive/size": float(len(algo.history["outcome"])),
+            "archive/coverage": algo.coverage(),
+            "return/best_so_far": algo.best_return,
+            "time/iteration_s": time.perf_counter() - t0,
+        }
+        if algo.last_scores is not None:
+            metrics["score/best_so_far"] = algo.best_score
+        if on_iteration(IterationReport(0, algo.env_steps, 0, metrics)):
+            return algo
+    while algo.env_steps < max_env_steps:
+        t0 = time.perf_counter()
+        metrics = algo.step()
+        metrics["time/iteration_s"] = time.perf_counter() - t0
+        metrics["time/overhead_s"] = max(
+            0.0,
+            metrics["time/iteration_s"]
+            - metrics["time/rollout_s"]
+            - metrics["time/update_s"]
+            - metrics["time/eval_s"],
+        )
+        if on_iteration(IterationReport(algo.iteration, algo.env_steps, 0, metrics)):
+            break
+    return algo
+
+
+class ESLocalParts:
+    """The ES workers' work in this process: one evaluator plays every chunk."""
+
+    n_evaluators = 1
+    worker_restarts = 0
+
+    def __init__(self, cfg: ExperimentConfig):
+        self.evaluator = ESEvaluator(cfg)
+
+    def perturbed(self, theta, offsets, iteration: int, n_chunks: int) -> list[Played]:
+        return self.evaluator.perturbed(theta, offsets, iteration, list(range(n_chunks)))
+
+    def centre(self, theta, episodes: int, iteration: int) -> Played:
+        return self.evaluator.centre(theta, episodes, iteration)
+
+    def restarts(self) -> list[int]:
+        return []
+
+    def get(self, value):
+        return value

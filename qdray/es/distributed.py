@@ -1,0 +1,116 @@
+"""The ES workers as Ray actors: each holds the noise table (built from its seed) and its own
+vectorised envs, and plays the chunks it is given; only the mean, the offsets and the episodes'
+few numbers travel.
+
+Chunks are dealt to the workers in contiguous slices. A chunk's result depends only on its
+arguments (:mod:`qdray.es.evaluate`), so a worker that dies is restarted by Ray and its task run
+again, with the same result, and one worker or two give the same run.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import ray
+
+from qdray.config import ExperimentConfig
+from qdray.es.evaluate import ESEvaluator, Played
+from qdray.loop import PartDied
+
+
+class _ESWorker(ESEvaluator):
+    def perturbed_chunks(self, theta, offsets, iteration: int, chunks: list[int]):
+        """The chunks' episodes, and this incarnation's process id (restarts are counted from
+        it)."""
+        hook = os.environ.get("QDRAY_TEST_KILL_ES_WORKER")
+        if hook and chunks and not os.path.exists(hook):
+            # Tests: die once in the middle of a task (the marker file stops the restarted
+            # worker from dying again).
+            open(hook, "w").close()
+            os._exit(1)
+        return self.perturbed(theta, offsets, iteration, chunks), os.getpid()
+
+    def pid(self) -> int:
+        return os.getpid()
+
+
+ESWorker = ray.remote(_ESWorker)
+
+
+def worker_cpus(total_cpus: float, n_workers: int) -> float:
+    """CPUs each worker asks for, so that all fit in ``total_cpus`` with room left for the
+    driver's share of an iteration (the gradient)."""
+    return min(1.0, total_cpus / n_workers)
+
+
+class ESRayParts:
+    """``runtime.workers`` ES workers on the Ray cluster, spread over its nodes."""
+
+    def __init__(self, cfg: ExperimentConfig):
+        rt = cfg.runtime
+        cpus = worker_cpus(rt.cpus or ray.cluster_resources().get("CPU", 1.0), rt.workers)
+        self.workers = [
+            ESWorker.options(
+                num_cpus=cpus,
+                max_restarts=rt.max_worker_restarts,
+                max_task_retries=-1,
+                scheduling_strategy="SPREAD",
+            ).remote(cfg)
+            for _ in range(rt.workers)
+        ]
+        self.n_evaluators = rt.workers
+        self.max_worker_restarts = rt.max_worker_restarts
+        self.worker_restarts = 0
+        self._pids = ray.get([w.pid.remote() for w in self.workers])
+        self._pending: list = []
+        self._ids = {w._actor_id.hex(): i for i, w in enumerate(self.workers)}
+        self._restarted: list[int] = []
+
+    def perturbed(self, theta, offsets, iteration: int, n_chunks: int) -> list:
+        theta_ref, offsets_ref = ray.put(np.asarray(theta)), ray.put(np.asarray(offsets))
+        bounds = np.linspace(0, n_chunks, len(self.workers) + 1).astype(int)
+        self._pending = [
+            w.perturbed_chunks.remote(theta_ref, offsets_ref, iteration, list(range(a, b)))
+            for w, a, b in zip(self.workers, bounds[:-1], bounds[1:], strict=True)
+        ]
+        return self._pending
+
+    def centre(self, theta, episodes: int, iteration: int):
+        return self.workers[0].centre.remote(theta, episodes, iteration)
+
+    def get(self, value):
+        try:
+            if isinstance(value, list) and value is self._pending:
+                out: list[Played] = []
+                for i, (chunks, pid) in enumerate(ray.get(value)):
+                    if pid != self._pids[i]:
+                        self._restarted.append(i)
+                        self._pids[i] = pid
+                    out.extend(chunks)
+                self._pending = []
+                return out
+            if isinstance(value, ray.ObjectRef):
+                return ray.get(value)
+        except ray.exceptions.RayActorError as err:
+            raise PartDied(self._death(err)) from err
+        return value
+
+    def restarts(self) -> list[int]:
+        """The workers found restarted since the last call (their task ran in a new process)."""
+        found, self._restarted = self._restarted, []
+        self.worker_restarts += len(found)
+        return found
+
+    def _death(self, err) -> str:
+        actor = getattr(err, "actor_id", None) or ""
+        if actor in self._ids:
+            return (
+                f"ES worker {self._ids[actor]} died and has no restart left "
+                f"(runtime.max_worker_restarts = {self.max_worker_restarts})"
+            )
+        return "an ES worker of the run died"
+
+    def shutdown(self) -> None:
+        for w in self.workers:
+            ray.kill(w)
