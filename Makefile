@@ -15,7 +15,7 @@ SEED ?= 0
 # presets were measured on POINT-MAZE only.
 PRESET ?= qdray-fast
 
-.PHONY: help install run smoke test test-fast lint format bench point-maze-seeds ant-maze-seeds \
+.PHONY: help install run smoke test test-fast lint format bench point-maze-seeds point-maze-es ant-maze-seeds \
   ant-maze-floor ray-start ray-stop submit \
   submit-sweep reproduce-point-maze reproduce-point-maze-quick reproduce-ant-maze \
   reproduce-ant-maze-quick tables mlflow-ui mlflow-server gpu-check gpu-wheels clean
@@ -206,7 +206,8 @@ HAS_RUNS = MLFLOW_HTTP_REQUEST_MAX_RETRIES=$${MLFLOW_HTTP_REQUEST_MAX_RETRIES:-0
   \"attributes.status = 'FINISHED'\", max_results=1) else 3)"
 tables: install  ## Tables 1, 2 and the figures from the store's runs (a table without runs is skipped)
 	@failed=""; have=""; \
-	for pair in table1_point_maze:qdray-point-maze table2_ant_maze:qdray-ant-maze; do \
+	for pair in table1_point_maze:qdray-point-maze table2_ant_maze:qdray-ant-maze \
+	  table2_point_maze:qdray-point-maze-es; do \
 	  nb=$${pair%%:*}; exp=$${pair#*:}; \
 	  if $(call HAS_RUNS,$$exp); then \
 	    have="$$have,$$exp"; echo "$(ANALYSIS) $$nb --experiment $$exp"; \
@@ -288,6 +289,21 @@ ant-maze-seeds: install  ## ANT-MAZE Table 2 on one machine: the qdray-ant prese
 	      --set checkpoint.dir=$$run/checkpoints --summary $$run.json --out $$run || exit 1; \
 	  fi; done; done
 	$(ANALYSIS) table2_ant_maze --experiment qdray-ant-maze-one-machine --out $(ANT_OUT)/analysis
+
+# Table 2 on POINT-MAZE: QD-TD3 (the qdray preset, 200,000 env steps) and the ES family
+# (ES_VARIANTS, experiments/point_maze/<variant>.toml, 1e8 env steps) on ES_SEEDS (tuning seeds
+# 0-2, confirmation seeds 100-102), JOBS runs at a time in process, resumable as
+# point-maze-seeds is; all logged to MLflow experiment qdray-point-maze-es; then the notebook
+# analysis/table2_point_maze into $(ES_OUT)/analysis.
+ES_SEEDS ?= 0 1 2 100 101 102
+ES_VARIANTS ?= es ns-es nsr-es nsra-es me-es-explore me-es-exploit me-es-explore-exploit
+ES_OUT ?= outputs/point_maze_es
+point-maze-es: install  ## Table 2 on POINT-MAZE: QD-TD3 (preset qdray) against the ES family on ES_SEEDS, resumable; then its notebook
+	@$(MAKE) --no-print-directory point-maze-seeds VARIANTS=qd-td3 SEEDS="$(ES_SEEDS)" OUT=$(ES_OUT) \
+	  RUN_ARGS="--preset qdray --set tracking.experiment=qdray-point-maze-es $(RUN_ARGS)"
+	@$(MAKE) --no-print-directory point-maze-seeds VARIANTS="$(ES_VARIANTS)" SEEDS="$(ES_SEEDS)" \
+	  OUT=$(ES_OUT) RUN_ARGS="$(RUN_ARGS)"
+	$(ANALYSIS) table2_point_maze --experiment qdray-point-maze-es --out $(ES_OUT)/analysis
 
 # The floor that "learned" is measured against: the qdray-ant preset's QD-TD3 with no gradient
 # step (untrained policies, the archive's selection alone) for FLOOR_STEPS env steps (20

@@ -283,6 +283,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from qdray.bench.overhead import bench_ray
 
         result = bench_ray(**steps)
+    elif args.what == "es":
+        from qdray.bench.es import bench_es
+
+        result = bench_es(repeats=args.repeats or 3)
     elif args.what == "rollout":
         from qdray.bench.rollout import bench_rollout
 
@@ -395,11 +399,11 @@ def build_parser() -> argparse.ArgumentParser:
         "(the learner's step on one torch thread against two), ray (overhead), rollout "
         "(ANT-MAZE against raw MuJoCo), workers (rollout scaling), iteration (ANT-MAZE cost "
         "split and budget projection), nodes (a run on two "
-        "Ray nodes against one)",
+        "Ray nodes against one), es (the ES family's rollouts on both mazes, Ray's overhead)",
     )
     bench.add_argument(
         "what",
-        choices=["learner", "threads", "ray", "rollout", "workers", "iteration", "nodes"],
+        choices=["learner", "threads", "ray", "rollout", "workers", "iteration", "nodes", "es"],
     )
     bench.add_argument("--steps", type=int, default=200, help="gradient steps measured")
     bench.add_argument("--no-baseline", action="store_true", help="skip Stable-Baselines3")

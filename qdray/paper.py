@@ -8,7 +8,20 @@ from __future__ import annotations
 
 import math
 
-from qdray.config import D_TD3, D_TD3_PARETO, Q_TD3, Q_TD3_PARETO, QD_TD3
+from qdray.config import (
+    D_TD3,
+    D_TD3_PARETO,
+    ES,
+    ME_ES_EXPLOIT,
+    ME_ES_EXPLORE,
+    ME_ES_EXPLORE_EXPLOIT,
+    NS_ES,
+    NSR_ES,
+    NSRA_ES,
+    Q_TD3,
+    Q_TD3_PARETO,
+    QD_TD3,
+)
 
 #: The paper's name of each variant.
 LABELS = {
@@ -17,6 +30,14 @@ LABELS = {
     D_TD3: "D-TD3",
     Q_TD3_PARETO: "Q-TD3 + PARETO",
     Q_TD3: "Q-TD3",
+    # Table 2's evolutionary rows (and plain ES, which the table does not have).
+    ES: "ES",
+    NS_ES: "NS-ES",
+    NSR_ES: "NSR-ES",
+    NSRA_ES: "NSRA-ES",
+    ME_ES_EXPLORE_EXPLOIT: "ME-ES-EXPLORE-EXPLOIT",
+    ME_ES_EXPLORE: "ME-ES-EXPLORE",
+    ME_ES_EXPLOIT: "ME-ES-EXPLOIT",
 }
 
 #: The paper's Table 1: (optimises quality, optimises diversity, Pareto selection, episode return
@@ -35,12 +56,12 @@ PAPER_TABLE1 = {
 #: paper's results, as the QD-RL paper quotes them; every row had 5 seeds.
 PAPER_TABLE2 = (
     (LABELS[QD_TD3], QD_TD3, -10.0, 10.1, 6e8, 5e8, 1.0),
-    ("NS-ES", None, -9.0, 5.6, 1e10, 8e9, 16.0),
-    ("NSR-ES", None, -27.0, 0.0, 1e10, math.inf, math.inf),
-    ("NSRA-ES", None, -10.0, 11.0, 1e10, 8e9, 16.0),
-    ("ME-ES-EXPLORE-EXPLOIT", None, -10.0, 6.0, 1e10, 9e9, 18.0),
-    ("ME-ES-EXPLORE", None, -11.7, 6.9, 1e10, 9e9, 18.0),
-    ("ME-ES-EXPLOIT", None, -25.8, 0.0, 1e10, math.inf, math.inf),
+    (LABELS[NS_ES], NS_ES, -9.0, 5.6, 1e10, 8e9, 16.0),
+    (LABELS[NSR_ES], NSR_ES, -27.0, 0.0, 1e10, math.inf, math.inf),
+    (LABELS[NSRA_ES], NSRA_ES, -10.0, 11.0, 1e10, 8e9, 16.0),
+    (LABELS[ME_ES_EXPLORE_EXPLOIT], ME_ES_EXPLORE_EXPLOIT, -10.0, 6.0, 1e10, 9e9, 18.0),
+    (LABELS[ME_ES_EXPLORE], ME_ES_EXPLORE, -11.7, 6.9, 1e10, 9e9, 18.0),
+    (LABELS[ME_ES_EXPLOIT], ME_ES_EXPLOIT, -25.8, 0.0, 1e10, math.inf, math.inf),
     (LABELS[Q_TD3], Q_TD3, -26.0, 2.0, 3e8, math.inf, math.inf),
 )
 PAPER_SEEDS = 5

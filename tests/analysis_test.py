@@ -379,8 +379,8 @@ def test_notebooks_run_headless(store, tmp_path, monkeypatch):
     assert t1["variant"].tolist() == list(qa.VARIANTS)
     assert t1.set_index("variant").loc["qd-td3", "return_mean"] == pytest.approx(-29.0)
     md1 = (tmp_path / "table1.md").read_text()
-    for label in qa.LABELS.values():
-        assert f"| {label} |" in md1
+    for variant in qa.VARIANTS:
+        assert f"| {qa.LABELS[variant]} |" in md1
     t2 = _csv(tmp_path / "table2.csv")
     assert len(t2) == 2 + len(qa.PAPER_TABLE2)
     assert (t2["source"] == "paper").sum() == len(qa.PAPER_TABLE2)
@@ -402,6 +402,11 @@ def test_notebooks_run_headless(store, tmp_path, monkeypatch):
     assert "logged no episode.gif" in executed  # the test runs log none
     for name in qa.NOTEBOOKS:
         assert (tmp_path / f"{name}.ipynb").exists()
+    # Table 2 on POINT-MAZE: the store's QD-TD3 runs (no ES run there) and its pictures.
+    md_es = (tmp_path / "table2_point_maze.md").read_text()
+    assert "| QD-TD3 | final performance |" in md_es
+    for png in ("figure_point_maze_es.png", "coverage_point_maze_es.png"):
+        assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
     # A sweep: the POINT-MAZE table from its two members.
     out = tmp_path / "sweep"
     assert qa.run_notebooks(["table1_point_maze"], out=out, sweep="sw1") == {
@@ -555,3 +560,49 @@ def test_table2_seed_sets_gives_each_set_its_column_and_the_floor_its_rows(tmp_p
     pd.testing.assert_frame_equal(again.display, t.display)
     per_seed = t.data[(t.data["measure"] == "best final distance") & (t.data["variant"] == "q-td3")]
     assert sorted(per_seed["seed"]) == [0, 1, 2, 100, 101, 102]
+
+
+def _es_row(variant, seed, goal, score, steps, start=0):
+    return {
+        "run_id": f"{variant}-{seed}-{start}",
+        "variant": variant,
+        "env": qa.POINT_MAZE,
+        "seed": seed,
+        "setting": "",
+        "start_time": pd.Timestamp(start, unit="s"),
+        "summary/best_score": score,
+        "summary/goal_reached_at": goal,
+        "summary/env_steps": steps,
+    }
+
+
+def test_table2_point_maze_counts_ratios_and_bounds_by_hand():
+    nan = float("nan")
+    rows = [
+        # QD-TD3: every seed at the goal; tuning mean 100, confirmation mean 200.
+        _es_row("qd-td3", 0, 50.0, -0.05, 1000.0),
+        _es_row("qd-td3", 1, 150.0, -0.05, 1000.0),
+        _es_row("qd-td3", 100, 200.0, -0.05, 1000.0),
+        # NS-ES: tuning seeds both at the goal (mean 1500: 15x); a confirmation seed that never
+        # got there counts its budget, 10,000: a lower bound of 10,000 / 200 = 50x.
+        _es_row("ns-es", 0, 1000.0, -0.05, 10_000.0),
+        _es_row("ns-es", 1, 2000.0, -0.05, 10_000.0),
+        _es_row("ns-es", 100, nan, -0.6, 10_000.0),
+        # An older ns-es run of seed 0 is left out for the latest one.
+        _es_row("ns-es", 0, 1.0, 0.0, 10.0, start=-5),
+        # A seed outside the sets is left out with a note.
+        _es_row("ns-es", 7, 1.0, 0.0, 10.0),
+    ]
+    table = qa.table2_point_maze(pd.DataFrame(rows))
+    shown = table.display.set_index(["Algorithm", "Measure"])
+    tuning, confirmation = "tuning seeds 0, 1, 2", "confirmation seeds 100, 101, 102"
+    assert shown.loc[("NS-ES", "ratio to QD-TD3"), tuning] == "15"
+    assert shown.loc[("NS-ES", "ratio to QD-TD3"), confirmation] == "≥ 50"
+    assert shown.loc[("QD-TD3", "ratio to QD-TD3"), tuning] == "1"
+    assert shown.loc[("NS-ES", "steps to the goal"), tuning] == "2/2: 1e3, 2e3"
+    assert shown.loc[("NS-ES", "steps to the goal"), confirmation].startswith("0/1: never")
+    assert shown.loc[("NS-ES", "sampled steps"), tuning] == "1e4"
+    assert any("outside the sets left out: 7" in n for n in table.notes)
+    data = table.data
+    kept = data[(data["variant"] == "ns-es") & (data["seed"] == 0)]
+    assert kept["goal_reached_at"].tolist() == [1000.0]

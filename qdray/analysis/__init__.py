@@ -11,6 +11,8 @@ the member runs of one sweep, as a pandas DataFrame, one row a run, with its tag
   paper's.
 - :func:`table2`: ANT-MAZE (the paper's Table 2): final score, sampled steps, steps to -10 and the
   ratio to QD-TD3 of our runs, with the paper's rows quoted.
+- :func:`table2_point_maze`: Table 2's comparison on POINT-MAZE, QD-TD3 against the ES family,
+  one column per seed set;
 - :func:`table2_seed_sets`: qdray's ANT-MAZE rows on one machine, one column per seed set
   (tuning, confirmation): best final distance, env steps to -30/-20/-10, archive coverage, wall
   time; :func:`with_budget_labels` tells runs of other presets or budgets apart.
@@ -69,11 +71,14 @@ from qdray.analysis.tables import (
     Table,
     table1,
     table2,
+    table2_point_maze,
     table2_seed_sets,
 )
+from qdray.config import ES_VARIANTS
 from qdray.paper import LABELS, PAPER_SEEDS, PAPER_TABLE1, PAPER_TABLE2
 
 __all__ = [
+    "ES_VARIANTS",
     "ANT_MAZE",
     "CONFIRMATION_SEEDS",
     "DASH",
@@ -118,6 +123,7 @@ __all__ = [
     "source_from_env",
     "table1",
     "table2",
+    "table2_point_maze",
     "table2_seed_sets",
     "with_budget_labels",
 ]

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from qdray.analysis.runs import REPO, default_tracking_uri, output_dir
 
-NOTEBOOKS = ("table1_point_maze", "table2_ant_maze", "figures")
+NOTEBOOKS = ("table1_point_maze", "table2_ant_maze", "table2_point_maze", "figures")
 
 
 @contextlib.contextmanager

@@ -460,3 +460,139 @@ def table2_seed_sets(
 
 def _cells_with(digits: int):
     return lambda values: _cells_of(values, digits)
+
+
+def table2_point_maze(
+    runs: pd.DataFrame,
+    sets: dict[str, tuple[int, ...]] | None = None,
+) -> Table:
+    """Table 2's comparison on POINT-MAZE: QD-TD3 against the ES family, per seed set.
+
+    For each variant and setting (preset and budget, :func:`with_budget_labels`), one column per
+    seed set (default :data:`TUNING_SEEDS` and :data:`CONFIRMATION_SEEDS`):
+
+    - final performance: the best final distance to the goal (``summary/best_score``, minus the
+      distance from the end of the best episode to the goal's centre; the goal square's edge is
+      0.1 from it), mean ± std and each seed's;
+    - sampled steps: ``summary/env_steps``, mean over the set;
+    - steps to the goal: how many seeds had a policy end an episode in the goal, and the env step
+      at which each first did (``summary/goal_reached_at``: for QD-TD3 an archive episode, for
+      the ES family any evaluated policy, a perturbation or the mean);
+    - ratio to QD-TD3: the mean over the set of the steps to the goal, over QD-TD3's (the first
+      QD-TD3 setting). A seed that never reached the goal counts its whole budget, so the ratio is
+      a lower bound, written ``≥``, when one of the variant's seeds did not get there, and an
+      upper bound (``≤``) when one of QD-TD3's did not.
+    """
+    from qdray.config import ES_VARIANTS
+
+    sets = sets or {"tuning": TUNING_SEEDS, "confirmation": CONFIRMATION_SEEDS}
+    picked, notes = _env_runs(with_budget_labels(runs), POINT_MAZE)
+    wanted = {s for seeds in sets.values() for s in seeds}
+    picked = picked[picked["variant"].isin((QD_TD3, *ES_VARIANTS))]
+    others = sorted({int(s) for s in picked["seed"].dropna()} - wanted)
+    if others:
+        notes.append(f"runs of seeds outside the sets left out: {', '.join(map(str, others))}.")
+    picked = picked[picked["seed"].isin(wanted)]
+    columns = {name: f"{name} seeds {', '.join(map(str, seeds))}" for name, seeds in sets.items()}
+
+    def per_set(mine: pd.DataFrame) -> dict[str, pd.DataFrame]:
+        return {k: mine[mine["seed"].isin(seeds)].sort_values("seed") for k, seeds in sets.items()}
+
+    def goal_steps(r: pd.DataFrame) -> tuple[list[float], list[float]]:
+        reached = [float(x) for x in _metric(r, "summary/goal_reached_at")]
+        budget = [float(x) for x in _metric(r, "summary/env_steps")]
+        return reached, budget
+
+    def mean_to_goal(r: pd.DataFrame) -> tuple[float, bool]:
+        """The mean over seeds of the steps to the goal (the budget for a seed that never got
+        there), and whether every seed got there."""
+        reached, budget = goal_steps(r)
+        if not reached:
+            return math.nan, False
+        vals = [b if math.isnan(x) else x for x, b in zip(reached, budget, strict=True)]
+        return sum(vals) / len(vals), not any(math.isnan(x) for x in reached)
+
+    group_list = groups(picked, required=(QD_TD3,)) if len(picked) else []
+    qd = next((g for g in group_list if g[0] == QD_TD3), None)
+    qd_mean = {}
+    if qd is not None:
+        mine = picked[(picked["variant"] == qd[0]) & (picked["setting"] == qd[1])]
+        qd_mean = {k: mean_to_goal(r) for k, r in per_set(mine).items()}
+    rows, data = [], []
+    for variant, setting in group_list:
+        mine = picked[(picked["variant"] == variant) & (picked["setting"] == setting)]
+        name = label(variant, setting)
+        by_set = per_set(mine)
+        measures: dict[str, dict[str, str]] = {m: {} for m in MEASURES_POINT_MAZE_TABLE2}
+        for k, r in by_set.items():
+            col = columns[k]
+            if r.empty:
+                for m in measures:
+                    measures[m][col] = DASH
+                continue
+            scores = [float(x) for x in _metric(r, "summary/best_score")]
+            measures["final performance"][col] = _cells_of(scores, 3)
+            measures["sampled steps"][col] = _steps(float(_metric(r, "summary/env_steps").mean()))
+            reached, _ = goal_steps(r)
+            measures["steps to the goal"][col] = _reached_cell(reached)
+            mean, complete = mean_to_goal(r)
+            qd_steps, qd_complete = qd_mean.get(k, (math.nan, False))
+            ratio = _ratio_of(mean, qd_steps)
+            bound = "" if complete and qd_complete else "≥ " if qd_complete else "≤ "
+            if not complete and not qd_complete:
+                bound = "? "  # both bounded: no order can be said
+            measures["ratio to QD-TD3"][col] = (
+                DASH if math.isnan(ratio) else f"{bound}{_ratio(ratio)}".strip()
+            )
+            for seed, score, at in zip(r["seed"], scores, reached, strict=True):
+                data.append(
+                    {
+                        "algorithm": name,
+                        "variant": variant,
+                        "setting": setting,
+                        "seed_set": k,
+                        "seed": int(seed),
+                        "best_score": score,
+                        "goal_reached_at": at,
+                        "mean_steps_to_goal": mean,
+                        "ratio_to_qd_td3": ratio,
+                    }
+                )
+        for measure, cells in measures.items():
+            rows.append({"Algorithm": name, "Measure": measure, **cells})
+    if qd is not None:
+        notes.append(f"Ratio to QD-TD3: to {label(*qd)}.")
+    steps = _metric(picked, "summary/env_steps") if len(picked) else pd.Series(dtype=float)
+    notes.insert(
+        0,
+        "POINT-MAZE. Final performance: minus the distance from the end of the run's best "
+        "episode to the goal's centre (the goal square's edge is 0.1 away), mean ± std over the "
+        f"set (ddof={STD_DDOF}) and each seed's. Steps to the goal: seeds whose run had a policy "
+        "end an episode in the goal, and the env step of the first. Ratio: mean steps to the goal "
+        "over QD-TD3's, a seed that never got there counting its whole budget (≥: a lower bound, "
+        "≤: an upper bound, ?: both bounded).",
+    )
+    if not rows:
+        notes.append("no POINT-MAZE runs of QD-TD3 or the ES family with seeds in the sets.")
+    quick = int((steps.fillna(0) < 100_000).sum())
+    if quick:
+        notes.append(
+            f"{quick} of these runs are quick runs (under 100,000 env steps): they check the "
+            "path, and their numbers mean nothing."
+        )
+    shown = pd.DataFrame(rows) if rows else pd.DataFrame(columns=["Algorithm", "Measure"])
+    return Table(
+        "table2_point_maze",
+        "Table 2 on POINT-MAZE: QD-TD3 against the ES family",
+        pd.DataFrame(data),
+        shown,
+        notes,
+    )
+
+
+MEASURES_POINT_MAZE_TABLE2 = (
+    "final performance",
+    "sampled steps",
+    "steps to the goal",
+    "ratio to QD-TD3",
+)

@@ -5,6 +5,8 @@
   (:func:`~qdray.bench.learner.bench_actors`);
 - :mod:`~qdray.bench.overhead`: one run in process and on Ray (``ray``);
 - :mod:`~qdray.bench.rollout`: ANT-MAZE rollouts against raw MuJoCo (``rollout``);
+- :mod:`~qdray.bench.es`: the ES family's rollout throughput on both mazes and Ray's overhead of
+  an ES run (``es``);
 - :mod:`~qdray.bench.cluster`: rollout scaling over policy workers (``workers``), an ANT-MAZE
   iteration's cost split and the projection of the paper's budget (``iteration``), and a run on
   two Ray nodes against one (``nodes``).
@@ -25,6 +27,7 @@ from typing import Any
 #: Each public name and the submodule that defines it.
 _WHERE = {
     "bench_actors": "learner",
+    "bench_es": "es",
     "bench_iteration": "cluster",
     "bench_nodes": "cluster",
     "bench_learner": "learner",

@@ -1,0 +1,86 @@
+# ---
+# jupyter:
+#   jupytext:
+#     cell_metadata_filter: -all
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # Table 2 on POINT-MAZE: QD-TD3 against the ES family
+#
+# The paper's Table 2 claims that QD-TD3 needs about 15 times fewer env steps than the
+# evolutionary methods it quotes (NS-ES, NSR-ES, NSRA-ES, ME-ES), on ANT-MAZE. This notebook
+# measures the same claim on POINT-MAZE, where every method runs on one machine: qdray's QD-TD3
+# runs (experiment `qdray-point-maze`) against qdray's ES family (experiment
+# `qdray-point-maze-es`, `make point-maze-es`), with Table 2's columns (final performance at the
+# budget, sampled steps, steps to the goal, the ratio of those to QD-TD3's), one column per seed
+# set: tuning seeds 0-2 and confirmation seeds 100-102. Then the best-score curves against env
+# steps, and a coverage map of each variant's archive.
+#
+# Parameters, from the environment: `QDRAY_SWEEP` (a sweep id) or else `QDRAY_EXPERIMENT`
+# (default `qdray-point-maze,qdray-point-maze-es`, the ones that exist); `MLFLOW_TRACKING_URI`
+# (default the `mlflow.db` of the working folder or the nearest one above it);
+# `QDRAY_ANALYSIS_OUT` (default `analysis/output/`). Writes `table2_point_maze.md`,
+# `table2_point_maze.csv`, `figure_point_maze_es.png` and `coverage_point_maze_es.png`.
+
+# %%
+from IPython.display import Image, display
+from matplotlib.figure import Figure
+
+from qdray import analysis as qa
+
+source = qa.source_from_env(default_experiment=["qdray-point-maze", "qdray-point-maze-es"])
+uri = qa.default_tracking_uri()
+out = qa.output_dir()
+print(f"runs of {qa.describe_source(**source)} in {uri}; outputs in {out}")
+
+# %%
+runs = qa.with_budget_labels(qa.load_runs(**source, tracking_uri=uri))
+point = runs[runs["env"] == qa.POINT_MAZE]
+columns = ["variant", "setting", "seed", "summary/best_score", "summary/goal_reached_at"]
+point[[c for c in columns if c in point]]
+
+# %%
+table = qa.table2_point_maze(runs)
+for path in table.write(out):
+    print("wrote", path)
+display(table)
+
+# %% [markdown]
+# The best score (minus the final distance to the goal of the best episode) against env steps,
+# mean ± std over seeds, per variant, preset and budget; env steps on a log scale, since the ES
+# family's budgets are hundreds of times QD-TD3's.
+
+# %%
+fig = Figure(figsize=(8, 4.5))
+ax = fig.add_subplot()
+picked = point[point["variant"].isin(["qd-td3", *qa.ES_VARIANTS])]
+for (variant, setting), _ in picked.groupby(["variant", "setting"]):
+    mine = picked[(picked["variant"] == variant) & (picked["setting"] == setting)]
+    curves = qa.learning_curves(mine, "score/best_so_far")
+    if len(curves):
+        ax.plot(curves["step"], curves["mean"], label=qa.label(variant, setting))
+ax.set_xscale("log")
+ax.set_xlabel("env steps")
+ax.set_ylabel("best score so far")
+ax.legend(fontsize=7)
+path = out / "figure_point_maze_es.png"
+fig.savefig(path, dpi=100, bbox_inches="tight")
+display(Image(str(path)))
+
+# %% [markdown]
+# A coverage map of each variant's archive (the seed nearest the median score): ME-ES's grid
+# elites, the other ES variants' evaluated means, QD-TD3's archive.
+
+# %%
+path = qa.figure5(picked, qa.POINT_MAZE, out / "coverage_point_maze_es.png")
+display(Image(str(path)))

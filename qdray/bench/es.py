@@ -1,0 +1,144 @@
+"""The ES family's speed: rollout throughput on POINT-MAZE and ANT-MAZE, and Ray's overhead.
+
+``bench_es`` measures, in one run:
+
+- ``point_maze``: env steps per second of an ES worker's chunks (``ESEvaluator.perturbed``) in
+  this process on one core, for each ``batch_pairs`` (episodes stepped together), wall clock;
+- ``ray``: whole ES iterations (``ESRun.step``: the perturbations, the gradient, the mean's
+  evaluation) on POINT-MAZE, in this process (one core) and on an embedded Ray with two workers
+  (two cores), the two interleaved repeat by repeat. ``ray_overhead`` is
+  ``2 x ray seconds / process seconds``: 1.0 when the two workers split the work perfectly;
+  ``throughput_steps_per_s`` is the Ray run's env steps per second over the machine's two cores;
+- ``ant_maze``: env steps per CPU second of an ES worker's ANT-MAZE chunk against raw MuJoCo
+  stepping of the same model (:func:`qdray.bench.rollout._raw_seconds`), on one core.
+
+Nothing here asserts a time; it returns numbers.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from qdray.config import load_config
+
+
+def _cfg(env: str, variant: str, *extra: str):
+    return load_config(
+        f"experiments/{env}/{variant}.toml",  # run from the repository's root, as the others
+        ["tracking.enabled=false", "checkpoint.every=0", "runtime.backend=local", *extra],
+    )
+
+
+def _point_maze_chunks(batch_pairs: int, chunks: int, repeats: int) -> float:
+    from qdray.es.evaluate import ESEvaluator
+
+    cfg = _cfg(
+        "point_maze",
+        "es",
+        f"es.batch_pairs={batch_pairs}",
+        f"es.pairs={batch_pairs}",
+        "runtime.workers=1",
+    )
+    ev = ESEvaluator(cfg)
+    theta = np.zeros(ev.dim, np.float32)
+    rng = np.random.default_rng(0)
+    best = 0.0
+    for r in range(repeats):
+        offsets = ev.table.sample_offsets(rng, ev.dim, batch_pairs * chunks)
+        t0 = time.perf_counter()
+        played = ev.perturbed(theta, offsets, r, list(range(chunks)))
+        seconds = time.perf_counter() - t0
+        best = max(best, sum(int(p.lengths.sum()) for p in played) / seconds)
+    return best
+
+
+def _iterations_seconds(algo, iterations: int) -> tuple[float, int]:
+    steps0 = algo.env_steps
+    t0 = time.perf_counter()
+    for _ in range(iterations):
+        algo.step()
+    return time.perf_counter() - t0, algo.env_steps - steps0
+
+
+def bench_es(
+    batch_pairs: tuple[int, ...] = (100, 250, 500, 1000),
+    iterations: int = 5,
+    repeats: int = 3,
+    ant_horizon: int = 300,
+) -> dict[str, Any]:
+    """See the module docstring. ``iterations`` ES iterations per repeat of the Ray comparison
+    (POINT-MAZE's config, 500 pairs in chunks of 250); ``ant_horizon`` the ANT-MAZE episode
+    length timed (the full 3000 only takes longer)."""
+    import ray
+
+    from qdray.bench.rollout import _raw_seconds
+    from qdray.envs import ant_maze
+    from qdray.es.algorithms import ESRun
+    from qdray.es.distributed import ESRayParts
+    from qdray.es.evaluate import ESEvaluator
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    out: dict[str, Any] = {"point_maze": {}}
+    try:
+        for b in batch_pairs:
+            out["point_maze"][f"batch_pairs_{b}_steps_per_s"] = _point_maze_chunks(
+                b, max(1, 1000 // b), repeats
+            )
+        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+        try:
+            local_cfg = _cfg("point_maze", "ns-es")
+            ray_cfg = _cfg("point_maze", "ns-es", "runtime.backend=ray", "runtime.workers=2")
+            parts = ESRayParts(ray_cfg)
+            here, there = ESRun(local_cfg), ESRun(ray_cfg, parts)
+            here.start()
+            there.start()
+            local_s, ray_s, local_steps, ray_steps = [], [], 0, 0
+            for _ in range(repeats):
+                s, n = _iterations_seconds(here, iterations)
+                local_s.append(s)
+                local_steps = n
+                s, n = _iterations_seconds(there, iterations)
+                ray_s.append(s)
+                ray_steps = n
+            parts.shutdown()
+        finally:
+            ray.shutdown()
+        out["ray"] = {
+            "iterations": iterations,
+            "env_steps": ray_steps,
+            "process_s_all": local_s,
+            "ray_two_workers_s_all": ray_s,
+            "ray_overhead": 2 * min(ray_s) / min(local_s),
+            "ray_overhead_all": [2 * r / p for r, p in zip(ray_s, local_s, strict=True)],
+            "speedup": min(local_s) / min(ray_s),
+            "throughput_steps_per_s": ray_steps / min(ray_s),
+            "process_steps_per_s": local_steps / min(local_s),
+        }
+        cfg = _cfg("ant_maze", "es", f"env.max_episode_steps={ant_horizon}", "runtime.workers=1")
+        ev = ESEvaluator(cfg)
+        theta = np.zeros(ev.dim, np.float32)
+        model = ant_maze.build_model()
+        rng = np.random.default_rng(0)
+        raw, worker = [], []
+        for r in range(repeats):
+            cpu, _ = _raw_seconds(model, ant_horizon, rng)
+            raw.append(ant_horizon / cpu)
+            offsets = ev.table.sample_offsets(rng, ev.dim, cfg.es.batch_pairs)
+            c0 = time.process_time()
+            played = ev.perturbed(theta, offsets, r, [0])
+            worker.append(int(played[0].lengths.sum()) / (time.process_time() - c0))
+        out["ant_maze"] = {
+            "horizon": ant_horizon,
+            "episodes_per_chunk": 2 * cfg.es.batch_pairs,
+            "raw_steps_per_s_all": raw,
+            "worker_steps_per_s_all": worker,
+            "ratio": max(worker) / max(raw),
+        }
+    finally:
+        torch.set_num_threads(threads)
+    return out
