@@ -258,3 +258,32 @@ def test_every_es_config_loads_on_both_mazes():
         for variant in ES_VARIANTS:
             cfg = load_config(ROOT / "experiments" / env / f"{variant}.toml")
             assert cfg.qdrl.variant == variant and cfg.is_es
+
+
+@pytest.mark.parametrize("variant", ["nsra-es", "me-es-explore-exploit"])
+def test_an_ant_maze_es_run_goes_through_the_same_path(variant, tmp_path):
+    """A quick ANT-MAZE run (short episodes, a handful of pairs) through run_experiment: it
+    checks the path (MuJoCo chunks, the grid over the maze's bounds, the record), not numbers."""
+    from qdray.experiment import RunOptions, run_experiment
+
+    cfg = load_config(
+        ROOT / "experiments" / "ant_maze" / f"{variant}.toml",
+        [
+            "runtime.backend=local",
+            "runtime.workers=1",
+            "tracking.enabled=false",
+            "env.max_episode_steps=20",
+            "es.pairs=4",
+            "es.batch_pairs=2",
+            "es.eval_episodes=2",
+            "es.meta_population=2",
+            "es.cell_generations=2",
+            "qdrl.max_env_steps=1000",
+            f"checkpoint.dir={tmp_path / 'checkpoints'}",
+        ],
+    )
+    summary = run_experiment(cfg, RunOptions(quiet=True, output_dir=tmp_path / "out"))
+    assert summary["env_steps"] >= 1000 and summary["iterations"] >= 5
+    assert np.isfinite(summary["best_score"]) and -70 < summary["best_score"] < -50
+    assert summary["archive_size"] >= 1
+    assert (tmp_path / "out" / "archive.csv").exists()
