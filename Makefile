@@ -296,13 +296,16 @@ ant-maze-seeds: install  ## ANT-MAZE Table 2 on one machine: the qdray-ant prese
 # point-maze-seeds is; all logged to MLflow experiment qdray-point-maze-es; then the notebook
 # analysis/table2_point_maze into $(ES_OUT)/analysis.
 ES_SEEDS ?= 0 1 2 100 101 102
-ES_VARIANTS ?= es ns-es nsr-es nsra-es me-es-explore me-es-exploit me-es-explore-exploit
+ES_VARIANTS ?= ns-es nsr-es nsra-es me-es-explore me-es-exploit me-es-explore-exploit es
 ES_OUT ?= outputs/point_maze_es
+# A run in process steps all 500 pairs of an iteration together (one chunk of 1,000 episodes):
+# fewer, larger batches cost less a step than the configs' two chunks, which two Ray workers split.
+ES_BATCH_PAIRS ?= 500
 point-maze-es: install  ## Table 2 on POINT-MAZE: QD-TD3 (preset qdray) against the ES family on ES_SEEDS, resumable; then its notebook
 	@$(MAKE) --no-print-directory point-maze-seeds VARIANTS=qd-td3 SEEDS="$(ES_SEEDS)" OUT=$(ES_OUT) \
 	  RUN_ARGS="--preset qdray --set tracking.experiment=qdray-point-maze-es $(RUN_ARGS)"
 	@$(MAKE) --no-print-directory point-maze-seeds VARIANTS="$(ES_VARIANTS)" SEEDS="$(ES_SEEDS)" \
-	  OUT=$(ES_OUT) RUN_ARGS="$(RUN_ARGS)"
+	  OUT=$(ES_OUT) RUN_ARGS="--set es.batch_pairs=$(ES_BATCH_PAIRS) $(RUN_ARGS)"
 	$(ANALYSIS) table2_point_maze --experiment qdray-point-maze-es --out $(ES_OUT)/analysis
 
 # The floor that "learned" is measured against: the qdray-ant preset's QD-TD3 with no gradient

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from qdray.config import (
+    ES_VARIANTS,
     PRESETS,
     ConfigError,
     ExperimentConfig,
@@ -257,6 +258,13 @@ def _cmd_presets(args: argparse.Namespace) -> int:
         for key, (value, why) in keys.items():
             if base is None or key not in PRESETS[base]:
                 print(f"  {key + ' = ' + toml_value(value):40s} {why}")
+    print(
+        "the ES family (Table 2's other rows; qdrl.variant, settings es.*, each on the ES and "
+        "ME-ES codes' defaults), one config per maze:"
+    )
+    for variant in ES_VARIANTS:
+        files = ", ".join(f"experiments/{env}/{variant}.toml" for env in ("point_maze", "ant_maze"))
+        print(f"  {variant:40s} {files}")
     return 0
 
 

@@ -101,7 +101,13 @@ class EnvConfig:
 
 @dataclass
 class QDRLConfig:
-    variant: str = _help("one of " + ", ".join(VARIANTS), default=QD_TD3)
+    variant: str = _help(
+        "one of "
+        + ", ".join(VARIANTS)
+        + "; or of the ES family (qdray.es, settings es.*): "
+        + ", ".join(ES_VARIANTS),
+        default=QD_TD3,
+    )
     n_actors: int = _help(
         "population size N (Table 3: 4 for POINT-MAZE, 20 for ANT-MAZE)", default=4
     )
