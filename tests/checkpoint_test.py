@@ -5,14 +5,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SMOKE, mlflow_client, with_store
+from conftest import SMOKE, assert_same_run, mlflow_client, with_store
 
 from qdray.checkpoint import load_checkpoint, save_checkpoint
 from qdray.cli import main
 
 LOCAL = ["--local", "--set", "checkpoint.every=2"]
+# A test here whose run hangs fails after 10 minutes instead of holding up the ones after it.
+pytestmark = pytest.mark.time_limit(600)
 
 
+@pytest.mark.slow  # three runs end to end
 def test_resumed_run_matches_the_uninterrupted_one(workdir_with_store):
     workdir = workdir_with_store
     assert (
@@ -125,8 +128,6 @@ tracking.Tracker.log_iteration = log_then_die
 from qdray.cli import main
 sys.exit(main(sys.argv[1:]))
 """
-# What differs between two runs of the same seed: the clock and where things were written.
-_NOT_COMPARED = {"wall_s", "mlflow_run_id", "mlflow_run_url", "coverage_map", "checkpoint"}
 
 
 def _subprocess(args: list, cwd: Path, timeout: int = 300):
@@ -143,14 +144,6 @@ def _subprocess(args: list, cwd: Path, timeout: int = 300):
         text=True,
         timeout=timeout,
     )
-
-
-def _histories(folder: Path, run_id: str) -> dict[str, list[tuple[int, float]]]:
-    client = mlflow_client(folder)
-    keys = client.get_run(run_id).data.metrics
-    return {
-        k: sorted((m.step, m.value) for m in client.get_metric_history(run_id, k)) for k in keys
-    }
 
 
 @pytest.mark.slow
@@ -185,19 +178,7 @@ def test_a_driver_killed_between_checkpoints_resumes_to_the_straight_run(tmp_pat
     a = json.loads((straight_dir / "s.json").read_text())
     b = json.loads((killed_dir / "r.json").read_text())
     assert b["mlflow_run_id"] == stopped.info.run_id
-    assert {k: v for k, v in b.items() if k not in _NOT_COMPARED} == {
-        k: v for k, v in a.items() if k not in _NOT_COMPARED
-    }
-
-    ha = _histories(straight_dir, a["mlflow_run_id"])
-    hb = _histories(killed_dir, b["mlflow_run_id"])
-    assert sorted(hb) == sorted(ha)  # the same metrics
-    for key, points in hb.items():
-        steps = [s for s, _ in points]
-        assert len(steps) == len(set(steps)), f"{key}: a step logged twice"
-        assert steps == [s for s, _ in ha[key]], key
-        if not key.startswith(("time/", "summary/wall_s")):
-            assert [v for _, v in points] == pytest.approx([v for _, v in ha[key]]), key
+    assert_same_run((straight_dir, a), (killed_dir, b))
 
 
 _TERMINATE_AFTER_LOGGING = _DIE_AFTER_LOGGING.replace("signal.SIGKILL", "signal.SIGTERM")
@@ -232,6 +213,7 @@ def test_a_driver_sent_sigterm_ends_its_mlflow_run_as_killed_and_names_its_check
 
 
 @pytest.mark.slow  # runs through make, in subprocesses
+@pytest.mark.time_limit(1200)  # its own calls may take 300 + 600 s
 def test_make_point_maze_seeds_continues_a_killed_run_from_its_checkpoint(tmp_store):
     """``make point-maze-seeds`` run again after a run of it was killed: that run continues
     from its last checkpoint, in the same MLflow run, and the seeds not started start fresh."""

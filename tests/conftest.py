@@ -1,14 +1,19 @@
 """What the tests share: the repository's paths and the smoke config, a working folder that no
 store, cluster or sweep from the environment reaches into, an MLflow client of a folder's
 store, a folder whose store is made already, Ray's temporary folder kept to each test process,
-and the rule for tests that need offscreen OpenGL."""
+the rule for tests that need offscreen OpenGL, a time limit per test (the ``time_limit``
+marker), a Ray run's actors killed after each test, and the comparison of a resumed run with
+the straight run of its seed."""
 
 from __future__ import annotations
 
+import faulthandler
 import os
 import shutil
+import signal
 import sys
 import tempfile
+import threading
 from pathlib import Path
 
 import pytest
@@ -45,6 +50,46 @@ os.environ.setdefault("QDRAY_LEARNER_BACKEND", "eager")
 #: other (6x slower).
 os.environ.setdefault("QDRAY_TORCH_THREADS", "1")
 RAY_TMPDIR.mkdir(exist_ok=True)
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers",
+        "time_limit(seconds): the test fails once it has run that long (its call and its "
+        "function-scoped fixtures), where it hangs, and the tests after it run",
+    )
+
+
+class TimeLimitExceeded(SystemExit):
+    """A test ran past its ``time_limit``. A SystemExit, since that (and KeyboardInterrupt,
+    which would stop the whole session) is what interrupts a blocked ``ray.get``: Ray drops any
+    other exception that a signal handler raises during it. Ray raises its own SystemExit in its
+    place (code 1): the line on standard error says which test and where it was."""
+
+
+@pytest.fixture(autouse=True)
+def _time_limit(request):
+    """The ``time_limit`` marker, by SIGALRM (in the main thread, where pytest and
+    pytest-xdist's workers run the tests)."""
+    marker = request.node.get_closest_marker("time_limit")
+    if marker is None or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    seconds = int(marker.args[0])
+    said = f"{request.node.nodeid} ran past its time limit of {seconds} s"
+
+    def expire(signum, frame):
+        print(f"qdray tests: {said}; it was here:", file=sys.stderr, flush=True)
+        faulthandler.dump_traceback(file=sys.stderr, all_threads=False)
+        raise TimeLimitExceeded(said)
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
 
 
 def pytest_sessionfinish(session, exitstatus):
@@ -140,3 +185,64 @@ def tmp_store(tmp_path, _empty_store) -> Path:
 def workdir_with_store(workdir, _empty_store) -> Path:
     """:func:`workdir` with an empty MLflow store in it."""
     return with_store(workdir, _empty_store)
+
+
+@pytest.fixture
+def shut_down_parts():
+    """Every ``RayParts`` made during the test (by the test or by a run it starts), its actors
+    killed when the test ends, passed or failed: a failed assertion leaves no actor holding the
+    module's Ray CPUs, on which the next test would wait for ever. Yields the list of them."""
+    import ray
+
+    from qdray.distributed import RayParts
+
+    made = []
+    init = RayParts.__init__
+
+    def tracked(self, *args, **kwargs):
+        made.append(self)
+        init(self, *args, **kwargs)
+
+    RayParts.__init__ = tracked
+    try:
+        yield made
+    finally:
+        RayParts.__init__ = init
+        for parts in made:
+            actors = [getattr(parts, "learner", None), getattr(parts, "archive", None)]
+            for actor in [*actors, *getattr(parts, "evaluators", [])]:
+                if actor is not None and ray.is_initialized():
+                    ray.kill(actor)
+
+
+#: What differs between two runs of the same seed: the clock and where things were written.
+NOT_COMPARED = {"wall_s", "mlflow_run_id", "mlflow_run_url", "coverage_map", "checkpoint"}
+
+
+def metric_histories(folder: Path, run_id: str) -> dict[str, list[tuple[int, float]]]:
+    """Each metric of MLflow run ``run_id`` in ``folder``'s store: its (step, value) points."""
+    client = mlflow_client(folder)
+    keys = client.get_run(run_id).data.metrics
+    return {
+        k: sorted((m.step, m.value) for m in client.get_metric_history(run_id, k)) for k in keys
+    }
+
+
+def assert_same_run(straight: tuple[Path, dict], other: tuple[Path, dict]) -> None:
+    """Run ``other`` (its folder and its ``--summary``), stopped and resumed, ended where the
+    ``straight`` run of the same seed and config ended: the same summary but for
+    :data:`NOT_COMPARED`, the same metrics logged at the same steps, each step once, with the
+    same values (but the clock's)."""
+    (a_dir, a), (b_dir, b) = straight, other
+    assert {k: v for k, v in b.items() if k not in NOT_COMPARED} == {
+        k: v for k, v in a.items() if k not in NOT_COMPARED
+    }
+    ha = metric_histories(a_dir, a["mlflow_run_id"])
+    hb = metric_histories(b_dir, b["mlflow_run_id"])
+    assert sorted(hb) == sorted(ha)  # the same metrics
+    for key, points in hb.items():
+        steps = [s for s, _ in points]
+        assert len(steps) == len(set(steps)), f"{key}: a step logged twice"
+        assert steps == [s for s, _ in ha[key]], key
+        if not key.startswith(("time/", "summary/wall_s")):
+            assert [v for _, v in points] == pytest.approx([v for _, v in ha[key]]), key

@@ -1,22 +1,29 @@
-"""QD-RL on Ray: one cluster for the module, the same run as in one process, resources that fit."""
+"""QD-RL on Ray: one cluster for the module, the same run as in one process; a policy worker
+killed, before its phase or in the middle of it, changes nothing; a dead archive actor's run
+resumed ends where the straight run ends. (The runtime's arithmetic without Ray:
+tests/distributed_pure_test.py.)"""
+
+import json
+import os
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import ray
-from conftest import SMOKE
+from conftest import SMOKE, assert_same_run, with_store
 
-from qdray.config import ConfigError, load_config
+from qdray.config import load_config
 from qdray.distributed import RayParts
-from qdray.distributed.runtime import (
-    actor_placements,
-    actor_requests,
-    parameter_server_gpus,
-    plan_resources,
-)
 from qdray.loop import QDRL, RunSeeds, train
 
-# Starts a Ray cluster or runs experiments end to end: `make test-fast` skips it.
-pytestmark = pytest.mark.slow
+# Starts a Ray cluster or runs experiments end to end: `make test-fast` skips it. Every test's
+# actors are killed when it ends, passed or failed (they would hold the module's 2 CPUs, and the
+# next test would wait for them for ever), and a test that hangs fails after 10 minutes.
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.time_limit(600),
+    pytest.mark.usefixtures("shut_down_parts"),
+]
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -47,7 +54,6 @@ def test_one_worker_on_ray_computes_what_one_process_computes():
     assert _metrics(ray_reports) == _metrics(local_reports)
     np.testing.assert_array_equal(on_ray.generation_params(), local.generation_params())
     np.testing.assert_array_equal(on_ray.archive.outcomes, local.archive.outcomes)
-    parts.shutdown()
 
 
 def test_two_workers_split_the_generation():
@@ -60,46 +66,6 @@ def test_two_workers_split_the_generation():
     transitions, scored, stats = algo.evaluate(algo.generation)
     lengths = [len(s.lengths) for s in ray.get(scored)]
     assert lengths == [2, 2]
-    parts.shutdown()
-
-
-@pytest.mark.parametrize("cpus, workers", [(2, 1), (2, 3), (1, 1), (16, 8)])
-def test_resources_fit_the_cluster(cpus, workers):
-    plan = plan_resources(cpus, workers)
-    total = plan["parameter_server"] + plan["archive"] + workers * plan["worker"]
-    assert total <= cpus + 1e-9
-    assert min(plan.values()) > 0
-
-
-def test_the_parameter_server_asks_for_a_gpu_when_there_is_one():
-    assert parameter_server_gpus("auto", 0.0) == 0.0
-    assert parameter_server_gpus("auto", 4.0) == 1.0
-    assert parameter_server_gpus("cuda", 1.0) == 1.0
-    assert parameter_server_gpus("cpu", 4.0) == 0.0
-    with pytest.raises(ConfigError, match="has no GPU"):
-        parameter_server_gpus("cuda", 0.0)
-
-
-def test_in_a_member_s_placement_group_each_actor_starts_in_its_own_bundle(monkeypatch):
-    cfg = load_config(SMOKE, ["runtime.workers=3", "runtime.cpus=4.75"])
-    requests = actor_requests(cfg, {"CPU": 16.0})
-    assert requests == [{"CPU": 1.0}, {"CPU": 0.25}, *[{"CPU": 1.0}] * 3]
-    assert actor_requests(cfg, {"CPU": 16.0, "GPU": 2.0})[0] == {"CPU": 1.0, "GPU": 1.0}
-
-    class Group:  # what ray.util.get_current_placement_group returns in a sweep's trial
-        bundle_specs = [{"CPU": 0.25}, *requests]
-
-    group = Group()
-    monkeypatch.setattr("ray.util.get_current_placement_group", lambda: group)
-    placed = [p["scheduling_strategy"] for p in actor_placements(requests)]
-    assert [s.placement_group for s in placed] == [group] * 5
-    assert [s.placement_group_bundle_index for s in placed] == [1, 2, 3, 4, 5]
-    # A group of another shape: Ray puts each actor in any bundle with room.
-    group.bundle_specs = [{"CPU": 0.25}, {"CPU": 4.75}]
-    assert actor_placements(requests) == [{}] * 5
-    # No group: the workers spread over the nodes.
-    monkeypatch.setattr("ray.util.get_current_placement_group", lambda: None)
-    assert actor_placements(requests) == [{}, {}, *[{"scheduling_strategy": "SPREAD"}] * 3]
 
 
 def test_the_rollout_scaling_benchmark_times_both_worker_counts():
@@ -112,47 +78,119 @@ def test_the_rollout_scaling_benchmark_times_both_worker_counts():
     assert ray.is_initialized()  # it used the module's cluster and left it running
 
 
-def _kill_mid_iteration(cfg, kill_at: int):
+#: The run whose policy worker 0 is killed in iteration 2, and that run without the kill.
+KILL_CFG = ["qdrl.max_env_steps=6000", "runtime.workers=2"]
+
+
+@pytest.fixture(scope="module")
+def straight_run():
+    """:data:`KILL_CFG`'s run on Ray, no worker killed: its metrics, its last generation's
+    parameters, its archive's outcomes, its env steps and its workers' random states."""
+    cfg = load_config(SMOKE, KILL_CFG)
+    parts = RayParts(cfg, RunSeeds(cfg.seed))
+    try:
+        algo, reports = _run(cfg, parts)
+        return SimpleNamespace(
+            metrics=_metrics(reports),
+            params=algo.generation_params(),
+            outcomes=algo.archive.outcomes,
+            env_steps=algo.env_steps,
+            worker_states=parts.get(parts.state_dict()["evaluators"]),
+        )
+    finally:
+        parts.shutdown()  # the module's 2 CPUs hold one run's actors at a time
+
+
+def _train_watching_restarts(cfg, kill_at: int | None = None):
     """Trains ``cfg`` on Ray; in iteration ``kill_at``, between the update and the evaluation,
     policy worker 0 is killed: its episodes of that phase run on the restarted worker. Returns
     the run, its reports, the parts and the workers found restarted after each phase."""
     parts = RayParts(cfg, RunSeeds(cfg.seed))
     algo = QDRL(cfg, parts)
     reports, restarted = [], []
-    try:
-        train(algo, 1, reports.append)  # the initial episodes
-        while algo.env_steps < cfg.qdrl.max_env_steps:
-            algo.iteration += 1
-            generation, losses = algo.update(algo.select())
-            if algo.iteration == kill_at:
-                ray.kill(parts.evaluators[0], no_restart=False)
-            transitions, scored, stats = algo.evaluate(generation)
-            statuses, stats = algo.store(generation, transitions, scored, stats)
-            reports.append(algo.report(statuses, stats, losses, 0.0))
-            restarted.append(parts.restarts())
-    except BaseException:
-        parts.shutdown()  # its actors would hold the module's CPUs
-        raise
+    train(algo, 1, reports.append)  # the initial episodes
+    while algo.env_steps < cfg.qdrl.max_env_steps:
+        algo.iteration += 1
+        generation, losses = algo.update(algo.select())
+        if algo.iteration == kill_at:
+            ray.kill(parts.evaluators[0], no_restart=False)
+        transitions, scored, stats = algo.evaluate(generation)
+        statuses, stats = algo.store(generation, transitions, scored, stats)
+        reports.append(algo.report(statuses, stats, losses, 0.0))
+        restarted.append(parts.restarts())
     return algo, reports, parts, restarted
 
 
-def test_a_killed_policy_worker_changes_no_result_and_loses_no_episode():
-    cfg = load_config(SMOKE, ["qdrl.max_env_steps=6000", "runtime.workers=2"])
-    straight_parts = RayParts(cfg, RunSeeds(cfg.seed))
-    straight, straight_reports = _run(cfg, straight_parts)
-    straight_params, straight_outcomes = straight.generation_params(), straight.archive.outcomes
-    straight_states = straight_parts.get(straight_parts.state_dict()["evaluators"])
-    straight_parts.shutdown()  # the module's 2 CPUs hold one run's actors at a time
-    killed, killed_reports, parts, restarted = _kill_mid_iteration(cfg, kill_at=2)
-    assert restarted[1] == [0] and parts.worker_restarts == 1  # found in its phase, once
-    assert _metrics(killed_reports) == _metrics(straight_reports)
-    np.testing.assert_array_equal(killed.generation_params(), straight_params)
-    np.testing.assert_array_equal(killed.archive.outcomes, straight_outcomes)
+def _assert_the_straight_run(straight, killed, reports, parts):
+    """The killed run computed what the straight run computed, and played each episode once."""
+    assert _metrics(reports) == straight.metrics
+    np.testing.assert_array_equal(killed.generation_params(), straight.params)
+    np.testing.assert_array_equal(killed.archive.outcomes, straight.outcomes)
     buffer_size = ray.get(parts.learner.add.remote())  # adding nothing returns the size
     assert buffer_size == killed.env_steps == straight.env_steps  # nothing lost or doubled
     # A checkpoint taken after the restart holds the worker's state, not its seed's.
-    assert parts.get(parts.state_dict()["evaluators"]) == straight_states
-    parts.shutdown()
+    assert parts.get(parts.state_dict()["evaluators"]) == straight.worker_states
+
+
+def test_a_killed_policy_worker_changes_no_result_and_loses_no_episode(straight_run):
+    cfg = load_config(SMOKE, KILL_CFG)
+    killed, reports, parts, restarted = _train_watching_restarts(cfg, kill_at=2)
+    assert restarted[1] == [0] and parts.worker_restarts == 1  # found in its phase, once
+    _assert_the_straight_run(straight_run, killed, reports, parts)
+
+
+def _worker_that_dies_in_its_phase(phase: int, seed: np.random.SeedSequence, marker: str):
+    """A policy worker class whose incarnation with rollout seed ``seed`` kills its own process
+    (SIGKILL) in its ``phase``-th phase (1: the initial episodes), after playing that phase's
+    episodes and before returning them: the task is running when the worker dies. Once: the
+    worker that creates ``marker`` (holding its process id) dies; the restarted worker plays
+    the phase again and lives. Defined here, it travels to the workers by value."""
+    import signal
+
+    from qdray.distributed.runtime import _PolicyWorker
+
+    doomed_seed = (seed.entropy, seed.spawn_key)
+
+    class DiesInItsPhase(_PolicyWorker):
+        def __init__(self, cfg, num_envs, seed):
+            super().__init__(cfg, num_envs, seed)
+            self._doomed = (seed.entropy, seed.spawn_key) == doomed_seed
+            self._phases = 0
+
+        def evaluate(self, params, start, stop):
+            played = super().evaluate(params, start, stop)
+            self._phases += 1
+            if self._doomed and self._phases == phase:
+                try:
+                    fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+                except FileExistsError:  # an incarnation of this worker died here already
+                    return played
+                os.write(fd, str(os.getpid()).encode())
+                os.close(fd)
+                os.kill(os.getpid(), signal.SIGKILL)
+            return played
+
+    return ray.remote(DiesInItsPhase)
+
+
+def test_a_policy_worker_killed_in_the_middle_of_its_phase_changes_no_result(
+    straight_run, tmp_path, monkeypatch
+):
+    import qdray.distributed.runtime as runtime
+
+    cfg = load_config(SMOKE, KILL_CFG)
+    marker = tmp_path / "killed"
+    worker_0 = RunSeeds(cfg.seed).rollout(2)[0]
+    # Worker 0 dies in iteration 2's phase (its third: the initial episodes, iterations 1, 2).
+    monkeypatch.setattr(
+        runtime, "PolicyWorker", _worker_that_dies_in_its_phase(3, worker_0, str(marker))
+    )
+    killed, reports, parts, restarted = _train_watching_restarts(cfg)
+    assert marker.is_file(), "worker 0 never reached its third phase"
+    # Iteration 2's episodes of worker 0 came from another process than the one killed.
+    assert restarted[1] == [0] and parts.worker_restarts == 1
+    assert parts._where[0][1] != int(marker.read_text())
+    _assert_the_straight_run(straight_run, killed, reports, parts)
 
 
 def test_a_worker_past_its_restarts_ends_the_run_naming_it():
@@ -162,7 +200,7 @@ def test_a_worker_past_its_restarts_ends_the_run_naming_it():
         SMOKE, ["qdrl.max_env_steps=4000", "runtime.workers=2", "runtime.max_worker_restarts=0"]
     )
     with pytest.raises(PartDied, match=r"^policy worker 0 died and has no restart left") as err:
-        _kill_mid_iteration(cfg, kill_at=1)
+        _train_watching_restarts(cfg, kill_at=1)
     assert "runtime.max_worker_restarts = 0" in str(err.value) and "\n" not in str(err.value)
 
 
@@ -223,14 +261,23 @@ def test_a_dead_parameter_server_ends_the_run_with_a_clear_error(tmp_path, monke
 
 
 @pytest.mark.usefixtures("tmp_store")
-def test_a_dead_archive_actor_ends_the_run_with_the_resume_command(tmp_path, monkeypatch, capsys):
+def test_a_dead_archive_actor_s_run_resumes_to_the_straight_run(
+    tmp_path, _empty_store, monkeypatch, capsys
+):
     import re
 
     import qdray.distributed.runtime as runtime
     from qdray.cli import main
 
-    monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    run = ["run", str(SMOKE), "--quiet", "--set", "checkpoint.every=2", "--summary", "s.json"]
+    straight_dir = tmp_path / "straight"
+    straight_dir.mkdir()
+    monkeypatch.chdir(with_store(straight_dir, _empty_store))
+    assert main(run) == 0
+    capsys.readouterr()
+
+    monkeypatch.chdir(tmp_path)
     select = runtime.RayParts.select
     calls = []
 
@@ -240,9 +287,9 @@ def test_a_dead_archive_actor_ends_the_run_with_the_resume_command(tmp_path, mon
             ray.kill(self.archive, no_restart=True)
         return select(self, n)
 
-    monkeypatch.setattr(runtime.RayParts, "select", doomed)
-    run = ["run", str(SMOKE), "--quiet", "--set", "checkpoint.every=2", "--summary", "s.json"]
-    assert main(run) == 1
+    with monkeypatch.context() as patch:
+        patch.setattr(runtime.RayParts, "select", doomed)
+        assert main(run) == 1
     (line,) = _qdray_lines(capsys.readouterr().err)
     found = re.fullmatch(
         r"qdray: error: the archive actor died; resume from its last checkpoint: "
@@ -250,6 +297,8 @@ def test_a_dead_archive_actor_ends_the_run_with_the_resume_command(tmp_path, mon
         line,
     )
     assert found, line
-    monkeypatch.undo()
-    monkeypatch.chdir(tmp_path)
     assert main(["resume", found.group(1), "--quiet", "--summary", "r.json"]) == 0
+    straight = json.loads((straight_dir / "s.json").read_text())
+    resumed = json.loads((tmp_path / "r.json").read_text())
+    # The same summary, the same metrics at the same steps (iteration 3 logged once).
+    assert_same_run((straight_dir, straight), (tmp_path, resumed))
