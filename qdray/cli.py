@@ -294,7 +294,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     elif args.what == "es":
         from qdray.bench.es import bench_es
 
-        result = bench_es(repeats=args.repeats or 3)
+        result = bench_es(repeats=args.repeats or 3, ray_pairs=args.pairs)
     elif args.what == "rollout":
         from qdray.bench.rollout import bench_rollout
 
@@ -447,6 +447,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="run length of `bench ray` (default 40,000) and `bench nodes` (36,000)",
     )
     bench.add_argument("--actors", type=int, default=20, help="ANT-MAZE generation size")
+    bench.add_argument(
+        "--pairs",
+        type=int,
+        default=None,
+        help="`bench es`: mirrored pairs an iteration in the Ray comparison (default the "
+        "POINT-MAZE config's 500)",
+    )
     bench.add_argument("--horizon", type=int, default=3000, help="ANT-MAZE episode length")
     bench.add_argument(
         "--repeats",

@@ -9,6 +9,8 @@
   (two cores), the two interleaved repeat by repeat. ``ray_overhead`` is
   ``2 x ray seconds / process seconds``: 1.0 when the two workers split the work perfectly;
   ``throughput_steps_per_s`` is the Ray run's env steps per second over the machine's two cores;
+  ``rollout_steps_per_s_*`` the rollout phase's alone (the perturbations' episodes, without the
+  mean's evaluation episodes and the driver's gradient);
 - ``ant_maze``: env steps per CPU second of an ES worker's ANT-MAZE chunk against raw MuJoCo
   stepping of the same model (:func:`qdray.bench.rollout._raw_seconds`), on one core.
 
@@ -56,12 +58,17 @@ def _point_maze_chunks(batch_pairs: int, chunks: int, repeats: int) -> float:
     return best
 
 
-def _iterations_seconds(algo, iterations: int) -> tuple[float, int]:
+def _iterations_seconds(algo, iterations: int) -> tuple[float, int, float, float]:
+    """Wall seconds of ``iterations`` iterations, their env steps, and the rollout phase's
+    seconds and env steps (the perturbations' episodes alone)."""
     steps0 = algo.env_steps
+    rollout_s = rollout_steps = 0.0
     t0 = time.perf_counter()
     for _ in range(iterations):
-        algo.step()
-    return time.perf_counter() - t0, algo.env_steps - steps0
+        m = algo.step()
+        rollout_s += m["time/rollout_s"]
+        rollout_steps += m["es/perturbed_steps"]
+    return time.perf_counter() - t0, algo.env_steps - steps0, rollout_s, rollout_steps
 
 
 def bench_es(
@@ -69,10 +76,12 @@ def bench_es(
     iterations: int = 5,
     repeats: int = 3,
     ant_horizon: int = 300,
+    ray_pairs: int | None = None,
 ) -> dict[str, Any]:
     """See the module docstring. ``iterations`` ES iterations per repeat of the Ray comparison
     (POINT-MAZE's config, 500 pairs in chunks of 250); ``ant_horizon`` the ANT-MAZE episode
-    length timed (the full 3000 only takes longer)."""
+    length timed (the full 3000 only takes longer); ``ray_pairs`` the pairs of an iteration in the
+    Ray comparison (default the config's 500), in two chunks."""
     import ray
 
     from qdray.bench.rollout import _raw_seconds
@@ -91,25 +100,34 @@ def bench_es(
             )
         ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
         try:
-            local_cfg = _cfg("point_maze", "ns-es")
-            ray_cfg = _cfg("point_maze", "ns-es", "runtime.backend=ray", "runtime.workers=2")
+            sizes = [] if ray_pairs is None else [f"es.pairs={ray_pairs}"]
+            if ray_pairs is not None:
+                sizes.append(f"es.batch_pairs={ray_pairs // 2}")
+            local_cfg = _cfg("point_maze", "ns-es", *sizes)
+            ray_cfg = _cfg(
+                "point_maze", "ns-es", "runtime.backend=ray", "runtime.workers=2", *sizes
+            )
             parts = ESRayParts(ray_cfg)
             here, there = ESRun(local_cfg), ESRun(ray_cfg, parts)
             here.start()
             there.start()
             local_s, ray_s, local_steps, ray_steps = [], [], 0, 0
+            local_rollout, ray_rollout = [], []
             for _ in range(repeats):
-                s, n = _iterations_seconds(here, iterations)
+                s, n, rs, rn = _iterations_seconds(here, iterations)
                 local_s.append(s)
+                local_rollout.append(rn / rs)
                 local_steps = n
-                s, n = _iterations_seconds(there, iterations)
+                s, n, rs, rn = _iterations_seconds(there, iterations)
                 ray_s.append(s)
+                ray_rollout.append(rn / rs)
                 ray_steps = n
             parts.shutdown()
         finally:
             ray.shutdown()
         out["ray"] = {
             "iterations": iterations,
+            "pairs": local_cfg.es.pairs,
             "env_steps": ray_steps,
             "process_s_all": local_s,
             "ray_two_workers_s_all": ray_s,
@@ -118,6 +136,10 @@ def bench_es(
             "speedup": min(local_s) / min(ray_s),
             "throughput_steps_per_s": ray_steps / min(ray_s),
             "process_steps_per_s": local_steps / min(local_s),
+            # The rollout phase alone: the perturbations' episodes per second of that phase.
+            "rollout_steps_per_s_process_all": local_rollout,
+            "rollout_steps_per_s_ray_two_workers_all": ray_rollout,
+            "rollout_speedup": max(ray_rollout) / max(local_rollout),
         }
         cfg = _cfg("ant_maze", "es", f"env.max_episode_steps={ant_horizon}", "runtime.workers=1")
         ev = ESEvaluator(cfg)

@@ -339,6 +339,7 @@ class ESRun:
             "es/mean_fitness": mean_fit,
             "es/best_mean_fitness": self.best_fitness,
             "es/gradient_norm": float(np.linalg.norm(g)),
+            "es/perturbed_steps": float(flat.lengths.sum()),
             "es/theta_norm": float(np.linalg.norm(theta)),
             "es/member": float(i),
             "goal/episodes_in_goal": float(flat.reached_goal.sum() + played.reached_goal.sum()),
