@@ -287,3 +287,11 @@ def test_an_ant_maze_es_run_goes_through_the_same_path(variant, tmp_path):
     assert np.isfinite(summary["best_score"]) and -70 < summary["best_score"] < -50
     assert summary["archive_size"] >= 1
     assert (tmp_path / "out" / "archive.csv").exists()
+
+
+def test_me_es_explore_exploit_alternates_blocks_starting_with_exploit():
+    algo = ESRun(_cfg("me-es-explore-exploit", "es.cell_generations=2"))
+    modes = []
+    train_es(algo, 10**12, lambda r: modes.append(algo.explore) or r.iteration >= 6)
+    # The initial evaluation's report, then blocks of two generations: exploit, explore, exploit.
+    assert modes[1:] == [False, False, True, True, False, False]

@@ -124,7 +124,9 @@ class ESRun:
         # ME-ES: the cell being followed, the generations left in its block, and the mode.
         self.cell: int | None = None
         self.block_left = 0
-        self.explore = self.variant == ME_ES_EXPLORE
+        # Explore-exploit flips the mode before each new cell, from True: its first block
+        # exploits, as in the ME-ES code.
+        self.explore = self.variant in (ME_ES_EXPLORE, ME_ES_EXPLORE_EXPLOIT)
         self.cell_launch_best: dict[int, float] = {}
         self.cell_order: list[int] = []
         # The novelty archive: the mean outcome of every evaluated mean, with its numbers.
@@ -253,7 +255,7 @@ class ESRun:
         if self.variant in ME_ES_VARIANTS:
             if self.block_left == 0:
                 if self.variant == ME_ES_EXPLORE_EXPLOIT:
-                    self.explore = not self.explore  # starts with exploit, as the ME-ES code
+                    self.explore = not self.explore
                 cells = self.cell_order
                 if self.explore:
                     outcomes = np.stack([self.grid.elites[c]["outcome"] for c in cells])
