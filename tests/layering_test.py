@@ -24,16 +24,29 @@ CORE = (
     "step",
     "td3",
 )
-ABOVE_CORE = ("loop", "distributed", "experiment", "sweep", "cli", "tracking", "analysis", "bench")
+ABOVE_CORE = (
+    "loop",
+    "es",
+    "distributed",
+    "experiment",
+    "sweep",
+    "cli",
+    "tracking",
+    "analysis",
+    "bench",
+)
 #: What each part of the package may not import.
 FORBIDDEN = {
     **{name: ABOVE_CORE for name in CORE},
-    "loop": ("distributed", "experiment", "sweep", "cli", "tracking", "analysis", "bench"),
-    "distributed": ("experiment", "sweep", "cli", "tracking", "analysis", "bench"),
-    "tracking": ("loop", "distributed", "experiment", "sweep", "cli", "analysis", "bench"),
+    "loop": ("es", "distributed", "experiment", "sweep", "cli", "tracking", "analysis", "bench"),
+    # The ES family sits beside the loop (it reuses its report and counters); its Ray workers
+    # are its own (qdray.es.distributed), so it needs none of QD-TD3's actors.
+    "es": ("distributed", "experiment", "sweep", "cli", "tracking", "analysis", "bench"),
+    "distributed": ("es", "experiment", "sweep", "cli", "tracking", "analysis", "bench"),
+    "tracking": ("loop", "es", "distributed", "experiment", "sweep", "cli", "analysis", "bench"),
     "experiment": ("sweep", "cli", "analysis", "bench"),
     "sweep": ("cli", "analysis", "bench"),
-    "analysis": ("loop", "distributed", "experiment", "sweep", "cli", "bench"),
+    "analysis": ("loop", "es", "distributed", "experiment", "sweep", "cli", "bench"),
     "bench": ("experiment", "sweep", "cli", "analysis"),
     "cli": (),  # the top: it may import any part
 }
@@ -92,7 +105,11 @@ def test_imports_go_one_way(path):
 
 @pytest.mark.parametrize(
     "path",
-    [p for p in MODULES if _part(p) in (*CORE, "loop")],
+    [
+        p
+        for p in MODULES
+        if _part(p) in (*CORE, "loop") or (_part(p) == "es" and p.name != "distributed.py")
+    ],
     ids=lambda p: str(p.relative_to(PACKAGE)),
 )
 def test_the_core_and_the_loop_need_no_cluster_or_store(path):
