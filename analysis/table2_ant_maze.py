@@ -31,7 +31,8 @@
 # to MLflow.
 #
 # Parameters, from the environment: `QDRAY_SWEEP` (a sweep id) or else `QDRAY_EXPERIMENT`
-# (default `qdray-ant-maze,qdray-ant-maze-one-machine`, the ones that exist);
+# (default `qdray-ant-maze,qdray-ant-maze-one-machine,qdray-ant-maze-es`, the ones that exist;
+# the last holds the ES family's ANT-MAZE runs, shown beside the ME-ES paper's rows);
 # `MLFLOW_TRACKING_URI` (default the `mlflow.db` of the working folder or the nearest one above
 # it, as `qdray run` writes it); `QDRAY_ANALYSIS_OUT` (default `analysis/output/`). Writes
 # `table2.md`, `table2.csv`, `table2_seed_sets.md`, `table2_seed_sets.csv`, `figure3b.png`,
@@ -42,7 +43,9 @@ from IPython.display import Image, display
 
 from qdray import analysis as qa
 
-source = qa.source_from_env(default_experiment=["qdray-ant-maze", "qdray-ant-maze-one-machine"])
+source = qa.source_from_env(
+    default_experiment=["qdray-ant-maze", "qdray-ant-maze-one-machine", "qdray-ant-maze-es"]
+)
 uri = qa.default_tracking_uri()
 out = qa.output_dir()
 print(f"runs of {qa.describe_source(**source)} in {uri}; outputs in {out}")
