@@ -8,7 +8,7 @@ import pytest
 from conftest import SMOKE, mlflow_client, no_offscreen_gl
 
 from qdray.cli import closing_lines, main, preset_line
-from qdray.config import PRESETS, load_config
+from qdray.config import ES_VARIANTS, PRESETS, load_config
 
 
 @pytest.mark.slow  # an embedded Ray
@@ -164,16 +164,23 @@ def test_presets_lists_each_preset_with_its_reasons(capsys):
     assert main(["presets"]) == 0
     out = capsys.readouterr().out
     blocks = {b.split(":", 1)[0]: b for b in out.split("\n") if b and not b.startswith(" ")}
-    assert set(blocks) == {"paper", "qdray", "qdray-fast", "qdray-ant"}
+    es_head = next(b for b in blocks if b.startswith("the ES family"))
+    assert set(blocks) == {"paper", "qdray", "qdray-fast", "qdray-ant", es_head}
     fast = out[out.index("qdray-fast:") : out.index("qdray-ant:")].splitlines()
     # A preset that holds another whole names it and lists only its own keys.
     assert fast[0] == "qdray-fast: the qdray preset and"
     assert [line.split()[0] for line in fast[1:]] == ["qdrl.gradient_steps_ratio"]
     qdray = out[out.index("qdray:") : out.index("qdray-fast:")].splitlines()
     assert len(qdray) == 1 + 6 and "rollout.action_noise = 0.7" in qdray[1]
-    ant = out[out.index("qdray-ant:") :].splitlines()
+    ant = out[out.index("qdray-ant:") : out.index("the ES family")].splitlines()
     assert ant[0].startswith("qdray-ant: experiments/ant_maze/qdray-ant-*.toml, the paper's")
     assert [line.split()[0] for line in ant[1:]] == list(PRESETS["qdray-ant"])
+    # The ES family: one line per variant, naming its config on each maze (files that exist).
+    es = out[out.index("the ES family") :].splitlines()[1:]
+    assert [line.split()[0] for line in es] == list(ES_VARIANTS)
+    for line in es:
+        for path in line.split(None, 1)[1].split(", "):
+            assert (SMOKE.parents[2] / path).is_file(), path
 
 
 QD_TD3 = SMOKE.parent / "qd-td3.toml"

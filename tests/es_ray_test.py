@@ -15,7 +15,7 @@ from conftest import BIN, ROOT, mlflow_client, scrubbed_environ
 from qdray.config import load_config
 from qdray.es.algorithms import ESRun, train_es
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+pytestmark = [pytest.mark.slow, pytest.mark.time_limit(600)]
 
 
 @pytest.fixture(scope="module")
