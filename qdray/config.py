@@ -688,7 +688,8 @@ def _validate_es(cfg: ExperimentConfig) -> None:
     _check_positive("runtime.max_worker_restarts", cfg.runtime.max_worker_restarts, strict=False)
     _check_positive("checkpoint.every", cfg.checkpoint.every, strict=False)
     _check_positive("tracking.flush_every_s", cfg.tracking.flush_every_s)
-    if not 1 <= cfg.runtime.workers <= e.pairs // e.batch_pairs:
+    # The workers share an iteration's chunks on Ray; in process one evaluator plays them all.
+    if cfg.runtime.backend == "ray" and not 1 <= cfg.runtime.workers <= e.pairs // e.batch_pairs:
         raise ConfigError(
             f"runtime.workers: must be in 1..es.pairs / es.batch_pairs "
             f"({e.pairs // e.batch_pairs} chunks), got {cfg.runtime.workers}"

@@ -248,7 +248,8 @@ def test_bad_es_settings_are_refused_naming_the_key():
     with pytest.raises(ConfigError, match="es.fitness"):
         _cfg("es", "es.fitness=best")
     with pytest.raises(ConfigError, match="runtime.workers"):
-        _cfg("es", "runtime.workers=3")  # 40 pairs in chunks of 20: 2 chunks
+        _cfg("es", "runtime.workers=3", "runtime.backend=ray")  # 40 pairs in chunks of 20
+    assert _cfg("es", "runtime.workers=3").runtime.workers == 3  # in process: one evaluator
     with pytest.raises(ConfigError, match="es.sigma"):
         _cfg("es", "es.sigma=0")
 
