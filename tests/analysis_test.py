@@ -583,11 +583,16 @@ def test_table2_point_maze_counts_ratios_and_bounds_by_hand():
         _es_row("qd-td3", 0, 50.0, -0.05, 1000.0),
         _es_row("qd-td3", 1, 150.0, -0.05, 1000.0),
         _es_row("qd-td3", 100, 200.0, -0.05, 1000.0),
+        _es_row("qd-td3", 101, nan, -0.5, 1000.0),
         # NS-ES: tuning seeds both at the goal (mean 1500: 15x); a confirmation seed that never
         # got there counts its budget, 10,000: a lower bound of 10,000 / 200 = 50x.
         _es_row("ns-es", 0, 1000.0, -0.05, 10_000.0),
         _es_row("ns-es", 1, 2000.0, -0.05, 10_000.0),
         _es_row("ns-es", 100, nan, -0.6, 10_000.0),
+        # ME-ES explore: one tuning seed never at the goal: (3,000 + 10,000) / 2 over QD-TD3's
+        # complete 100, a lower bound.
+        _es_row("me-es-explore", 0, 3000.0, -0.05, 10_000.0),
+        _es_row("me-es-explore", 1, nan, -0.6, 10_000.0),
         # An older ns-es run of seed 0 is left out for the latest one.
         _es_row("ns-es", 0, 1.0, 0.0, 10.0, start=-5),
         # A seed outside the sets is left out with a note.
@@ -597,8 +602,12 @@ def test_table2_point_maze_counts_ratios_and_bounds_by_hand():
     shown = table.display.set_index(["Algorithm", "Measure"])
     tuning, confirmation = "tuning seeds 0, 1, 2", "confirmation seeds 100, 101, 102"
     assert shown.loc[("NS-ES", "ratio to QD-TD3"), tuning] == "15"
-    assert shown.loc[("NS-ES", "ratio to QD-TD3"), confirmation] == "≥ 50"
+    # QD-TD3's confirmation mean counts seed 101's budget: (200 + 1000) / 2 = 600, a lower bound
+    # of its own, and NS-ES's 10,000 is one too: no order can be said.
+    assert shown.loc[("NS-ES", "ratio to QD-TD3"), confirmation] == "? 16.7"
+    assert shown.loc[("QD-TD3", "ratio to QD-TD3"), confirmation] == "1"
     assert shown.loc[("QD-TD3", "ratio to QD-TD3"), tuning] == "1"
+    assert shown.loc[("ME-ES-EXPLORE", "ratio to QD-TD3"), tuning] == "≥ 65"
     assert shown.loc[("NS-ES", "steps to the goal"), tuning] == "2/2: 1e3, 2e3"
     assert shown.loc[("NS-ES", "steps to the goal"), confirmation].startswith("0/1: never")
     assert shown.loc[("NS-ES", "sampled steps"), tuning] == "1e4"

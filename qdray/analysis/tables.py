@@ -541,6 +541,8 @@ def table2_point_maze(
             bound = "" if complete and qd_complete else "≥ " if qd_complete else "≤ "
             if not complete and not qd_complete:
                 bound = "? "  # both bounded: no order can be said
+            if (variant, setting) == qd:
+                bound = ""  # QD-TD3's own row: 1 by definition
             measures["ratio to QD-TD3"][col] = (
                 DASH if math.isnan(ratio) else f"{bound}{_ratio(ratio)}".strip()
             )
