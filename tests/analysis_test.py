@@ -573,6 +573,7 @@ def _es_row(variant, seed, goal, score, steps, start=0):
         "summary/best_score": score,
         "summary/goal_reached_at": goal,
         "summary/env_steps": steps,
+        "summary/archive_coverage": 0.25,
     }
 
 
@@ -611,6 +612,7 @@ def test_table2_point_maze_counts_ratios_and_bounds_by_hand():
     assert shown.loc[("NS-ES", "steps to the goal"), tuning] == "2/2: 1e3, 2e3"
     assert shown.loc[("NS-ES", "steps to the goal"), confirmation].startswith("0/1: never")
     assert shown.loc[("NS-ES", "sampled steps"), tuning] == "1e4"
+    assert shown.loc[("NS-ES", "archive coverage"), tuning].startswith("0.25 ± 0.00")
     assert any("outside the sets left out: 7" in n for n in table.notes)
     data = table.data
     kept = data[(data["variant"] == "ns-es") & (data["seed"] == 0)]

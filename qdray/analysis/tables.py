@@ -478,6 +478,9 @@ def table2_point_maze(
     - steps to the goal: how many seeds had a policy end an episode in the goal, and the env step
       at which each first did (``summary/goal_reached_at``: for QD-TD3 an archive episode, for
       the ES family any evaluated policy, a perturbation or the mean);
+    - archive coverage: the share of a 10 x 10 grid over the arena that the final archive's
+      outcomes reach (``summary/archive_coverage``; ME-ES's grid elites, the other ES variants'
+      evaluated means);
     - ratio to QD-TD3: the mean over the set of the steps to the goal, over QD-TD3's (the first
       QD-TD3 setting). A seed that never reached the goal counts its whole budget, so the ratio is
       a lower bound, written ``≥``, when one of the variant's seeds did not get there, and an
@@ -535,6 +538,8 @@ def table2_point_maze(
             measures["sampled steps"][col] = _steps(float(_metric(r, "summary/env_steps").mean()))
             reached, _ = goal_steps(r)
             measures["steps to the goal"][col] = _reached_cell(reached)
+            cover = [float(x) for x in _metric(r, "summary/archive_coverage")]
+            measures["archive coverage"][col] = _cells_of(cover, 2)
             mean, complete = mean_to_goal(r)
             qd_steps, qd_complete = qd_mean.get(k, (math.nan, False))
             ratio = _ratio_of(mean, qd_steps)
@@ -597,4 +602,5 @@ MEASURES_POINT_MAZE_TABLE2 = (
     "sampled steps",
     "steps to the goal",
     "ratio to QD-TD3",
+    "archive coverage",
 )
