@@ -538,7 +538,33 @@ class LocalParts:
         return value
 
 
-class QDRL:
+class ScoreMarks:
+    """The paper's score of a run's episodes and the env steps at which it first reached the
+    env's score marks: what QD-TD3's driver (:class:`QDRL`) and the ES family's
+    (``qdray.es.algorithms.ESRun``) share. Needs ``env_info`` and ``score_reached_at``."""
+
+    def scores(self, final_outcomes: np.ndarray) -> np.ndarray | None:
+        """The paper's score of each episode: minus the distance from its final outcome to the
+        goal (Table 2 reports the population's best). None for an environment without a goal."""
+        goal = self.env_info.goal
+        if goal is None:
+            return None
+        return -np.linalg.norm(np.asarray(final_outcomes)[:, :2] - np.asarray(goal[:2]), axis=1)
+
+    def _score_marks(self) -> tuple[float, ...]:
+        """The env's score marks, and its score threshold where that is not one of them."""
+        marks, threshold = self.env_info.score_marks, self.env_info.score_threshold
+        return marks if threshold is None or threshold in marks else (*marks, threshold)
+
+    @property
+    def threshold_reached_at(self) -> int | None:
+        """The env step at which the best score first reached the env's score threshold (Table
+        2's "steps to -10"); None before, and for an env without one."""
+        threshold = self.env_info.score_threshold
+        return None if threshold is None else self.score_reached_at.get(score_mark_key(threshold))
+
+
+class QDRL(ScoreMarks):
     """The driver of QD-RL: the five steps over the three parts (learner, evaluators, archive).
 
     The parts live in this process by default; the Ray runtime passes ``parts`` whose methods
@@ -652,18 +678,6 @@ class QDRL:
                     self.score_reached_at[key] = self.env_steps
         return statuses, stats
 
-    def _score_marks(self) -> tuple[float, ...]:
-        """The env's score marks, and its score threshold where that is not one of them."""
-        marks, threshold = self.env_info.score_marks, self.env_info.score_threshold
-        return marks if threshold is None or threshold in marks else (*marks, threshold)
-
-    @property
-    def threshold_reached_at(self) -> int | None:
-        """The env step at which the best score first reached the env's score threshold (Table
-        2's "steps to -10"); None before, and for an env without one."""
-        threshold = self.env_info.score_threshold
-        return None if threshold is None else self.score_reached_at.get(score_mark_key(threshold))
-
     def report(self, statuses, stats: EpisodeStats, losses, iteration_s: float):
         """Step 5: the iteration's metrics. Phase times are measured where the phases run;
         ``time/overhead_s`` is the rest of the iteration's wall time (transfers, the driver)."""
@@ -692,14 +706,6 @@ class QDRL:
             **times,
         }
         return IterationReport(self.iteration, self.env_steps, self.gradient_steps, metrics)
-
-    def scores(self, final_outcomes: np.ndarray) -> np.ndarray | None:
-        """The paper's score of each episode: minus the distance from its final outcome to the
-        goal (Table 2 reports the population's best). None for an environment without a goal."""
-        goal = self.env_info.goal
-        if goal is None:
-            return None
-        return -np.linalg.norm(np.asarray(final_outcomes)[:, :2] - np.asarray(goal[:2]), axis=1)
 
     def _score_metrics(self) -> dict[str, float]:
         scores = self.last_scores

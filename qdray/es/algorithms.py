@@ -51,7 +51,7 @@ from qdray.es.core import (
     novelty,
 )
 from qdray.es.evaluate import ESEvaluator, Played, chunk_count, pairs_of
-from qdray.loop import IterationReport, score_mark_key
+from qdray.loop import IterationReport, ScoreMarks, score_mark_key
 from qdray.td3 import actor_param_dim, init_actor_params
 
 
@@ -85,7 +85,7 @@ def exploit_choice(rng: np.random.Generator, values: np.ndarray) -> int:
     return int(rng.choice(top2, p=w / w.sum()))
 
 
-class ESRun:
+class ESRun(ScoreMarks):
     """One run of a variant of the ES family.
 
     Args:
@@ -179,22 +179,6 @@ class ESRun:
         if self.es.fitness == "final":
             return self.scores(played.final_outcomes)
         return played.returns
-
-    def scores(self, final_outcomes: np.ndarray) -> np.ndarray | None:
-        """The paper's score: minus the distance from each final outcome to the goal."""
-        goal = self.env_info.goal
-        if goal is None:
-            return None
-        return -np.linalg.norm(np.asarray(final_outcomes)[:, :2] - np.asarray(goal[:2]), axis=1)
-
-    def _score_marks(self) -> tuple[float, ...]:
-        marks, threshold = self.env_info.score_marks, self.env_info.score_threshold
-        return marks if threshold is None or threshold in marks else (*marks, threshold)
-
-    @property
-    def threshold_reached_at(self) -> int | None:
-        threshold = self.env_info.score_threshold
-        return None if threshold is None else self.score_reached_at.get(score_mark_key(threshold))
 
     # --- the iteration ---------------------------------------------------------------------
 
