@@ -226,6 +226,13 @@ class ESConfig:
         "archive, their mean fitness is its performance (30 in the ME-ES code)",
         default=30,
     )
+    overlap_eval: bool = _help(
+        "play the updated mean's evaluation episodes in the same batch as the next iteration's "
+        "perturbations, when the next iteration moves the same mean with no draw before its "
+        "offsets (ES, an NS-family run of one member, an ME-ES block with generations left): "
+        "the same numbers, without a serial 200-step rollout an iteration",
+        default=True,
+    )
     fitness: str = _help(
         "an episode's fitness: 'return' (the sum of its rewards) or 'final' (its last reward: "
         "minus the final distance to the goal, the ME-ES code's ANT-MAZE fitness)",

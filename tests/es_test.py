@@ -213,7 +213,7 @@ def test_every_variant_runs_and_the_same_seed_gives_the_same_run(variant):
     assert not np.array_equal(np.stack(other.members), np.stack(a.members))
 
 
-@pytest.mark.parametrize("variant", ["nsra-es", "me-es-explore-exploit"])
+@pytest.mark.parametrize("variant", ["es", "nsra-es", "me-es-explore-exploit"])
 def test_a_resumed_state_goes_on_as_the_straight_run(variant):
     straight = _run(_cfg(variant, "es.cell_generations=2"), 6)
     first = _run(_cfg(variant, "es.cell_generations=2"), 3)
@@ -235,11 +235,66 @@ def test_chunks_do_not_depend_on_how_they_are_dealt():
     ev = ESEvaluator(cfg)
     theta = np.zeros(ev.dim, np.float32) + 0.01
     offsets = ev.table.sample_offsets(np.random.default_rng(0), ev.dim, cfg.es.pairs)
-    both = ev.perturbed(theta, offsets, 1, [0, 1])
-    alone = ESEvaluator(cfg).perturbed(theta, offsets, 1, [1])
+    both, _ = ev.perturbed(theta, offsets, 1, [0, 1])
+    alone, _ = ESEvaluator(cfg).perturbed(theta, offsets, 1, [1])
     np.testing.assert_array_equal(both[1].returns, alone[0].returns)
     np.testing.assert_array_equal(both[1].final_outcomes, alone[0].final_outcomes)
     assert not np.array_equal(both[0].returns, both[1].returns)
+
+
+@pytest.mark.parametrize("env", ["point_maze", "ant_maze"])
+def test_a_centre_played_with_a_chunk_is_the_centre_played_alone(env):
+    from qdray.es.evaluate import ESEvaluator
+
+    extra = ("td3.actor_hidden=[16,16]", "env.max_episode_steps=30") if env == "ant_maze" else ()
+    cfg = _cfg("es", *extra, env=env)
+    ev = ESEvaluator(cfg)
+    theta = np.full(ev.dim, 0.01, np.float32)
+    mean = theta + 0.05
+    offsets = ev.table.sample_offsets(np.random.default_rng(0), ev.dim, cfg.es.pairs)
+    fused, centre = ev.perturbed(theta, offsets, 3, [0, 1], centre=(mean, 5, 2))
+    chunks, none = ESEvaluator(cfg).perturbed(theta, offsets, 3, [0, 1])
+    alone = ESEvaluator(cfg).centre(mean, 5, 2)
+    assert none is None and len(centre.returns) == 5
+    for f in ("returns", "final_outcomes", "lengths", "reached_goal"):
+        np.testing.assert_array_equal(getattr(centre, f), getattr(alone, f))
+        for a, b in zip(fused, chunks, strict=True):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    # Only chunk 0 carries the centre.
+    _, elsewhere = ev.perturbed(theta, offsets, 3, [1], centre=(mean, 5, 2))
+    assert elsewhere is None
+
+
+@pytest.mark.parametrize("variant", ["es", "me-es-explore-exploit", "ns-es"])
+def test_the_overlapped_evaluation_changes_no_number(variant):
+    """es.overlap_eval plays the mean's evaluation with the next iteration's perturbations; the
+    run is the same as with every evaluation played alone, and fewer evaluations are alone."""
+
+    def run(overlap: bool):
+        cfg = _cfg(variant, "es.cell_generations=3", f"es.overlap_eval={str(overlap).lower()}")
+        algo = ESRun(cfg)
+        alone = []
+        centre = algo.parts.centre
+        algo.parts.centre = lambda *a: alone.append(a) or centre(*a)
+        history = []
+        train_es(algo, 10**12, lambda r: history.append(r.metrics) or r.iteration >= 8)
+        return algo, history, len(alone)
+
+    (on, on_hist, on_alone), (off, off_hist, off_alone) = run(True), run(False)
+    np.testing.assert_array_equal(np.stack(on.members), np.stack(off.members))
+    np.testing.assert_array_equal(on._archive(), off._archive())
+    assert on.env_steps == off.env_steps and on.best_score == off.best_score
+    assert sorted(on.grid.elites) == sorted(off.grid.elites)
+    def numbers(metrics):
+        return {k: v for k, v in metrics.items() if not k.startswith(("time/", "es/overlapped"))}
+
+    for a, b in zip(on_hist, off_hist, strict=True):
+        assert numbers(a) == numbers(b)
+    assert off_alone == len(off.members) + 8
+    if variant == "ns-es":  # three members: the next member is drawn after the evaluation
+        assert on_alone == off_alone
+    else:
+        assert on_alone < off_alone
 
 
 def test_bad_es_settings_are_refused_naming_the_key():

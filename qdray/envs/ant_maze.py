@@ -16,6 +16,8 @@ import gymnasium
 import mujoco
 import numpy as np
 
+from qdray.envs.starts import Starts, draw_starts
+
 ANT_XML = Path(gymnasium.__file__).resolve().parent / "envs" / "mujoco" / "assets" / "ant.xml"
 
 TIMESTEP = 0.005
@@ -352,16 +354,17 @@ class AntMazeVec:
         self._states = np.zeros((num_envs, mujoco.mj_stateSize(self.model, STEP_STATE)))
         self._diff = np.empty((num_envs, 2))
 
-    def reset(self, rng: np.random.Generator) -> np.ndarray:
+    def reset(self, rng: Starts) -> np.ndarray:
         """Draws a start for every episode (`sample_start`).
 
         Args:
-            rng: the generator to draw the starts from.
+            rng: the generator to draw the starts from, or ``(generator, count)`` segments of
+                rows (:func:`qdray.envs.starts.draw_starts`).
 
         Returns:
             Observations, `(num_envs, 29)` float32.
         """
-        qpos, qvel = sample_start(rng, self.num_envs)
+        qpos, qvel = draw_starts(sample_start, rng, self.num_envs)
         for i, state in enumerate(self._states):
             reset_data(self.model, self._data, qpos[i], qvel[i])
             mujoco.mj_getState(self.model, self._data, state, STEP_STATE)

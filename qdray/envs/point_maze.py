@@ -13,6 +13,8 @@ from typing import Any
 import gymnasium
 import numpy as np
 
+from qdray.envs.starts import Starts, draw_starts
+
 GOAL = np.array([-0.5, 0.8])
 GOAL_HALF_SIZE = 0.05
 MAX_EPISODE_STEPS = 200
@@ -279,16 +281,17 @@ class PointMazeVec:
         self.reward_type = reward_type
         self._pos = np.zeros((num_envs, 2))
 
-    def reset(self, rng: np.random.Generator) -> np.ndarray:
+    def reset(self, rng: Starts) -> np.ndarray:
         """Draws a start for every episode.
 
         Args:
-            rng: the generator to draw the starts from.
+            rng: the generator to draw the starts from, or ``(generator, count)`` segments of
+                rows (:func:`qdray.envs.starts.draw_starts`).
 
         Returns:
             Observations, `(num_envs, 2)` float32.
         """
-        self._pos[:] = sample_start(rng, self.num_envs)
+        self._pos[:] = draw_starts(sample_start, rng, self.num_envs)
         return self._pos.astype(np.float32)
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

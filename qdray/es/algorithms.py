@@ -22,11 +22,13 @@ counters, ``archive_table``, ``scores``, ``member_params``, ``state_dict``.
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Callable
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
 from qdray.config import (
     ES_VARIANTS,
@@ -103,6 +105,11 @@ class ESRun(ScoreMarks):
         info = self.env_info
         self.hidden = tuple(cfg.td3.actor_hidden)
         self.dim = actor_param_dim(info.obs_dim, info.action_dim, self.hidden)
+        # The driver's matrix products (the gradient, the novelty) are small. A BLAS pool of
+        # several threads keeps its idle threads spinning for about 0.1 s after each, which on
+        # a machine whose cores all play episodes takes one of them from the workers (measured:
+        # the driver's CPU a 500-pair POINT-MAZE iteration fell from 117 ms to 10-13 ms).
+        threadpool_limits(limits=1, user_api="blas")
         self.parts = parts or ESLocalParts(cfg)
         self.table = NoiseTable(cfg.es.noise_seed, cfg.es.noise_table_size)
         self.n_chunks = chunk_count(cfg.es.pairs, cfg.es.batch_pairs)
@@ -153,6 +160,13 @@ class ESRun(ScoreMarks):
         }
         self.last_scores: np.ndarray | None = None
         self.restored = False
+        # es.overlap_eval: the next iteration's (offsets, chunks' episodes, the policy they
+        # perturb), played with this iteration's evaluation, and the generator's state before
+        # their offsets were drawn (what a checkpoint keeps: a resumed run plays them again).
+        # train_es sets max_env_steps, so that no evaluation that may end the run overlaps.
+        self._prefetched: tuple | None = None
+        self._rng_before_prefetch: dict | None = None
+        self.max_env_steps: int | None = None
 
     # --- pieces ----------------------------------------------------------------------------
 
@@ -182,8 +196,36 @@ class ESRun(ScoreMarks):
 
     # --- the iteration ---------------------------------------------------------------------
 
-    def _evaluate_mean(self, theta: np.ndarray) -> tuple[Played, np.ndarray, float]:
-        played = self.parts.get(self.parts.centre(theta, self.es.eval_episodes, self.iteration))
+    def _overlappable(self) -> bool:
+        """Whether the next iteration will move the policy just updated, with no draw of
+        ``self.rng`` before its offsets, and will run at all: then the updated mean's evaluation
+        can be played with the next iteration's perturbations (``es.overlap_eval``)."""
+        if not self.es.overlap_eval or self.max_env_steps is None:
+            return False
+        horizon = self.cfg.env.max_episode_steps or self.env_info.max_episode_steps
+        if self.env_steps + self.es.eval_episodes * horizon >= self.max_env_steps:
+            return False  # the evaluation may end the run: play it alone
+        if self.variant in ME_ES_VARIANTS:
+            return self.block_left > 0
+        return len(self.members) == 1
+
+    def _evaluate_mean(
+        self, theta: np.ndarray, overlap: bool = False
+    ) -> tuple[Played, np.ndarray, float]:
+        """Plays ``es.eval_episodes`` of ``theta``. With ``overlap``, they ride in the batch of
+        the next iteration's first chunk, whose offsets are drawn now, in the order they would be
+        drawn next iteration; its perturbations' episodes wait in ``self._prefetched``."""
+        episodes = self.es.eval_episodes
+        if overlap:
+            self._rng_before_prefetch = copy.deepcopy(self.rng.bit_generator.state)
+            offsets = self.table.sample_offsets(self.rng, self.dim, self.es.pairs)
+            centre = (theta, episodes, self.iteration)
+            chunks, played = self.parts.get(
+                self.parts.perturbed(theta, offsets, self.iteration + 1, self.n_chunks, centre)
+            )
+            self._prefetched = (offsets, chunks, theta)
+        else:
+            played = self.parts.get(self.parts.centre(theta, episodes, self.iteration))
         self._count(played, mean=True)
         outcome = played.final_outcomes.mean(axis=0)
         return played, outcome, float(self.fitness(played).mean())
@@ -283,9 +325,17 @@ class ESRun(ScoreMarks):
         self.iteration += 1
         i = self._pick()
         theta = self.members[i]
-        offsets = self.table.sample_offsets(self.rng, self.dim, self.es.pairs)
         t0 = time.perf_counter()
-        chunks = self.parts.get(self.parts.perturbed(theta, offsets, self.iteration, self.n_chunks))
+        if self._prefetched is not None:  # played with the last iteration's evaluation
+            offsets, chunks, moved = self._prefetched
+            if moved is not theta:
+                raise RuntimeError("ES: prefetched perturbations of another policy")
+            self._prefetched = self._rng_before_prefetch = None
+        else:
+            offsets = self.table.sample_offsets(self.rng, self.dim, self.es.pairs)
+            chunks, _ = self.parts.get(
+                self.parts.perturbed(theta, offsets, self.iteration, self.n_chunks)
+            )
         times["time/rollout_s"] = time.perf_counter() - t0
         for played in chunks:
             self._count(played)
@@ -304,7 +354,9 @@ class ESRun(ScoreMarks):
         self.members[i] = theta
         times["time/update_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        played, outcome, mean_fit = self._evaluate_mean(theta)
+        overlap = self._overlappable()
+        played, outcome, mean_fit = self._evaluate_mean(theta, overlap)
+        # With the overlap this is the next iteration's rollout phase, the evaluation in it.
         times["time/eval_s"] = time.perf_counter() - t0
         self.member_outcomes[i] = outcome
         self._record(theta, outcome, mean_fit, played)
@@ -328,6 +380,8 @@ class ESRun(ScoreMarks):
             "es/perturbed_steps": float(flat.lengths.sum()),
             "es/theta_norm": float(np.linalg.norm(theta)),
             "es/member": float(i),
+            # 1: the evaluation was played with the next iteration's perturbations.
+            "es/overlapped_eval": float(overlap),
             "goal/episodes_in_goal": float(flat.reached_goal.sum() + played.reached_goal.sum()),
             "archive/size": float(len(self.history["outcome"])),
             "archive/coverage": self.coverage(),
@@ -407,7 +461,8 @@ class ESRun(ScoreMarks):
     def state_dict(self) -> dict:
         return {
             "counters": {k: getattr(self, k) for k in self._COUNTERS},
-            "rng": self.rng.bit_generator.state,
+            # Prefetched perturbations are not kept: a resumed run draws their offsets again.
+            "rng": self._rng_before_prefetch or self.rng.bit_generator.state,
             "members": [m.copy() for m in self.members],
             "member_outcomes": list(self.member_outcomes),
             "optimizers": [o.state_dict() for o in self.optimizers],
@@ -420,6 +475,7 @@ class ESRun(ScoreMarks):
         for k, v in state["counters"].items():
             setattr(self, k, v)
         self.rng.bit_generator.state = state["rng"]
+        self._prefetched = self._rng_before_prefetch = None
         self.members = [np.asarray(m).copy() for m in state["members"]]
         self.member_outcomes = list(state["member_outcomes"])
         self.optimizers = [self._adam() for _ in self.members]
@@ -439,6 +495,7 @@ def train_es(
     """Evaluates the initial members, then iterates until ``max_env_steps`` env steps have been
     played, or until ``on_iteration`` returns True (the same contract as
     :func:`qdray.loop.train`)."""
+    algo.max_env_steps = max_env_steps
     if algo.env_steps == 0:
         t0 = time.perf_counter()
         algo.start()
@@ -477,8 +534,10 @@ class ESLocalParts:
     def __init__(self, cfg: ExperimentConfig):
         self.evaluator = ESEvaluator(cfg)
 
-    def perturbed(self, theta, offsets, iteration: int, n_chunks: int) -> list[Played]:
-        return self.evaluator.perturbed(theta, offsets, iteration, list(range(n_chunks)))
+    def perturbed(
+        self, theta, offsets, iteration: int, n_chunks: int, centre=None
+    ) -> tuple[list[Played], Played | None]:
+        return self.evaluator.perturbed(theta, offsets, iteration, list(range(n_chunks)), centre)
 
     def centre(self, theta, episodes: int, iteration: int) -> Played:
         return self.evaluator.centre(theta, episodes, iteration)

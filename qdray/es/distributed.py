@@ -20,16 +20,16 @@ from qdray.loop import PartDied
 
 
 class _ESWorker(ESEvaluator):
-    def perturbed_chunks(self, theta, offsets, iteration: int, chunks: list[int]):
-        """The chunks' episodes, and this incarnation's process id (restarts are counted from
-        it)."""
+    def perturbed_chunks(self, theta, offsets, iteration: int, chunks: list[int], centre=None):
+        """The chunks' episodes, the centre's (``ESEvaluator.perturbed``), and this
+        incarnation's process id (restarts are counted from it)."""
         hook = os.environ.get("QDRAY_TEST_KILL_ES_WORKER")
         if hook and chunks and not os.path.exists(hook):
             # Tests: die once in the middle of a task (the marker file stops the restarted
             # worker from dying again).
             open(hook, "w").close()
             os._exit(1)
-        return self.perturbed(theta, offsets, iteration, chunks), os.getpid()
+        return (*self.perturbed(theta, offsets, iteration, chunks, centre), os.getpid())
 
     def pid(self) -> int:
         return os.getpid()
@@ -67,11 +67,14 @@ class ESRayParts:
         self._ids = {w._actor_id.hex(): i for i, w in enumerate(self.workers)}
         self._restarted: list[int] = []
 
-    def perturbed(self, theta, offsets, iteration: int, n_chunks: int) -> list:
+    def perturbed(self, theta, offsets, iteration: int, n_chunks: int, centre=None) -> list:
+        """Deals the chunks; ``centre`` (a mean's evaluation) goes with chunk 0, to worker 0."""
         theta_ref, offsets_ref = ray.put(np.asarray(theta)), ray.put(np.asarray(offsets))
         bounds = np.linspace(0, n_chunks, len(self.workers) + 1).astype(int)
         self._pending = [
-            w.perturbed_chunks.remote(theta_ref, offsets_ref, iteration, list(range(a, b)))
+            w.perturbed_chunks.remote(
+                theta_ref, offsets_ref, iteration, list(range(a, b)), centre if a == 0 else None
+            )
             for w, a, b in zip(self.workers, bounds[:-1], bounds[1:], strict=True)
         ]
         return self._pending
@@ -83,13 +86,15 @@ class ESRayParts:
         try:
             if isinstance(value, list) and value is self._pending:
                 out: list[Played] = []
-                for i, (chunks, pid) in enumerate(ray.get(value)):
+                centre_played = None
+                for i, (chunks, centre, pid) in enumerate(ray.get(value)):
                     if pid != self._pids[i]:
                         self._restarted.append(i)
                         self._pids[i] = pid
                     out.extend(chunks)
+                    centre_played = centre if centre is not None else centre_played
                 self._pending = []
-                return out
+                return out, centre_played
             if isinstance(value, ray.ObjectRef):
                 return ray.get(value)
         except ray.exceptions.RayActorError as err:

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from qdray.envs import ENVS, make_vec
+from qdray.envs.starts import Starts
 from qdray.es.core import NoiseTable
 from qdray.td3 import BatchedActors, actor_param_dim
 
@@ -40,10 +41,11 @@ class Played:
         )
 
 
-def play(env, actors: BatchedActors, rng: np.random.Generator) -> Played:
+def play(env, actors: BatchedActors, rng: Starts) -> Played:
     """One deterministic episode per policy (``env.num_envs == actors.n_actors``); only the
     returns, final outcomes, lengths and goal flags are kept. An episode that ended is stepped on
-    but frozen, as in :func:`qdray.rollout.rollout`."""
+    but frozen, as in :func:`qdray.rollout.rollout`. ``rng``: the starts' generator, or
+    ``(generator, count)`` segments of rows (:mod:`qdray.envs.starts`)."""
     n, horizon = env.num_envs, env.max_episode_steps
     obs = env.reset(rng)
     returns = np.zeros(n)
@@ -85,28 +87,67 @@ class ESEvaluator:
             self._envs[n] = make_vec(self.cfg.env.id, n, **self.info.make_kwargs(self.cfg.env))
         return self._envs[n]
 
-    def _play(self, params: np.ndarray, key: tuple[int, ...]) -> Played:
+    def _rng(self, key: tuple[int, ...]) -> np.random.Generator:
+        return np.random.default_rng([self.cfg.seed, *key])
+
+    def _play(self, segments: list[tuple[np.ndarray, tuple[int, ...]]]) -> list[Played]:
+        """Plays the segments' policies (``(params, key)``: rows of parameters, the key of their
+        starts' generator) as one batch; one :class:`Played` per segment."""
+        params = np.concatenate([p for p, _ in segments])
         actors = BatchedActors(params, self.info.obs_dim, self.info.action_dim, self.hidden)
-        return play(self._env(len(params)), actors, np.random.default_rng([self.cfg.seed, *key]))
+        starts = [(self._rng(key), len(p)) for p, key in segments]
+        played = play(self._env(len(params)), actors, starts)
+        bounds = np.cumsum([0] + [len(p) for p, _ in segments])
+        return [
+            Played(*(getattr(played, f)[a:b] for f in Played.__dataclass_fields__))
+            for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+        ]
+
+    def _centre_params(self, theta: np.ndarray, episodes: int) -> np.ndarray:
+        return np.repeat(np.asarray(theta, dtype=np.float32)[None], episodes, axis=0)
 
     def perturbed(
-        self, theta: np.ndarray, offsets: np.ndarray, iteration: int, chunks: list[int]
-    ) -> list[Played]:
+        self,
+        theta: np.ndarray,
+        offsets: np.ndarray,
+        iteration: int,
+        chunks: list[int],
+        centre: tuple[np.ndarray, int, int] | None = None,
+    ) -> tuple[list[Played], Played | None]:
         """The episodes of ``chunks`` of the iteration's pairs (``offsets``: every pair's noise
-        offset). Each chunk's rows are its pairs' ``+`` episodes then their ``-`` episodes."""
+        offset). Each chunk's rows are its pairs' ``+`` episodes then their ``-`` episodes.
+
+        ``centre``, ``(theta, episodes, iteration)``, is a mean's evaluation (:meth:`centre`)
+        played in the same batch as chunk 0, when ``chunks`` holds it: its episodes cost almost
+        nothing there, since a step's cost hardly grows with the batch. Each episode keeps the
+        starts and the result it has when played alone.
+
+        Returns:
+            The chunks' episodes, and the centre's (None when not played here).
+        """
         sigma, size = self.cfg.es.sigma, self.cfg.es.batch_pairs
         theta = np.asarray(theta, dtype=np.float32)
-        out = []
+        out, centre_played = [], None
         for c in chunks:
             eps = self.table.rows(offsets[c * size : (c + 1) * size], self.dim)
-            params = np.concatenate([theta + sigma * eps, theta - sigma * eps])
-            out.append(self._play(params, (iteration, _PERTURBED, c)))
-        return out
+            segments = [
+                (
+                    np.concatenate([theta + sigma * eps, theta - sigma * eps]),
+                    (iteration, _PERTURBED, c),
+                )
+            ]
+            if centre is not None and c == 0:
+                mean, episodes, mean_iteration = centre
+                segments.append((self._centre_params(mean, episodes), (mean_iteration, _CENTRE)))
+            played = self._play(segments)
+            out.append(played[0])
+            if len(played) > 1:
+                centre_played = played[1]
+        return out, centre_played
 
     def centre(self, theta: np.ndarray, episodes: int, iteration: int) -> Played:
         """``episodes`` episodes of ``theta`` itself, from starts of their own."""
-        params = np.repeat(np.asarray(theta, dtype=np.float32)[None], episodes, axis=0)
-        return self._play(params, (iteration, _CENTRE))
+        return self._play([(self._centre_params(theta, episodes), (iteration, _CENTRE))])[0]
 
 
 def chunk_count(n_pairs: int, batch_pairs: int) -> int:
