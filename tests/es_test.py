@@ -285,6 +285,7 @@ def test_the_overlapped_evaluation_changes_no_number(variant):
     np.testing.assert_array_equal(on._archive(), off._archive())
     assert on.env_steps == off.env_steps and on.best_score == off.best_score
     assert sorted(on.grid.elites) == sorted(off.grid.elites)
+
     def numbers(metrics):
         return {k: v for k, v in metrics.items() if not k.startswith(("time/", "es/overlapped"))}
 
