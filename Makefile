@@ -298,14 +298,19 @@ ant-maze-seeds: install  ## ANT-MAZE Table 2 on one machine: the qdray-ant prese
 ES_SEEDS ?= 0 1 2 100 101 102
 ES_VARIANTS ?= ns-es nsr-es nsra-es me-es-explore me-es-exploit me-es-explore-exploit es
 ES_OUT ?= outputs/point_maze_es
-# A run in process steps all 500 pairs of an iteration together (one chunk of 1,000 episodes):
-# fewer, larger batches cost less a step than the configs' two chunks, which two Ray workers split.
-ES_BATCH_PAIRS ?= 500
+# ES_PAIRS: mirrored pairs an iteration (empty: the configs' 500); ES_RUN_ARGS: more --set
+# arguments for the ES runs alone. A run in process steps all pairs of an iteration together (one
+# chunk): fewer, larger batches cost less a step than the configs' two chunks, which two Ray
+# workers split.
+ES_PAIRS ?=
+ES_BATCH_PAIRS ?= $(or $(ES_PAIRS),500)
+ES_RUN_ARGS ?=
 point-maze-es: install  ## Table 2 on POINT-MAZE: QD-TD3 (preset qdray) against the ES family on ES_SEEDS, resumable; then its notebook
 	@$(MAKE) --no-print-directory point-maze-seeds VARIANTS=qd-td3 SEEDS="$(ES_SEEDS)" OUT=$(ES_OUT) \
 	  RUN_ARGS="--preset qdray --set tracking.experiment=qdray-point-maze-es $(RUN_ARGS)"
 	@$(MAKE) --no-print-directory point-maze-seeds VARIANTS="$(ES_VARIANTS)" SEEDS="$(ES_SEEDS)" \
-	  OUT=$(ES_OUT) RUN_ARGS="--set es.batch_pairs=$(ES_BATCH_PAIRS) $(RUN_ARGS)"
+	  OUT=$(ES_OUT) RUN_ARGS="$(if $(ES_PAIRS),--set es.pairs=$(ES_PAIRS)) \
+	  --set es.batch_pairs=$(ES_BATCH_PAIRS) $(ES_RUN_ARGS) $(RUN_ARGS)"
 	$(ANALYSIS) table2_point_maze --experiment qdray-point-maze-es --out $(ES_OUT)/analysis
 
 # The floor that "learned" is measured against: the qdray-ant preset's QD-TD3 with no gradient

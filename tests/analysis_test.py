@@ -617,3 +617,42 @@ def test_table2_point_maze_counts_ratios_and_bounds_by_hand():
     data = table.data
     kept = data[(data["variant"] == "ns-es") & (data["seed"] == 0)]
     assert kept["goal_reached_at"].tolist() == [1000.0]
+
+
+def test_es_runs_are_labelled_with_their_population():
+    runs = pd.DataFrame(
+        [
+            {
+                "variant": "ns-es",
+                "setting": "",
+                "preset": "paper",
+                "max_env_steps": 1e8,
+                "es_pairs": 50.0,
+                "gradient_steps_ratio": float("nan"),
+            },
+            {
+                "variant": "ns-es",
+                "setting": "",
+                "preset": "paper",
+                "max_env_steps": 1e8,
+                "es_pairs": 500.0,
+                "gradient_steps_ratio": float("nan"),
+            },
+            # QD-TD3's runs log es.pairs too (every config has the key); it is not theirs.
+            {
+                "variant": "qd-td3",
+                "setting": "",
+                "preset": "qdray",
+                "max_env_steps": 2e5,
+                "es_pairs": 5000.0,
+                "gradient_steps_ratio": 1.0,
+            },
+        ]
+    )
+    labelled = qa.with_budget_labels(runs)
+    assert labelled["setting"].tolist() == [
+        "50 pairs, preset paper, 1e8 steps",
+        "500 pairs, preset paper, 1e8 steps",
+        "preset qdray, 2e5 steps",
+    ]
+    assert len(qa.groups(labelled)) == 3

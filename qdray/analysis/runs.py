@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from qdray.config import ES_VARIANTS
 from qdray.config import VARIANTS as _VARIANT_KINDS
 from qdray.envs import ANT_MAZE_ID as ANT_MAZE
 from qdray.envs import ENVS
@@ -146,7 +147,8 @@ def load_runs(
     roles were dealt; ``random`` for runs older than the knob), ``batch_mode`` (``per_actor`` or
     ``shared``; ``shared`` for runs older than the knob), ``preset`` (``paper``, ``qdray``,
     ``qdray-fast``; none for runs older than presets), the params ``max_env_steps`` and
-    ``gradient_steps_ratio`` (floats; NaN where absent), and one column per metric holding its
+    ``gradient_steps_ratio`` (floats; NaN where absent), ``es_pairs`` (an ES run's mirrored pairs
+    an iteration, ``es.pairs``; NaN where absent), and one column per metric holding its
     last value (``summary/best_return``, ``archive/best_return``, ``score/best``, ...).
 
     Args:
@@ -200,6 +202,9 @@ def load_runs(
         for key in ("qdrl.max_env_steps", "qdrl.gradient_steps_ratio"):
             value = run.data.params.get(key)
             row[key.split(".", 1)[1]] = float(value) if value is not None else np.nan
+        # An ES run's population (mirrored pairs an iteration), for its label.
+        pairs = run.data.params.get("es.pairs")
+        row["es_pairs"] = float(pairs) if pairs is not None else np.nan
         row.update(run.data.metrics)
         rows.append(row)
     if not rows:
@@ -268,8 +273,9 @@ def short_steps(x: float) -> str:
 
 def with_budget_labels(runs: pd.DataFrame) -> pd.DataFrame:
     """``runs`` with each run's preset and budget added to its ``setting`` (``preset qdray-ant,
-    6e6 steps``), and ``untrained`` for a run of no gradient steps (``gradient_steps_ratio`` 0:
-    the floor of untrained policies): runs of one variant at different presets or budgets, which
+    6e6 steps``; an ES run's population first, ``500 pairs, preset paper, 1e8 steps``), and
+    ``untrained`` for a run of no gradient steps (``gradient_steps_ratio`` 0: the floor of
+    untrained policies): runs of one variant at different presets or budgets, which
     one experiment may hold, are then rows and curves of their own, each saying what it ran.
     Each label is built from the run's sweep setting (its ``member`` key), so labelling twice
     gives the same labels."""
@@ -281,6 +287,9 @@ def with_budget_labels(runs: pd.DataFrame) -> pd.DataFrame:
         ratio = getattr(r, "gradient_steps_ratio", np.nan)
         if ratio == 0:
             parts.insert(0, "untrained")
+        pairs = getattr(r, "es_pairs", np.nan)
+        if r.variant in ES_VARIANTS and isinstance(pairs, float) and not np.isnan(pairs):
+            parts.append(f"{int(pairs)} pairs")
         preset = getattr(r, "preset", None)
         if isinstance(preset, str) and preset:
             parts.append(f"preset {preset}")

@@ -93,8 +93,16 @@ def _machine_scaling(batch_pairs: int, repeats: int) -> dict[str, float]:
         pool.submit(_point_maze_chunks, batch_pairs, 1, 1).result()  # warm both up
         one = pool.submit(_point_maze_chunks, batch_pairs, chunks, repeats).result()
         both = [pool.submit(_point_maze_chunks, batch_pairs, chunks, repeats) for _ in range(2)]
-        two = sum(f.result() for f in both)
-    return {"one_process_steps_per_s": one, "two_processes_steps_per_s": two, "speedup": two / one}
+        each = [f.result() for f in both]
+    return {
+        "one_process_steps_per_s": one,
+        "two_processes_steps_per_s": sum(each),
+        "speedup": sum(each) / one,
+        # A synchronous iteration waits for the slower of its two workers: how far apart the
+        # two cores ran at the same time.
+        "two_processes_each_steps_per_s": each,
+        "faster_over_slower": max(each) / min(each),
+    }
 
 
 def _cpu_seconds(children: bool) -> float:
