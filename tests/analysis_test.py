@@ -609,6 +609,12 @@ def test_table2_point_maze_counts_ratios_and_bounds_by_hand():
     assert shown.loc[("QD-TD3", "ratio to QD-TD3"), confirmation] == "1"
     assert shown.loc[("QD-TD3", "ratio to QD-TD3"), tuning] == "1"
     assert shown.loc[("ME-ES-EXPLORE", "ratio to QD-TD3"), tuning] == "≥ 65"
+    # Seed by seed: 1,000 / 50 and 2,000 / 150; seed 100's 10,000 budget over 200; seed 101's
+    # run of NS-ES is missing; ME-ES seed 1 never got there: its budget over QD-TD3's 150.
+    assert shown.loc[("NS-ES", "ratio, seed by seed"), tuning] == "20, 13.3"
+    assert shown.loc[("NS-ES", "ratio, seed by seed"), confirmation] == "≥ 50"
+    assert shown.loc[("ME-ES-EXPLORE", "ratio, seed by seed"), tuning] == "60, ≥ 66.7"
+    assert shown.loc[("QD-TD3", "ratio, seed by seed"), tuning] == qa.DASH
     assert shown.loc[("NS-ES", "steps to the goal"), tuning] == "2/2: 1e3, 2e3"
     assert shown.loc[("NS-ES", "steps to the goal"), confirmation].startswith("0/1: never")
     assert shown.loc[("NS-ES", "sampled steps"), tuning] == "1e4"

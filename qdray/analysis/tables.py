@@ -481,6 +481,8 @@ def table2_point_maze(
     - archive coverage: the share of a 10 x 10 grid over the arena that the final archive's
       outcomes reach (``summary/archive_coverage``; ME-ES's grid elites, the other ES variants'
       evaluated means);
+    - ratio, seed by seed: each seed's steps to the goal over QD-TD3's on the same seed, bounded
+      in the same way; measured where both got there;
     - ratio to QD-TD3: the mean over the set of the steps to the goal, over QD-TD3's (the first
       QD-TD3 setting). A seed that never reached the goal counts its whole budget, so the ratio is
       a lower bound, written ``≥``, when one of the variant's seeds did not get there, and an
@@ -517,10 +519,26 @@ def table2_point_maze(
 
     group_list = groups(picked, required=(QD_TD3,)) if len(picked) else []
     qd = next((g for g in group_list if g[0] == QD_TD3), None)
-    qd_mean = {}
+    qd_mean, qd_seed = {}, {}
     if qd is not None:
         mine = picked[(picked["variant"] == qd[0]) & (picked["setting"] == qd[1])]
         qd_mean = {k: mean_to_goal(r) for k, r in per_set(mine).items()}
+        for r in per_set(mine).values():
+            reached, budget = goal_steps(r)
+            pairs = zip(reached, budget, strict=True)
+            qd_seed.update(zip(r["seed"].astype(int), pairs, strict=True))
+
+    def seed_ratio(seed: int, at: float, budget: float) -> str:
+        """The run's steps to the goal over QD-TD3's on the same seed; a side that never got
+        there counts its budget (≥, ≤, ? as for the mean)."""
+        if seed not in qd_seed:
+            return DASH
+        qd_at, qd_budget = qd_seed[seed]
+        mine_done, qd_done = not math.isnan(at), not math.isnan(qd_at)
+        bound = "" if mine_done and qd_done else "≥ " if qd_done else "≤ " if mine_done else "? "
+        value = (at if mine_done else budget) / (qd_at if qd_done else qd_budget)
+        return f"{bound}{_ratio(value)}"
+
     rows, data = [], []
     for variant, setting in group_list:
         mine = picked[(picked["variant"] == variant) & (picked["setting"] == setting)]
@@ -551,6 +569,15 @@ def table2_point_maze(
             measures["ratio to QD-TD3"][col] = (
                 DASH if math.isnan(ratio) else f"{bound}{_ratio(ratio)}".strip()
             )
+            _, budgets = goal_steps(r)
+            measures["ratio, seed by seed"][col] = (
+                DASH
+                if (variant, setting) == qd
+                else ", ".join(
+                    seed_ratio(int(sd), at, b)
+                    for sd, at, b in zip(r["seed"], reached, budgets, strict=True)
+                )
+            )
             for seed, score, at in zip(r["seed"], scores, reached, strict=True):
                 data.append(
                     {
@@ -577,7 +604,8 @@ def table2_point_maze(
         f"set (ddof={STD_DDOF}) and each seed's. Steps to the goal: seeds whose run had a policy "
         "end an episode in the goal, and the env step of the first. Ratio: mean steps to the goal "
         "over QD-TD3's, a seed that never got there counting its whole budget (≥: a lower bound, "
-        "≤: an upper bound, ?: both bounded).",
+        "≤: an upper bound, ?: both bounded). Seed by seed: each seed's steps to the goal over "
+        "QD-TD3's on the same seed, with the same bounds.",
     )
     if not rows:
         notes.append("no POINT-MAZE runs of QD-TD3 or the ES family with seeds in the sets.")
@@ -602,5 +630,6 @@ MEASURES_POINT_MAZE_TABLE2 = (
     "sampled steps",
     "steps to the goal",
     "ratio to QD-TD3",
+    "ratio, seed by seed",
     "archive coverage",
 )
