@@ -7,7 +7,7 @@
 #       extension: .py
 #       format_name: percent
 #       format_version: '1.3'
-#       jupytext_version: 1.19.7
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -61,18 +61,28 @@ display(table)
 # family's budgets are hundreds of times QD-TD3's.
 
 # %%
-fig = Figure(figsize=(8, 4.5))
+fig = Figure(figsize=(10, 4.5))
 ax = fig.add_subplot()
 picked = point[point["variant"].isin(["qd-td3", *qa.ES_VARIANTS])]
+# One colour a variant, one line style a setting (an ES population, a budget).
+variants = ["qd-td3", *qa.ES_VARIANTS]
+settings = sorted(picked["setting"].unique())
+styles = ["-", "--", ":", "-."]
 for (variant, setting), _ in picked.groupby(["variant", "setting"]):
     mine = picked[(picked["variant"] == variant) & (picked["setting"] == setting)]
     curves = qa.learning_curves(mine, "score/best_so_far")
     if len(curves):
-        ax.plot(curves["step"], curves["mean"], label=qa.label(variant, setting))
+        ax.plot(
+            curves["step"],
+            curves["mean"],
+            color=f"C{variants.index(variant)}",
+            linestyle=styles[settings.index(setting) % len(styles)],
+            label=qa.label(variant, setting),
+        )
 ax.set_xscale("log")
 ax.set_xlabel("env steps")
-ax.set_ylabel("best score so far")
-ax.legend(fontsize=7)
+ax.set_ylabel("best score so far (mean over seeds)")
+ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
 path = out / "figure_point_maze_es.png"
 fig.savefig(path, dpi=100, bbox_inches="tight")
 display(Image(str(path)))
