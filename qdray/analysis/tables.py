@@ -462,6 +462,14 @@ def _cells_with(digits: int):
     return lambda values: _cells_of(values, digits)
 
 
+def _bound_mark(mine_done: bool, qd_done: bool) -> str:
+    """How a ratio of steps to the goal is bounded when a side counted its budget instead:
+    "" measured, "≥ " a lower bound, "≤ " an upper bound, "? " both bounded (no order)."""
+    if mine_done and qd_done:
+        return ""
+    return "≥ " if qd_done else "≤ " if mine_done else "? "
+
+
 def table2_point_maze(
     runs: pd.DataFrame,
     sets: dict[str, tuple[int, ...]] | None = None,
@@ -535,9 +543,8 @@ def table2_point_maze(
             return DASH
         qd_at, qd_budget = qd_seed[seed]
         mine_done, qd_done = not math.isnan(at), not math.isnan(qd_at)
-        bound = "" if mine_done and qd_done else "≥ " if qd_done else "≤ " if mine_done else "? "
         value = (at if mine_done else budget) / (qd_at if qd_done else qd_budget)
-        return f"{bound}{_ratio(value)}"
+        return f"{_bound_mark(mine_done, qd_done)}{_ratio(value)}"
 
     rows, data = [], []
     for variant, setting in group_list:
@@ -554,22 +561,18 @@ def table2_point_maze(
             scores = [float(x) for x in _metric(r, "summary/best_score")]
             measures["final performance"][col] = _cells_of(scores, 3)
             measures["sampled steps"][col] = _steps(float(_metric(r, "summary/env_steps").mean()))
-            reached, _ = goal_steps(r)
+            reached, budgets = goal_steps(r)
             measures["steps to the goal"][col] = _reached_cell(reached)
             cover = [float(x) for x in _metric(r, "summary/archive_coverage")]
             measures["archive coverage"][col] = _cells_of(cover, 2)
             mean, complete = mean_to_goal(r)
             qd_steps, qd_complete = qd_mean.get(k, (math.nan, False))
             ratio = _ratio_of(mean, qd_steps)
-            bound = "" if complete and qd_complete else "≥ " if qd_complete else "≤ "
-            if not complete and not qd_complete:
-                bound = "? "  # both bounded: no order can be said
-            if (variant, setting) == qd:
-                bound = ""  # QD-TD3's own row: 1 by definition
+            # QD-TD3's own row: 1 by definition.
+            bound = "" if (variant, setting) == qd else _bound_mark(complete, qd_complete)
             measures["ratio to QD-TD3"][col] = (
                 DASH if math.isnan(ratio) else f"{bound}{_ratio(ratio)}".strip()
             )
-            _, budgets = goal_steps(r)
             measures["ratio, seed by seed"][col] = (
                 DASH
                 if (variant, setting) == qd

@@ -13,9 +13,8 @@
   ``throughput_steps_per_s`` is the Ray run's env steps per second over the machine's two cores;
   ``rollout_steps_per_s_*`` the rollout phase's alone, where each evaluation is played alone
   (NS-ES: the perturbations' episodes, without the mean's evaluation and the driver's gradient).
-  Each of
-  ``ray_variants`` is compared: NS-ES plays each evaluation alone; ES and ME-ES overlap it with
-  the next iteration's perturbations (``es.overlap_eval``);
+  Each of ``ray_variants`` is compared: NS-ES plays each evaluation alone; ES and ME-ES overlap
+  it with the next iteration's perturbations (``es.overlap_eval``);
 - ``machine_two_cores``: the same chunks in one process alone and in two bare processes at once
   (no Ray): what the machine's two cores give, the ceiling of any two-worker speedup;
 - ``ant_maze``: env steps per CPU second of an ES worker's ANT-MAZE chunk against raw MuJoCo
@@ -65,7 +64,7 @@ def _point_maze_chunks(batch_pairs: int, chunks: int, repeats: int) -> float:
     return best
 
 
-def _iterations_seconds(algo, iterations: int) -> tuple[float, int, float, float]:
+def _iterations_seconds(algo, iterations: int) -> tuple[float, int, tuple[float, float] | None]:
     """Wall seconds of ``iterations`` iterations, their env steps, and the rollout phase's
     seconds and env steps (the perturbations' episodes alone); None for the last when an
     evaluation overlapped the next rollouts (the phases are then not apart)."""
@@ -140,24 +139,24 @@ def _ray_comparison(
     for algo in (here, there):
         algo.max_env_steps = 10**15  # as under train_es: es.overlap_eval may overlap
         algo.start()
-    local_s, ray_s, local_steps, ray_steps = [], [], 0, 0
-    local_rollout, ray_rollout, local_cpu, ray_cpu = [], [], [], []
+    # Per side (the process, then Ray, whose CPU counts the cluster's processes): wall
+    # seconds, CPU seconds and rollout-phase steps per second of each repeat, and env steps.
+    timed = {side: {"s": [], "cpu": [], "rollout": [], "steps": 0} for side in ("here", "ray")}
     try:
         for _ in range(repeats):
-            c0 = _cpu_seconds(children=False)
-            s, n, rollout = _iterations_seconds(here, iterations)
-            local_cpu.append(_cpu_seconds(children=False) - c0)
-            local_s.append(s)
-            local_rollout.append(rollout and rollout[1] / rollout[0])
-            local_steps = n
-            c0 = _cpu_seconds(children=True)
-            s, n, rollout = _iterations_seconds(there, iterations)
-            ray_cpu.append(_cpu_seconds(children=True) - c0)
-            ray_s.append(s)
-            ray_rollout.append(rollout and rollout[1] / rollout[0])
-            ray_steps = n
+            for side, algo in (("here", here), ("ray", there)):
+                t = timed[side]
+                c0 = _cpu_seconds(children=side == "ray")
+                s, t["steps"], rollout = _iterations_seconds(algo, iterations)
+                t["cpu"].append(_cpu_seconds(children=side == "ray") - c0)
+                t["s"].append(s)
+                t["rollout"].append(rollout and rollout[1] / rollout[0])
     finally:
         parts.shutdown()
+    local_s, ray_s = timed["here"]["s"], timed["ray"]["s"]
+    local_cpu, ray_cpu = timed["here"]["cpu"], timed["ray"]["cpu"]
+    local_rollout, ray_rollout = timed["here"]["rollout"], timed["ray"]["rollout"]
+    local_steps, ray_steps = timed["here"]["steps"], timed["ray"]["steps"]
     result = {
         "iterations": iterations,
         "pairs": local_cfg.es.pairs,
