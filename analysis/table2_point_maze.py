@@ -26,7 +26,9 @@
 # set: tuning seeds 0-2 and confirmation seeds 100-102. Then the best-score curves against env
 # steps, and a coverage map of each variant's archive.
 #
-# Parameters, from the environment: `QDRAY_SWEEP` (a sweep id) or else `QDRAY_EXPERIMENT`
+# Parameters, from the environment: `QDRAY_SUMMARIES` (summary files or folders, comma-separated,
+# as `make point-maze-es` leaves them: the table without the curves, no store needed), or else
+# `QDRAY_SWEEP` (a sweep id) or else `QDRAY_EXPERIMENT`
 # (default `qdray-point-maze,qdray-point-maze-es`, the ones that exist); `MLFLOW_TRACKING_URI`
 # (default the `mlflow.db` of the working folder or the nearest one above it);
 # `QDRAY_ANALYSIS_OUT` (default `analysis/output/`). Writes `table2_point_maze.md`,
@@ -79,6 +81,8 @@ for (variant, setting), _ in picked.groupby(["variant", "setting"]):
             linestyle=styles[settings.index(setting) % len(styles)],
             label=qa.label(variant, setting),
         )
+if not ax.lines:  # runs read from summaries (QDRAY_SUMMARIES) carry no metric history
+    ax.text(0.5, 0.5, "no metric histories in these runs", ha="center", transform=ax.transAxes)
 ax.set_xscale("log")
 ax.set_xlabel("env steps")
 ax.set_ylabel("best score so far (mean over seeds)")

@@ -360,6 +360,17 @@ def _train_and_record(
         "variant": cfg.qdrl.variant,
         "preset": cfg.preset,
         "seed": cfg.seed,
+        # What the analysis labels a run with when it reads summaries instead of MLflow
+        # (``qdray.analysis.load_summaries``): its env and the settings that set its row apart.
+        "env": cfg.env.id,
+        "settings": {
+            "max_env_steps": cfg.qdrl.max_env_steps,
+            **(
+                {"es_pairs": cfg.es.pairs}
+                if cfg.is_es
+                else {"gradient_steps_ratio": cfg.qdrl.gradient_steps_ratio}
+            ),
+        },
         "checkpoint": str(final),
     }
     if options.output_dir is not None or tracker:

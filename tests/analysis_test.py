@@ -346,6 +346,7 @@ def test_figures_are_written(tmp_path, point_runs, ant_runs):
 
 
 def test_source_from_env(monkeypatch):
+    monkeypatch.delenv("QDRAY_SUMMARIES", raising=False)
     monkeypatch.delenv("QDRAY_SWEEP", raising=False)
     monkeypatch.delenv("QDRAY_EXPERIMENT", raising=False)
     assert qa.source_from_env("a") == {"experiment": "a"}
@@ -353,6 +354,8 @@ def test_source_from_env(monkeypatch):
     assert qa.source_from_env("a") == {"experiment": ["b", "c"]}
     monkeypatch.setenv("QDRAY_SWEEP", "sw")
     assert qa.source_from_env("a") == {"sweep": "sw"}
+    monkeypatch.setenv("QDRAY_SUMMARIES", "results/a, results/b.json")
+    assert qa.source_from_env("a") == {"summaries": ["results/a", "results/b.json"]}
 
 
 def test_paired_notebooks_match_their_scripts():
@@ -662,3 +665,95 @@ def test_es_runs_are_labelled_with_their_population():
         "preset qdray, 2e5 steps",
     ]
     assert len(qa.groups(labelled)) == 3
+
+
+def _summary_file(path: Path, variant, seed, goal, steps, settings=None, **more) -> Path:
+    summary = {
+        "env_steps": steps,
+        "goal_reached_at": goal,
+        "best_score": -0.05 if goal is not None else -0.6,
+        "archive_coverage": 0.5,
+        "mlflow_run_id": f"{variant}{seed}",
+        "variant": variant,
+        "preset": "paper",
+        "seed": seed,
+        "env": qa.POINT_MAZE,
+        **more,
+    }
+    if settings is not None:
+        summary["settings"] = settings
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(summary))
+    return path
+
+
+def test_summaries_give_the_table_a_store_would(tmp_path):
+    es = {"max_env_steps": 10_000, "es_pairs": 50}
+    qd = {"max_env_steps": 1_000, "gradient_steps_ratio": 1.0}
+    folder = tmp_path / "sweep"
+    for seed, goal in ((0, 100), (1, 200), (100, 250)):
+        _summary_file(folder / f"qd-td3-seed{seed}.json", "qd-td3", seed, goal, 1_000, qd)
+    _summary_file(folder / "ns-es-seed0.json", "ns-es", 0, 3_000, 10_000, es)
+    _summary_file(folder / "ns-es-seed1.json", "ns-es", 1, None, 10_000, es)
+    # Another population of the same variant and seed, in a file given by name: a row of its own.
+    other = _summary_file(
+        tmp_path / "p500" / "ns-es-seed0.json", "ns-es", 0, 5_000, 10_000, {**es, "es_pairs": 500}
+    )
+    # Not a run's summary (the folder's other JSON): skipped.
+    (folder / "notes.json").write_text(json.dumps({"what": "not a summary"}))
+    archive = tmp_path / "out" / "archive.csv"
+    archive.parent.mkdir()
+    pd.DataFrame({"outcome_0": [0.1], "outcome_1": [0.2], "iteration": [0]}).to_csv(archive)
+    _summary_file(
+        folder / "ns-es-seed100.json",
+        "ns-es",
+        100,
+        None,
+        10_000,
+        es,
+        coverage_map=str(archive.parent / "coverage.png"),
+    )
+
+    runs = qa.load_runs(summaries=[folder, other])
+    assert len(runs) == 7
+    assert runs.attrs["tracking_uri"] is None
+    assert set(runs["env"]) == {qa.POINT_MAZE}
+    labels = set(qa.with_budget_labels(runs)["setting"])
+    assert labels == {
+        "preset paper, 1e3 steps",
+        "50 pairs, preset paper, 1e4 steps",
+        "500 pairs, preset paper, 1e4 steps",
+    }
+    shown = qa.table2_point_maze(runs).display.set_index(["Algorithm", "Measure"])
+    tuning = "tuning seeds 0, 1, 2"
+    p50 = "NS-ES (50 pairs, preset paper, 1e4 steps)"
+    # Seed 0: 3,000 / 100; seed 1 never: its budget, 10,000, over QD-TD3's 200.
+    assert shown.loc[(p50, "ratio, seed by seed"), tuning] == "30, ≥ 50"
+    assert shown.loc[(p50, "steps to the goal"), tuning] == "1/2: 3e3, never"
+    p500 = "NS-ES (500 pairs, preset paper, 1e4 steps)"
+    assert shown.loc[(p500, "ratio, seed by seed"), tuning] == "50"
+
+    # The archive is the file beside the summary's coverage map; none where that is absent.
+    seed100 = runs[(runs["variant"] == "ns-es") & (runs["seed"] == 100)].iloc[0]
+    assert qa.archive_table(seed100)["outcome_1"].tolist() == [0.2]
+    assert qa.archive_table(runs[runs["seed"] == 1].iloc[0]) is None
+    # No store, so no metric history: no curve rather than a failed read.
+    assert qa.learning_curves(runs, "score/best_so_far").empty
+
+
+def test_summaries_before_their_settings_and_bad_paths(tmp_path):
+    _summary_file(tmp_path / "a.json", "ns-es", 0, None, 10_000)  # no "settings": older summary
+    runs = qa.load_summaries(tmp_path)
+    assert np.isnan(runs.loc[0, "es_pairs"]) and np.isnan(runs.loc[0, "max_env_steps"])
+    assert np.isnan(runs.loc[0, "summary/goal_reached_at"])
+    assert qa.with_budget_labels(runs)["setting"].tolist() == ["preset paper"]
+    with pytest.raises(qa.AnalysisError, match="no such file or folder"):
+        qa.load_summaries(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(qa.AnalysisError, match="no run summaries in"):
+        qa.load_summaries(tmp_path / "empty")
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(qa.AnalysisError, match="is not a summary"):
+        qa.load_summaries(tmp_path)
+    with pytest.raises(ValueError, match="give summaries"):
+        qa.load_runs(experiment="x", summaries=[tmp_path])

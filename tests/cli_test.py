@@ -275,6 +275,10 @@ def test_a_run_starts_with_its_preset_and_ends_with_where_its_results_are(
     assert out[0].startswith("qdray: preset qdray-fast (")
     assert summary["preset"] == "qdray-fast"
     assert {"goal_reached_at", "exploration_goal_reached_at"} <= set(summary)
+    # What the analysis labels it with when it reads the summary alone (load_summaries).
+    assert summary["env"] == "qdray/PointMaze-v0"
+    assert summary["settings"]["max_env_steps"] == 800
+    assert "es_pairs" not in summary["settings"]
     run_id = summary["mlflow_run_id"]
     client = mlflow_client(workdir)
     exp_id = client.get_run(run_id).info.experiment_id

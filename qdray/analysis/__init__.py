@@ -5,7 +5,9 @@ Runs are read from an MLflow store (:func:`load_runs`): the runs of one or more 
 the member runs of one sweep, as a pandas DataFrame, one row a run, with its tags (``variant``,
 ``env``, ``seed``, ...) and the last value of each of its metrics (``summary/best_return``,
 ``archive/best_return``, ``score/best``, ...). Curves are read from the metric histories
-(:func:`metric_history`, :func:`learning_curves`).
+(:func:`metric_history`, :func:`learning_curves`). Or runs are read from the summary files that
+``qdray run --summary`` writes (:func:`load_summaries`, ``load_runs(summaries=...)``), where no
+store travelled with them: the tables, without curves.
 
 - :func:`table1`: POINT-MAZE ablations (the paper's Table 1), our episode returns next to the
   paper's.
@@ -56,6 +58,7 @@ from qdray.analysis.runs import (
     label,
     latest_per_seed,
     load_runs,
+    load_summaries,
     member_setting,
     metric_history,
     output_dir,
@@ -113,6 +116,7 @@ __all__ = [
     "latest_per_seed",
     "learning_curves",
     "load_runs",
+    "load_summaries",
     "mean_curve",
     "member_setting",
     "metric_history",

@@ -40,16 +40,19 @@ def run_notebooks(
     experiment: str | None = None,
     sweep: str | None = None,
     tracking_uri: str | None = None,
+    summaries: Sequence[str | Path] | None = None,
     notebooks_dir: str | Path | None = None,
     timeout_s: int = 600,
 ) -> dict[str, str | None]:
     """Executes the analysis notebooks (the jupytext scripts ``analysis/<name>.py``) headless, in
     a fresh kernel each, from the repository root; each executed notebook is saved next to its
     outputs as ``<out>/<name>.ipynb``. The arguments given are passed as the notebooks' environment
-    (``QDRAY_EXPERIMENT``, ``QDRAY_SWEEP``, ``MLFLOW_TRACKING_URI``, ``QDRAY_ANALYSIS_OUT``); the
-    others are left as they are. The store is ``tracking_uri``, else the one this process reads
-    (:func:`~qdray.analysis.runs.default_tracking_uri`, from the working folder), though the
-    kernels run in the repository.
+    (``QDRAY_EXPERIMENT``, ``QDRAY_SWEEP``, ``QDRAY_SUMMARIES``, ``MLFLOW_TRACKING_URI``,
+    ``QDRAY_ANALYSIS_OUT``); the others are left as they are. ``summaries`` (summary files or
+    folders, :func:`~qdray.analysis.runs.load_summaries`) read the runs from those instead of a
+    store: the tables of summary numbers, no curves. The store is ``tracking_uri``, else the one
+    this process reads (:func:`~qdray.analysis.runs.default_tracking_uri`, from the working
+    folder), though the kernels run in the repository.
 
     Returns ``{name: None}`` for a notebook that ran, ``{name: error}`` for one that failed (the
     others still run).
@@ -61,6 +64,11 @@ def run_notebooks(
 
     directory = Path(notebooks_dir or REPO / "analysis")
     overrides: dict[str, str | None] = {}
+    if summaries is not None:
+        # Absolute: the kernels run in the repository, not in this process's working folder.
+        overrides["QDRAY_SUMMARIES"] = ",".join(str(Path(p).resolve()) for p in summaries)
+    elif experiment is not None or sweep is not None:
+        overrides["QDRAY_SUMMARIES"] = None  # a store asked for: no summaries from the environment
     if experiment is not None:
         overrides["QDRAY_EXPERIMENT"] = experiment
         overrides["QDRAY_SWEEP"] = sweep  # an experiment asked for: no sweep from the environment
@@ -110,6 +118,13 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--experiment", help="experiment name(s), comma-separated (QDRAY_EXPERIMENT)")
     run.add_argument("--sweep", help="a sweep id (QDRAY_SWEEP)")
     run.add_argument("--tracking-uri", help="MLflow store (MLFLOW_TRACKING_URI)")
+    run.add_argument(
+        "--summaries",
+        nargs="+",
+        metavar="PATH",
+        help="read the runs from these summary files or folders (qdray run --summary) instead of "
+        "MLflow: tables only, no curves (QDRAY_SUMMARIES)",
+    )
     run.add_argument("--out", help="output folder (QDRAY_ANALYSIS_OUT; default analysis/output)")
     run.add_argument("--timeout", type=int, default=600, help="seconds per cell")
     args = parser.parse_args(argv)
@@ -119,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         experiment=args.experiment,
         sweep=args.sweep,
         tracking_uri=args.tracking_uri,
+        summaries=args.summaries,
         timeout_s=args.timeout,
     )
     where = args.out or os.environ.get("QDRAY_ANALYSIS_OUT") or REPO / "analysis" / "output"

@@ -69,9 +69,13 @@ def default_tracking_uri() -> str:
 
 
 def source_from_env(default_experiment: str | Sequence[str]) -> dict:
-    """The runs a notebook analyses: ``{"sweep": QDRAY_SWEEP}`` when that is set, else
-    ``{"experiment": QDRAY_EXPERIMENT or default_experiment}``; a comma-separated
+    """The runs a notebook analyses: ``{"summaries": [...]}`` when ``QDRAY_SUMMARIES`` (summary
+    files or folders, comma-separated) is set, else ``{"sweep": QDRAY_SWEEP}`` when that is set,
+    else ``{"experiment": QDRAY_EXPERIMENT or default_experiment}``; a comma-separated
     ``QDRAY_EXPERIMENT`` names several experiments."""
+    summaries = os.environ.get("QDRAY_SUMMARIES", "").strip()
+    if summaries:
+        return {"summaries": [p.strip() for p in summaries.split(",") if p.strip()]}
     sweep = os.environ.get("QDRAY_SWEEP", "").strip()
     if sweep:
         return {"sweep": sweep}
@@ -89,7 +93,10 @@ def output_dir() -> Path:
     return out
 
 
-def describe_source(experiment=None, sweep=None) -> str:
+def describe_source(experiment=None, sweep=None, summaries=None) -> str:
+    if summaries is not None:
+        given = [summaries] if isinstance(summaries, str | Path) else list(summaries)
+        return "summaries " + ", ".join(str(p) for p in given)
     if sweep is not None:
         return f"sweep {sweep!r}"
     names = [experiment] if isinstance(experiment, str) else list(experiment or [])
@@ -135,9 +142,11 @@ def load_runs(
     sweep: str | None = None,
     tracking_uri: str | None = None,
     statuses: Iterable[str] | None = ("FINISHED",),
+    summaries: str | Path | Sequence[str | Path] | None = None,
 ) -> pd.DataFrame:
     """The runs of one or more experiments (by name), or the member runs of a sweep (tag
-    ``sweep_id``; the sweep's parent run is left out), one row a run.
+    ``sweep_id``; the sweep's parent run is left out), one row a run; or, given ``summaries``,
+    the runs of those summary files and folders (:func:`load_summaries`: no store is read).
 
     Columns: ``run_id``, ``run_name``, ``experiment``, ``status``, ``start_time``, the tags
     ``variant``, ``env``, ``seed`` (an integer), ``sweep_id``, ``role``, ``parent_run_id``,
@@ -161,6 +170,10 @@ def load_runs(
     Raises:
         AnalysisError: no experiment of that name, or no run of the wanted statuses.
     """
+    if summaries is not None:
+        if experiment is not None or sweep is not None:
+            raise ValueError("load_runs: give summaries, an experiment name or a sweep id")
+        return load_summaries(summaries)
     if (experiment is None) == (sweep is None):
         raise ValueError("load_runs: give an experiment name or a sweep id")
     uri = tracking_uri or default_tracking_uri()
@@ -227,6 +240,86 @@ def load_runs(
     runs = runs.reset_index(drop=True)
     runs.attrs["source"] = what
     runs.attrs["tracking_uri"] = uri
+    return runs
+
+
+def load_summaries(paths: str | Path | Sequence[str | Path]) -> pd.DataFrame:
+    """The runs of summary files instead of an MLflow store: the JSON that ``qdray run --summary``
+    writes (``make point-maze-seeds`` keeps them beside the results they make, where a store may
+    not travel), one row a run with :func:`load_runs`'s columns where a summary has them.
+
+    ``paths`` are summary files or folders of them (``*.json``, not recursive; files without a
+    ``variant`` and a ``seed`` are skipped). Each number of the summary becomes ``summary/<key>``;
+    ``env`` and the label's settings (``max_env_steps``, ``gradient_steps_ratio``, ``es_pairs``)
+    come from its ``settings`` (NaN in summaries written before they were). A row has no
+    store (``tracking_uri`` is None), so no metric history: curves leave it out; its archive is
+    the ``archive.csv`` beside its ``coverage_map`` (the run's ``--out`` folder), where that is on
+    this machine. ``experiment`` is the folder's name; ``start_time`` the file's modification
+    time, which orders the runs :func:`latest_per_seed` keeps.
+
+    Raises:
+        AnalysisError: a path that does not exist, or no summary in any of them.
+    """
+    import json
+
+    given = [paths] if isinstance(paths, str | Path) else list(paths)
+    files = []
+    for p in map(Path, given):
+        if p.is_dir():
+            files.extend(sorted(p.glob("*.json")))
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise AnalysisError(f"load_summaries: no such file or folder: {p}")
+    rows = []
+    for f in files:
+        try:
+            summary = json.loads(f.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise AnalysisError(f"load_summaries: {f} is not a summary ({err})") from err
+        if not isinstance(summary, dict) or "variant" not in summary or "seed" not in summary:
+            continue
+        settings = summary.get("settings") or {}
+        coverage_map = summary.get("coverage_map")
+        row = {
+            "run_id": summary.get("mlflow_run_id"),
+            "run_name": f.stem,
+            "experiment": f.parent.name,
+            "status": "FINISHED",
+            "start_time": pd.to_datetime(f.stat().st_mtime, unit="s"),
+            **{col: None for col in _TAGS.values()},
+            "variant": summary["variant"],
+            "env": summary.get("env"),
+            "seed": summary["seed"],
+            "tracking_uri": None,
+            "archive_episode": None,
+            "role_assignment": None,
+            "batch_mode": None,
+            "preset": summary.get("preset"),
+            "summary_path": str(f),
+            "archive_path": (
+                str(Path(coverage_map).parent / "archive.csv") if coverage_map else None
+            ),
+        }
+        for key in ("max_env_steps", "gradient_steps_ratio", "es_pairs"):
+            value = settings.get(key)
+            row[key] = float(value) if value is not None else np.nan
+        for key, value in summary.items():
+            if isinstance(value, int | float) and not isinstance(value, bool):
+                row[f"summary/{key}"] = float(value)
+            elif value is None:
+                row[f"summary/{key}"] = np.nan
+        rows.append(row)
+    what = describe_source(summaries=given)
+    if not rows:
+        raise AnalysisError(f"no run summaries in {what}")
+    runs = pd.DataFrame(rows)
+    runs["seed"] = pd.to_numeric(runs["seed"], errors="coerce").astype("Int64")
+    runs["setting"] = ""
+    runs = runs.sort_values(["env", "variant", "seed", "start_time"], na_position="last")
+    runs = runs.reset_index(drop=True)
+    runs.attrs["source"] = what
+    runs.attrs["tracking_uri"] = None
     return runs
 
 
@@ -344,7 +437,12 @@ def _metric(runs: pd.DataFrame, key: str) -> pd.Series:
 
 
 def archive_table(run: pd.Series | dict) -> pd.DataFrame | None:
-    """The ``archive.csv`` artifact of a run (a row of :func:`load_runs`), None when it has none."""
+    """The ``archive.csv`` artifact of a run (a row of :func:`load_runs`), None when it has none;
+    for a row of :func:`load_summaries`, the file beside its summary's coverage map, None when
+    that is not on this machine."""
+    if not isinstance(run.get("tracking_uri"), str):  # a row of load_summaries
+        path = run.get("archive_path")
+        return pd.read_csv(path) if isinstance(path, str) and Path(path).is_file() else None
     with tempfile.TemporaryDirectory() as tmp:
         local = run_artifact(run, "archive.csv", tmp)
         return None if local is None else pd.read_csv(local)
