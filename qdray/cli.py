@@ -238,6 +238,20 @@ def _cmd_keys(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_policies(args: argparse.Namespace) -> int:
+    from qdray.policies import format_report, report
+
+    try:
+        rep = report(args.checkpoint, steps=args.steps)
+    except ValueError as err:
+        print(err, file=sys.stderr)
+        return 2
+    print("\n".join(format_report(rep)))
+    if args.json:
+        Path(args.json).write_text(json.dumps(rep, indent=2) + "\n")
+    return 0
+
+
 def _cmd_presets(args: argparse.Namespace) -> int:
     for name, keys in PRESETS.items():
         if not keys:
@@ -395,6 +409,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     stop.add_argument("--port", type=int, required=True, help="the head's port (ray start --port)")
     stop.set_defaults(func=_cmd_ray_stop)
+
+    policies = sub.add_parser(
+        "policies",
+        help="play a checkpoint's policies (its generation, the archive's best, untrained and "
+        "random baselines) for one episode each: how far each moved, how its actions sit in "
+        "[-1, 1], and how far its replay buffer's experience spreads",
+    )
+    policies.add_argument("checkpoint", help="a checkpoint file or folder")
+    policies.add_argument("--steps", type=int, help="steps an episode (default the env's)")
+    policies.add_argument("--json", metavar="FILE", help="also write the report as JSON")
+    policies.set_defaults(func=_cmd_policies)
 
     keys = sub.add_parser("keys", help="list every config key with its default and help")
     keys.set_defaults(func=_cmd_keys)

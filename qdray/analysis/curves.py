@@ -69,8 +69,6 @@ def learning_curves(
     logged ``metric`` has no rows.
     """
     runs, _ = latest_per_seed(runs)
-    if "tracking_uri" in runs:  # runs read from summaries have no store, so no history
-        runs = runs[runs["tracking_uri"].notna()]
     parts = []
     for (env, variant, setting), group in runs.groupby(["env", "variant", "setting"], sort=False):
         histories = [_history(r.tracking_uri, r.run_id, metric) for r in group.itertuples()]

@@ -252,10 +252,11 @@ def load_summaries(paths: str | Path | Sequence[str | Path]) -> pd.DataFrame:
     ``variant`` and a ``seed`` are skipped). Each number of the summary becomes ``summary/<key>``;
     ``env`` and the label's settings (``max_env_steps``, ``gradient_steps_ratio``, ``es_pairs``)
     come from its ``settings`` (NaN in summaries written before they were). A row has no
-    store (``tracking_uri`` is None), so no metric history: curves leave it out; its archive is
-    the ``archive.csv`` beside its ``coverage_map`` (the run's ``--out`` folder), where that is on
-    this machine. ``experiment`` is the folder's name; ``start_time`` the file's modification
-    time, which orders the runs :func:`latest_per_seed` keeps.
+    store (``tracking_uri`` is None), so no metric history (curves leave it out); its artifacts
+    (:func:`run_artifact`, ``archive.csv``) are the files of its ``out_dir``, the folder of its
+    ``coverage_map`` (the run's ``--out``), where that is on this machine. ``experiment`` is the
+    folder's name; ``start_time`` the file's modification time, which orders the runs
+    :func:`latest_per_seed` keeps.
 
     Raises:
         AnalysisError: a path that does not exist, or no summary in any of them.
@@ -297,9 +298,7 @@ def load_summaries(paths: str | Path | Sequence[str | Path]) -> pd.DataFrame:
             "batch_mode": None,
             "preset": summary.get("preset"),
             "summary_path": str(f),
-            "archive_path": (
-                str(Path(coverage_map).parent / "archive.csv") if coverage_map else None
-            ),
+            "out_dir": str(Path(coverage_map).parent) if coverage_map else None,
         }
         for key in ("max_env_steps", "gradient_steps_ratio", "es_pairs"):
             value = settings.get(key)
@@ -412,7 +411,9 @@ def groups(runs: pd.DataFrame, required: Iterable[str] = ()) -> list[tuple[str, 
 
 
 @functools.lru_cache(maxsize=4096)
-def _history(uri: str, run_id: str, key: str) -> tuple[np.ndarray, np.ndarray]:
+def _history(uri: str | None, run_id: str, key: str) -> tuple[np.ndarray, np.ndarray]:
+    if not isinstance(uri, str):  # a row of load_summaries: no store, no history
+        return np.array([], dtype=float), np.array([], dtype=float)
     metrics = _client(uri).get_metric_history(run_id, key)
     if not metrics:
         return np.zeros(0), np.zeros(0)
@@ -437,12 +438,8 @@ def _metric(runs: pd.DataFrame, key: str) -> pd.Series:
 
 
 def archive_table(run: pd.Series | dict) -> pd.DataFrame | None:
-    """The ``archive.csv`` artifact of a run (a row of :func:`load_runs`), None when it has none;
-    for a row of :func:`load_summaries`, the file beside its summary's coverage map, None when
-    that is not on this machine."""
-    if not isinstance(run.get("tracking_uri"), str):  # a row of load_summaries
-        path = run.get("archive_path")
-        return pd.read_csv(path) if isinstance(path, str) and Path(path).is_file() else None
+    """The ``archive.csv`` artifact of a run (a row of :func:`load_runs` or
+    :func:`load_summaries`), None when it has none."""
     with tempfile.TemporaryDirectory() as tmp:
         local = run_artifact(run, "archive.csv", tmp)
         return None if local is None else pd.read_csv(local)
@@ -451,8 +448,14 @@ def archive_table(run: pd.Series | dict) -> pd.DataFrame | None:
 def run_artifact(run: pd.Series | dict, name: str, directory: str | Path) -> Path | None:
     """Downloads the artifact ``name`` of a run (a row of :func:`load_runs`) into ``directory``
     (e.g. ``episode.gif``, the best member's episode an ANT-MAZE run logs); None when the run
-    has none."""
+    has none. For a row of :func:`load_summaries` (no store), the file of that name in the run's
+    ``out_dir``, where it is on this machine, else None; nothing is copied."""
     from mlflow.exceptions import MlflowException
+
+    if not isinstance(run.get("tracking_uri"), str):
+        out_dir = run.get("out_dir")
+        local = Path(out_dir) / name if isinstance(out_dir, str) else None
+        return local if local is not None and local.is_file() else None
 
     client = _client(run["tracking_uri"])
     Path(directory).mkdir(parents=True, exist_ok=True)
