@@ -11,9 +11,10 @@ holds one pose (on ANT-MAZE the ant does not walk). With the replay buffer's spr
 (how far the experience the critics learn from ever got), this tells a policy that cannot move
 from one that moves the wrong way.
 
-The baselines: the untrained policies (fresh actors, PyTorch's initialisation, the run's seed)
-and uniform random actions. Episodes are the environment's own (``gymnasium.make`` of the run's
-``env.id``), seeded 0, 1, ... in order.
+The baselines: the untrained policies (fresh actors, PyTorch's initialisation, the run's seed),
+uniform random actions, and random actions at ±1 held for ``HOLD`` steps (what temporally
+correlated exploration would try). Episodes are the environment's own (``gymnasium.make`` of
+the run's ``env.id``), seeded 0, 1, ... in order.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ import numpy as np
 
 #: ``|a|`` above this counts as at the bound of [-1, 1].
 SATURATED = 0.99
+#: Steps the bang-bang baseline holds each random action at ±1 (temporally correlated torques).
+HOLD = 20
 
 
 @dataclass
@@ -149,6 +152,15 @@ def report(checkpoint: str | Path, steps: int | None = None) -> dict[str, Any]:
     add(_actor(init_actor_params(1, *dims, generator)[0], *dims), "untrained")
     rng = np.random.default_rng(cfg.seed)
     add(lambda _obs: rng.uniform(-1.0, 1.0, info.action_dim), "uniform random actions")
+    held = {"action": None, "age": HOLD}
+
+    def bang_bang(_obs) -> np.ndarray:
+        if held["age"] >= HOLD:
+            held["action"], held["age"] = rng.choice([-1.0, 1.0], info.action_dim), 0
+        held["age"] += 1
+        return held["action"]
+
+    add(bang_bang, f"random ±1, held {HOLD} steps")
 
     buffer = None
     replay = state.get("learner", {}).get("buffer")

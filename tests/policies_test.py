@@ -58,8 +58,10 @@ def test_pinned_and_idle_policies_are_told_apart(tmp_path):
         "archive best (id 11)",
         "untrained",
         "uniform random actions",
+        "random ±1, held 20 steps",
     ]
-    idle_ep, pinned_ep, best, untrained, rand = rep["episodes"]
+    idle_ep, pinned_ep, best, untrained, rand, held = rep["episodes"]
+    assert held["saturated"] == 1.0 and held["action_spread"] > 0.5
     assert idle_ep["moved"] == 0.0 and idle_ep["mean_abs_action"] == 0.0
     assert idle_ep["saturated"] == 0.0 and idle_ep["steps"] == 50
     assert pinned_ep["saturated"] == 1.0 and pinned_ep["action_spread"] == pytest.approx(0.0)
@@ -89,7 +91,7 @@ def test_the_command_prints_and_writes_the_report(tmp_path, capsys):
     assert "generation member 1" in printed and "uniform random actions" in printed
     rep = json.loads(out.read_text())
     assert rep["env"] == POINT_MAZE_ID and rep["buffer"] is None
-    assert [e["steps"] for e in rep["episodes"]] == [20] * 5
+    assert [e["steps"] for e in rep["episodes"]] == [20] * 6
 
 
 def test_an_es_checkpoint_is_refused(tmp_path, capsys):
