@@ -17,6 +17,7 @@ CORE = (
     "memory",
     "paper",
     "plots",
+    "policies",  # plays a checkpoint's actors: core parts only, like render
     "render",
     "replay",
     "rollout",
