@@ -546,10 +546,7 @@ class ScoreMarks:
     def scores(self, final_outcomes: np.ndarray) -> np.ndarray | None:
         """The paper's score of each episode: minus the distance from its final outcome to the
         goal (Table 2 reports the population's best). None for an environment without a goal."""
-        goal = self.env_info.goal
-        if goal is None:
-            return None
-        return -np.linalg.norm(np.asarray(final_outcomes)[:, :2] - np.asarray(goal[:2]), axis=1)
+        return self.env_info.scores(final_outcomes)
 
     def _score_marks(self) -> tuple[float, ...]:
         """The env's score marks, and its score threshold where that is not one of them."""

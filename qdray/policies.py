@@ -11,7 +11,8 @@ holds one pose (on ANT-MAZE the ant does not walk). With the replay buffer's spr
 (how far the experience the critics learn from ever got), this tells a policy that cannot move
 from one that moves the wrong way.
 
-The baselines: the untrained policies (fresh actors, PyTorch's initialisation, the run's seed),
+The baselines: untrained policies (fresh actors, PyTorch's initialisation, seeded with the run's
+seed: not the run's own first generation),
 uniform random actions, and random actions at ±1 held for ``HOLD`` steps (what temporally
 correlated exploration would try). Episodes are the environment's own (``gymnasium.make`` of
 the run's ``env.id``), seeded 0, 1, ... in order.
@@ -70,8 +71,8 @@ def play(act, env_id: str, seed: int, steps: int | None = None, who: str = "") -
         env.close()
     last = np.asarray(info["outcome"], float)
     a = np.abs(np.stack(actions))
-    goal = ENVS[env_id].goal if env_id in ENVS else None
-    score = None if goal is None else -float(np.linalg.norm(last - np.asarray(goal[:2])))
+    scores = ENVS[env_id].scores(last[None]) if env_id in ENVS else None
+    score = None if scores is None else float(scores[0])
     return Episode(
         who=who,
         seed=seed,
@@ -140,11 +141,8 @@ def report(checkpoint: str | Path, steps: int | None = None) -> dict[str, Any]:
         add(_actor(params, *dims), f"generation member {i}")
     archive = state.get("archive", {}).get("archive")
     if archive is not None and len(archive["params"]):
-        outcomes = np.asarray(archive["outcomes"], float)
-        if info.goal is not None:
-            best = int(np.argmin(np.linalg.norm(outcomes - np.asarray(info.goal[:2]), axis=1)))
-        else:
-            best = int(np.argmax(archive["quality"]))
+        scores = info.scores(archive["outcomes"])
+        best = int(np.argmax(archive["quality"] if scores is None else scores))
         add(
             _actor(archive["params"][best], *dims), f"archive best (id {int(archive['ids'][best])})"
         )
@@ -162,10 +160,10 @@ def report(checkpoint: str | Path, steps: int | None = None) -> dict[str, Any]:
 
     add(bang_bang, f"random ±1, held {HOLD} steps")
 
+    counters = state["counters"]
     buffer = None
     replay = state.get("learner", {}).get("buffer")
     if replay is not None:
-        counters = state["counters"]
         filled = min(int(counters["env_steps"]), len(replay["obs"]))
         if filled:
             outcomes = np.asarray(replay["outcomes"][:filled], float)
@@ -176,7 +174,6 @@ def report(checkpoint: str | Path, steps: int | None = None) -> dict[str, Any]:
                 "mean_abs_action": float(actions.mean()),
                 "saturated": float((actions > SATURATED).mean()),
             }
-    counters = state["counters"]
     return {
         "env": cfg.env.id,
         "variant": cfg.qdrl.variant,

@@ -93,10 +93,13 @@ def output_dir() -> Path:
     return out
 
 
+def _path_list(paths: str | Path | Sequence[str | Path]) -> list[str | Path]:
+    return [paths] if isinstance(paths, str | Path) else list(paths)
+
+
 def describe_source(experiment=None, sweep=None, summaries=None) -> str:
     if summaries is not None:
-        given = [summaries] if isinstance(summaries, str | Path) else list(summaries)
-        return "summaries " + ", ".join(str(p) for p in given)
+        return "summaries " + ", ".join(str(p) for p in _path_list(summaries))
     if sweep is not None:
         return f"sweep {sweep!r}"
     names = [experiment] if isinstance(experiment, str) else list(experiment or [])
@@ -263,7 +266,7 @@ def load_summaries(paths: str | Path | Sequence[str | Path]) -> pd.DataFrame:
     """
     import json
 
-    given = [paths] if isinstance(paths, str | Path) else list(paths)
+    given = _path_list(paths)
     files = []
     for p in map(Path, given):
         if p.is_dir():
@@ -297,7 +300,6 @@ def load_summaries(paths: str | Path | Sequence[str | Path]) -> pd.DataFrame:
             "role_assignment": None,
             "batch_mode": None,
             "preset": summary.get("preset"),
-            "summary_path": str(f),
             "out_dir": str(Path(coverage_map).parent) if coverage_map else None,
         }
         for key in ("max_env_steps", "gradient_steps_ratio", "es_pairs"):

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium
+import numpy as np
 
 from qdray.envs import ant_maze, point_maze
 
@@ -73,6 +74,14 @@ class EnvInfo:
     score_marks: tuple[float, ...] = ()
     config_keys: dict[str, str] = field(default_factory=dict)
     episode_picture: bool = False
+
+    def scores(self, final_outcomes: Any) -> np.ndarray | None:
+        """The paper's score of each episode: minus the distance from its final outcome
+        ``(n, outcome_dim)`` to the goal's centre. None for an environment without a goal."""
+        if self.goal is None:
+            return None
+        outcomes = np.asarray(final_outcomes, dtype=float)[:, :2]
+        return -np.linalg.norm(outcomes - np.asarray(self.goal[:2]), axis=1)
 
     def make_kwargs(self, env_config: Any) -> dict[str, Any]:
         """The `make_vec` keywords that the config's `env` section (`EnvConfig`) sets."""
