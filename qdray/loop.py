@@ -55,6 +55,20 @@ class IterationReport:
     metrics: dict[str, float] = field(default_factory=dict)
 
 
+def _policy_metrics(stats: EpisodeStats) -> dict[str, float]:
+    """What the archive's episodes of an iteration did: ``policy/moved_mean`` and
+    ``policy/moved_max``, how far their outcomes went (Episodes.moved), and ``policy/at_bound``,
+    the share of their action coordinates at the bound. An actor whose tanh is saturated holds
+    one posture: at_bound near 1 and moved near 0 (docs/results.md, ANT-MAZE)."""
+    if not stats.scored_action_coords:
+        return {}
+    return {
+        "policy/moved_mean": float(stats.scored_moved.mean()),
+        "policy/moved_max": float(stats.scored_moved.max()),
+        "policy/at_bound": stats.scored_at_bound / stats.scored_action_coords,
+    }
+
+
 def _roles_for(cfg: ExperimentConfig) -> np.ndarray:
     n = cfg.qdrl.n_actors
     n_quality = int(round(n * cfg.variant.quality_fraction))
@@ -71,6 +85,11 @@ class EpisodeStats:
     scored_reached_goal: np.ndarray  # (n_actors,) bool
     scored_final_outcomes: np.ndarray  # (n_actors, outcome_dim): the archive's outcomes
     rollout_s: float = 0.0  # wall time of the rollout (the slowest evaluator's)
+    # What the archive's episodes did (qdray.rollout.Episodes.moved and .actions_at_bound):
+    # how far each went, and how many of their action coordinates sat at the bound, of how many.
+    scored_moved: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    scored_at_bound: int = 0
+    scored_action_coords: int = 0
 
     @staticmethod
     def concatenate(parts: list[EpisodeStats]) -> EpisodeStats:
@@ -81,6 +100,9 @@ class EpisodeStats:
             scored_reached_goal=np.concatenate([p.scored_reached_goal for p in parts]),
             scored_final_outcomes=np.concatenate([p.scored_final_outcomes for p in parts]),
             rollout_s=max(p.rollout_s for p in parts),
+            scored_moved=np.concatenate([p.scored_moved for p in parts]),
+            scored_at_bound=sum(p.scored_at_bound for p in parts),
+            scored_action_coords=sum(p.scored_action_coords for p in parts),
         )
 
 
@@ -307,6 +329,9 @@ class Evaluator:
             scored.reached_goal,
             scored.final_outcomes,
             time.perf_counter() - started,
+            scored_moved=scored.moved,
+            scored_at_bound=scored.actions_at_bound,
+            scored_action_coords=int(scored.actions.size),
         )
         return transitions, scored, stats
 
@@ -694,6 +719,7 @@ class QDRL(ScoreMarks):
             "return/mean": float(stats.scored_returns.mean()),
             "return/best_so_far": self.best_return,
             "goal/episodes_in_goal": float(stats.scored_reached_goal.sum()),
+            **_policy_metrics(stats),
             **self._score_metrics(),
             **archive,
             "archive/added_new": float((statuses == AddStatus.NEW).sum()),

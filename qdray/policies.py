@@ -26,8 +26,7 @@ from typing import Any
 
 import numpy as np
 
-#: ``|a|`` above this counts as at the bound of [-1, 1].
-SATURATED = 0.99
+from qdray.rollout import SATURATED
 #: Steps the bang-bang baseline holds each random action at ±1 (temporally correlated torques).
 HOLD = 20
 

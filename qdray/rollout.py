@@ -13,6 +13,9 @@ import numpy as np
 
 from qdray.td3 import BatchedActors
 
+#: ``|a|`` above this counts as at the bound of [-1, 1] (a saturated tanh).
+SATURATED = 0.99
+
 
 @dataclass
 class Episodes:
@@ -43,6 +46,19 @@ class Episodes:
         """``(n,)`` the reward of each episode's last step (on the mazes: minus the final
         distance to the goal)."""
         return self.rewards[np.cumsum(self.lengths) - 1]
+
+    @property
+    def moved(self) -> np.ndarray:
+        """``(n,)`` how far each episode's outcome went: from the outcome after its first step to
+        its final outcome (on ANT-MAZE an ant that holds one posture moves less than 0.5)."""
+        first = self.outcomes[np.cumsum(self.lengths) - self.lengths]
+        return np.linalg.norm(self.final_outcomes - first, axis=1)
+
+    @property
+    def actions_at_bound(self) -> int:
+        """How many action coordinates of all the transitions are at the bound
+        (``|a| > SATURATED``): the actors' tanh saturated, or the noise clipped there."""
+        return int(np.count_nonzero(np.abs(self.actions) > SATURATED))
 
     @staticmethod
     def concatenate(parts: list[Episodes]) -> Episodes:

@@ -480,3 +480,20 @@ def test_a_run_with_the_default_backend_compiles_once_and_logs_it():
     again, reports_again = run(*settings)
     assert _metrics_without_time(reports) == _metrics_without_time(reports_again)
     np.testing.assert_array_equal(algo.generation.params, again.generation.params)
+
+
+def test_an_iteration_reports_how_far_its_policies_moved_and_how_often_at_the_bound():
+    algo, reports = run("rollout.archive_episode=noiseless", steps=1_600)
+    for r in reports:
+        assert 0.0 <= r.metrics["policy/at_bound"] <= 1.0
+        assert 0.0 <= r.metrics["policy/moved_mean"] <= r.metrics["policy/moved_max"]
+    # The last iteration's numbers are those of its archive (noiseless) episodes.
+    [_], [scored], [stats] = algo.evaluate(algo.generation)
+    np.testing.assert_allclose(stats.scored_moved, scored.moved)
+    assert stats.scored_at_bound == scored.actions_at_bound
+    assert stats.scored_action_coords == scored.actions.size
+    # Actors pinned at the bound (a saturated tanh): every coordinate counts.
+    pinned = algo.generation.params.copy()
+    pinned[:, -2:] = 50.0  # the output layer's biases
+    [_], [_], [stats] = algo.evaluate(type(algo.generation)(pinned, algo.roles, algo.roles))
+    assert stats.scored_at_bound == stats.scored_action_coords

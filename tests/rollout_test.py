@@ -95,3 +95,17 @@ def test_concatenate_keeps_episode_order():
     assert both.lengths.tolist() == a.lengths.tolist() + b.lengths.tolist()
     np.testing.assert_array_equal(both.obs[: a.env_steps], a.obs)
     np.testing.assert_array_equal(both.final_outcomes[2:], b.final_outcomes)
+
+
+def test_moved_and_actions_at_bound_count_what_each_episode_did():
+    env = make_vec("qdray/PointMaze-v0", 3)
+    # Actor 0 pushes right at the bound, actor 1 at half its speed, actor 2 stands still.
+    actors = ConstantActors([[1.0, 0.0], [0.5, 0.0], [0.0, 0.0]])
+    ep = rollout(env, actors, np.random.default_rng(0), action_noise=0.0, gamma=0.99)
+    ends = np.cumsum(ep.lengths) - 1
+    starts = ends - ep.lengths + 1
+    by_hand = [np.linalg.norm(ep.outcomes[e] - ep.outcomes[s]) for s, e in zip(starts, ends)]
+    np.testing.assert_allclose(ep.moved, by_hand)
+    assert ep.moved[0] > 0.5 and ep.moved[1] > 0.5 and ep.moved[2] == 0.0  # 0 stops at a wall
+    # Only actor 0's first coordinate is at the bound, on every one of its steps.
+    assert ep.actions_at_bound == ep.lengths[0]
