@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from qdray.rollout import SATURATED
+
 #: Steps the bang-bang baseline holds each random action at ±1 (temporally correlated torques).
 HOLD = 20
 

@@ -104,7 +104,9 @@ def test_moved_and_actions_at_bound_count_what_each_episode_did():
     ep = rollout(env, actors, np.random.default_rng(0), action_noise=0.0, gamma=0.99)
     ends = np.cumsum(ep.lengths) - 1
     starts = ends - ep.lengths + 1
-    by_hand = [np.linalg.norm(ep.outcomes[e] - ep.outcomes[s]) for s, e in zip(starts, ends)]
+    by_hand = [
+        np.linalg.norm(ep.outcomes[e] - ep.outcomes[s]) for s, e in zip(starts, ends, strict=True)
+    ]
     np.testing.assert_allclose(ep.moved, by_hand)
     assert ep.moved[0] > 0.5 and ep.moved[1] > 0.5 and ep.moved[2] == 0.0  # 0 stops at a wall
     # Only actor 0's first coordinate is at the bound, on every one of its steps.
