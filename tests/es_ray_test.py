@@ -132,3 +132,16 @@ def test_an_es_run_from_the_command_line_records_like_qd_td3(workdir_with_store,
         timeout=300,
     )
     assert resumed.returncode == 0, resumed.stderr[-3000:]
+
+
+def test_the_kill_hook_lets_exactly_one_of_many_callers_die(tmp_path):
+    # Two workers that take their tasks at the same moment once both found the marker missing
+    # and both died; creating it with O_EXCL lets one caller, and only one, through.
+    from concurrent.futures import ThreadPoolExecutor
+
+    from qdray.es.distributed import _first_to_create
+
+    marker = str(tmp_path / "killed")
+    with ThreadPoolExecutor(8) as pool:
+        firsts = list(pool.map(lambda _: _first_to_create(marker), range(64)))
+    assert firsts.count(True) == 1 and os.path.exists(marker)

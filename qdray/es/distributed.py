@@ -19,15 +19,24 @@ from qdray.es.evaluate import ESEvaluator, Played
 from qdray.loop import PartDied
 
 
+def _first_to_create(path: str) -> bool:
+    """Creates ``path`` if no process has yet: True for exactly one caller (``O_EXCL``), so two
+    workers that take their tasks at the same moment cannot both see it missing."""
+    try:
+        os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return False
+    return True
+
+
 class _ESWorker(ESEvaluator):
     def perturbed_chunks(self, theta, offsets, iteration: int, chunks: list[int], centre=None):
         """The chunks' episodes, the centre's (``ESEvaluator.perturbed``), and this
         incarnation's process id (restarts are counted from it)."""
         hook = os.environ.get("QDRAY_TEST_KILL_ES_WORKER")
-        if hook and chunks and not os.path.exists(hook):
-            # Tests: die once in the middle of a task (the marker file stops the restarted
-            # worker from dying again).
-            open(hook, "w").close()
+        if hook and chunks and _first_to_create(hook):
+            # Tests: one worker dies once in the middle of a task (the marker file stops the
+            # restarted worker, and the other workers, from dying too).
             os._exit(1)
         return (*self.perturbed(theta, offsets, iteration, chunks, centre), os.getpid())
 
