@@ -28,27 +28,11 @@ import torch
 from qdray.config import load_config
 from qdray.envs import ENVS, make_vec
 from qdray.loop import Evaluator, Learner, RunSeeds, _roles_for
-from qdray.policies import HOLD
+from qdray.policies import RandomActions
 from qdray.rollout import SATURATED, rollout
 from qdray.td3 import init_actor_params
 
 CONFIG = "experiments/ant_maze/qdray-ant-q-td3.toml"
-
-
-class RandomActions:
-    """Uniform random actions, or random +-1 held ``HOLD`` steps (``act`` as BatchedActors)."""
-
-    def __init__(self, kind: str, rng: np.random.Generator, n: int, action_dim: int):
-        self.kind, self.rng, self.shape, self.t = kind, rng, (n, action_dim), 0
-        self.held = np.zeros(self.shape, np.float32)
-
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        if self.kind == "uniform":
-            return self.rng.uniform(-1.0, 1.0, self.shape).astype(np.float32)
-        if self.t % HOLD == 0:
-            self.held = self.rng.choice([-1.0, 1.0], self.shape).astype(np.float32)
-        self.t += 1
-        return self.held
 
 
 def main() -> None:

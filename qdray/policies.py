@@ -86,6 +86,26 @@ def play(act, env_id: str, seed: int, steps: int | None = None, who: str = "") -
     )
 
 
+class RandomActions:
+    """``n`` policies that ignore the observation: ``"uniform"`` draws every action from U(-1, 1);
+    ``"held"`` draws each coordinate at ±1 and holds it ``HOLD`` steps (torques that move the
+    ant, where independent ones cancel). ``act`` as :class:`qdray.td3.BatchedActors`'s."""
+
+    def __init__(self, kind: str, rng: np.random.Generator, n: int, action_dim: int):
+        if kind not in ("uniform", "held"):
+            raise ValueError(f"kind: expected 'uniform' or 'held', got {kind!r}")
+        self.kind, self.rng, self.shape, self.age = kind, rng, (n, action_dim), HOLD
+        self.held = np.zeros(self.shape, np.float32)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        if self.kind == "uniform":
+            return self.rng.uniform(-1.0, 1.0, self.shape).astype(np.float32)
+        if self.age >= HOLD:
+            self.held, self.age = self.rng.choice([-1.0, 1.0], self.shape).astype(np.float32), 0
+        self.age += 1
+        return self.held
+
+
 def _actor(params: np.ndarray, obs_dim: int, action_dim: int, hidden: tuple[int, ...]):
     from qdray.td3 import BatchedActors
 
@@ -149,16 +169,12 @@ def report(checkpoint: str | Path, steps: int | None = None) -> dict[str, Any]:
     generator = torch.Generator().manual_seed(cfg.seed)
     add(_actor(init_actor_params(1, *dims, generator)[0], *dims), "untrained")
     rng = np.random.default_rng(cfg.seed)
-    add(lambda _obs: rng.uniform(-1.0, 1.0, info.action_dim), "uniform random actions")
-    held = {"action": None, "age": HOLD}
-
-    def bang_bang(_obs) -> np.ndarray:
-        if held["age"] >= HOLD:
-            held["action"], held["age"] = rng.choice([-1.0, 1.0], info.action_dim), 0
-        held["age"] += 1
-        return held["action"]
-
-    add(bang_bang, f"random ±1, held {HOLD} steps")
+    for kind, who in (
+        ("uniform", "uniform random actions"),
+        ("held", f"random ±1, held {HOLD} steps"),
+    ):
+        random = RandomActions(kind, rng, 1, info.action_dim)
+        add(lambda obs, random=random: random.act(obs[None])[0], who)
 
     counters = state["counters"]
     buffer = None
