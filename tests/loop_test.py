@@ -6,7 +6,7 @@ from conftest import SMOKE
 
 from qdray.archive import novelty
 from qdray.config import PARTITION_RULES, ROLE_ASSIGNMENTS, load_config
-from qdray.loop import QDRL, _unique_rows, drawn_rows, score_mark_key, train
+from qdray.loop import QDRL, Generation, _unique_rows, drawn_rows, score_mark_key, train
 from qdray.selection import deal_roles
 from qdray.td3 import DIVERSITY, QUALITY, BatchedActors
 
@@ -495,5 +495,6 @@ def test_an_iteration_reports_how_far_its_policies_moved_and_how_often_at_the_bo
     # Actors pinned at the bound (a saturated tanh): every coordinate counts.
     pinned = algo.generation.params.copy()
     pinned[:, -2:] = 50.0  # the output layer's biases
-    [_], [_], [stats] = algo.evaluate(type(algo.generation)(pinned, algo.roles, algo.roles))
+    unselected = np.full(len(pinned), -1)
+    [_], [_], [stats] = algo.evaluate(Generation(pinned, algo.roles.copy(), unselected))
     assert stats.scored_at_bound == stats.scored_action_coords
