@@ -28,8 +28,7 @@ import torch
 from qdray.config import load_config
 from qdray.envs import ENVS, make_vec
 from qdray.loop import Evaluator, Learner, RunSeeds, _roles_for
-from qdray.policies import RandomActions
-from qdray.rollout import SATURATED, rollout
+from qdray.rollout import SATURATED, RandomActions, rollout
 from qdray.td3 import init_actor_params
 
 CONFIG = "experiments/ant_maze/qdray-ant-q-td3.toml"

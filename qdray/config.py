@@ -73,6 +73,8 @@ NOVELTY_DISTANCES = ("auto", "euclidean", "squared")
 
 SELECTION_QUALITY = ("discounted", "undiscounted", "final")
 ARCHIVE_EPISODES = ("noisy", "noiseless")
+#: What a warm-up episode plays (qdray.rollout.RandomActions).
+WARMUP_ACTIONS = ("held", "uniform")
 # The rules that split the selection into two disjoint halves, as the paper does, first; then
 # qdray's extensions, which may give a member both roles (selection.deal_roles).
 PARTITION_RULES = ("random", "novelty_half")
@@ -184,6 +186,20 @@ class RolloutConfig:
         "collects the transitions, as the paper has it) or 'noiseless' (a separate episode "
         "without noise, whose transitions are stored as well and whose steps count)",
         default="noisy",
+    )
+    warmup_rounds: int = _help(
+        "rounds of random-action episodes played before the initial population's, one episode "
+        "per actor each round, whose transitions fill the replay buffer (not the archive): "
+        "their env steps count toward the budget but earn no gradient steps, as in TD3's "
+        "reference code's random start; 0, the paper's (Algorithm 2 fills the buffer with the "
+        "initial population's episodes alone)",
+        default=0,
+    )
+    warmup_actions: str = _help(
+        "what a warm-up episode plays: 'held' (each torque drawn at -1 or +1 and held 20 steps, "
+        "which moves the ant where independent draws cancel) or 'uniform' (every action drawn "
+        "from U(-1, 1), TD3's reference code's)",
+        default="held",
     )
 
 
@@ -610,6 +626,8 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
         return cfg
     _check_choice("qdrl.selection_quality", cfg.qdrl.selection_quality, SELECTION_QUALITY)
     _check_choice("rollout.archive_episode", cfg.rollout.archive_episode, ARCHIVE_EPISODES)
+    _check_choice("rollout.warmup_actions", cfg.rollout.warmup_actions, WARMUP_ACTIONS)
+    _check_positive("rollout.warmup_rounds", cfg.rollout.warmup_rounds, strict=False)
     _check_choice("qdrl.role_assignment", cfg.qdrl.role_assignment, ROLE_ASSIGNMENTS)
     _check_choice("preset", cfg.preset, PRESETS)
     _check_choice("qdrl.novelty_reference", cfg.qdrl.novelty_reference, NOVELTY_REFERENCES)

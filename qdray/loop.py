@@ -24,7 +24,7 @@ from qdray.config import ConfigError, ExperimentConfig, QDRLConfig
 from qdray.envs import ENVS, make_vec
 from qdray.memory import keep_freed_memory
 from qdray.replay import ReplayBuffer
-from qdray.rollout import Episodes, rollout
+from qdray.rollout import Episodes, RandomActions, rollout
 from qdray.selection import deal_roles, nondominated_fronts, select_generation, selection_scores
 from qdray.td3 import (
     DIVERSITY,
@@ -305,19 +305,28 @@ class Evaluator:
         self.rng.bit_generator.state = state["rng"]
 
     def evaluate(
-        self, params: np.ndarray, start: int = 0, stop: int | None = None
+        self,
+        params: np.ndarray,
+        start: int = 0,
+        stop: int | None = None,
+        random_actions: str | None = None,
     ) -> tuple[Episodes, Episodes, EpisodeStats]:
         """Actors ``params[start:stop]`` play one episode each. Returns (episodes for the replay
         buffer, episodes whose return and outcome go to the archive, their stats); the two are
-        the same unless ``rollout.archive_episode = "noiseless"``."""
+        the same unless ``rollout.archive_episode = "noiseless"``. With ``random_actions`` (a
+        :class:`~qdray.rollout.RandomActions` kind: the warm-up) random actions play in the
+        actors' places, one episode each, without exploration noise or a second episode."""
         started = time.perf_counter()
         info, r = self.info, self.cfg.rollout
-        actors = BatchedActors(
-            params[start:stop], info.obs_dim, info.action_dim, self.cfg.td3.actor_hidden
-        )
+        params = params[start:stop]
         gamma = self.cfg.td3.gamma
-        noisy = rollout(self.env, actors, self.rng, r.action_noise, gamma, r.noise_correlation)
-        if r.archive_episode == "noisy":
+        if random_actions is not None:
+            actors = RandomActions(random_actions, self.rng, len(params), info.action_dim)
+            noisy = rollout(self.env, actors, self.rng, 0.0, gamma)
+        else:
+            actors = BatchedActors(params, info.obs_dim, info.action_dim, self.cfg.td3.actor_hidden)
+            noisy = rollout(self.env, actors, self.rng, r.action_noise, gamma, r.noise_correlation)
+        if r.archive_episode == "noisy" or random_actions is not None:
             transitions, scored = noisy, noisy
         else:
             scored = rollout(self.env, actors, self.rng, 0.0, gamma)
@@ -476,7 +485,9 @@ class Parts(Protocol):
     ) -> tuple[Any, Any]:
         """``n_steps`` population gradient steps from ``params``: new parameters and losses."""
 
-    def evaluate(self, worker: int, params: Any, start: int, stop: int) -> tuple[Any, Any, Any]:
+    def evaluate(
+        self, worker: int, params: Any, start: int, stop: int, random_actions: str | None = None
+    ) -> tuple[Any, Any, Any]:
         """Evaluator ``worker`` plays actors ``start:stop``: transitions, scored episodes, stats."""
 
     def add_transitions(self, transitions: list) -> Any:
@@ -525,8 +536,10 @@ class LocalParts:
     def update(self, params, roles, n_steps, outcomes) -> tuple[np.ndarray, dict[str, float]]:
         return self.learner.update(params, roles, n_steps, outcomes)
 
-    def evaluate(self, worker, params, start, stop) -> tuple[Episodes, Episodes, EpisodeStats]:
-        return self.evaluators[worker].evaluate(params, start, stop)
+    def evaluate(
+        self, worker, params, start, stop, random_actions=None
+    ) -> tuple[Episodes, Episodes, EpisodeStats]:
+        return self.evaluators[worker].evaluate(params, start, stop, random_actions)
 
     def add_transitions(self, transitions: list) -> int:
         return self.learner.add(*transitions)
@@ -662,16 +675,34 @@ class QDRL(ScoreMarks):
         self.gradient_steps += n_steps
         return Generation(params, generation.roles, generation.parents), losses
 
-    def evaluate(self, generation: Generation) -> tuple[list, list, list]:
-        """Step 3: every actor plays one episode, each evaluator a consecutive slice."""
+    def evaluate(
+        self, generation: Generation, random_actions: str | None = None
+    ) -> tuple[list, list, list]:
+        """Step 3: every actor plays one episode, each evaluator a consecutive slice (with
+        ``random_actions``, random actions play in their places: :meth:`warm_up`)."""
         p = self.parts
         bounds = slice_bounds(self.cfg.qdrl.n_actors, p.n_evaluators)
         results = [
-            p.evaluate(w, generation.params, int(bounds[w]), int(bounds[w + 1]))
+            p.evaluate(w, generation.params, int(bounds[w]), int(bounds[w + 1]), random_actions)
             for w in range(p.n_evaluators)
         ]
         transitions, scored, stats = (list(x) for x in zip(*results, strict=True))
         return transitions, scored, stats
+
+    def warm_up(self) -> int:
+        """Before the initial population plays: ``rollout.warmup_rounds`` rounds of one
+        random-action episode per actor, into the replay buffer alone (the archive never sees
+        them). Their env steps count in ``env_steps`` but not in ``last_eval_steps``, so they
+        earn no gradient steps: the buffer starts with experience of an ant in motion, as TD3's
+        random start gives it. The paper has no warm-up (``warmup_rounds = 0``). Returns the
+        env steps played."""
+        r, p, played = self.cfg.rollout, self.parts, 0
+        for _ in range(r.warmup_rounds):
+            transitions, _, stats = self.evaluate(self.generation, r.warmup_actions)
+            p.add_transitions(transitions)
+            played += EpisodeStats.concatenate(p.get(stats)).env_steps
+        self.env_steps += played
+        return played
 
     def store(self, generation: Generation, transitions: list, scored: list, stats: list):
         """Step 4: transitions into the replay buffer; (params, return, outcome) to the archive.
@@ -831,6 +862,7 @@ def train(
     until ``max_env_steps`` env steps have been played, or until ``on_iteration`` returns True."""
     if algo.env_steps == 0:  # a resumed run has played its initial episodes already
         started = time.perf_counter()
+        algo.warm_up()
         transitions, scored, stats = algo.evaluate(algo.generation)
         statuses, stats = algo.store(algo.generation, transitions, scored, stats)
         if on_iteration(algo.report(statuses, stats, {}, time.perf_counter() - started)):

@@ -26,10 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from qdray.rollout import SATURATED
-
-#: Steps the bang-bang baseline holds each random action at ±1 (temporally correlated torques).
-HOLD = 20
+from qdray.rollout import HOLD, SATURATED, RandomActions
 
 
 @dataclass
@@ -84,26 +81,6 @@ def play(act, env_id: str, seed: int, steps: int | None = None, who: str = "") -
         saturated=float((a > SATURATED).mean()),
         action_spread=float(np.stack(actions).std(axis=0).mean()),
     )
-
-
-class RandomActions:
-    """``n`` policies that ignore the observation: ``"uniform"`` draws every action from U(-1, 1);
-    ``"held"`` draws each coordinate at ±1 and holds it ``HOLD`` steps (torques that move the
-    ant, where independent ones cancel). ``act`` as :class:`qdray.td3.BatchedActors`'s."""
-
-    def __init__(self, kind: str, rng: np.random.Generator, n: int, action_dim: int):
-        if kind not in ("uniform", "held"):
-            raise ValueError(f"kind: expected 'uniform' or 'held', got {kind!r}")
-        self.kind, self.rng, self.shape, self.age = kind, rng, (n, action_dim), HOLD
-        self.held = np.zeros(self.shape, np.float32)
-
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        if self.kind == "uniform":
-            return self.rng.uniform(-1.0, 1.0, self.shape).astype(np.float32)
-        if self.age >= HOLD:
-            self.held, self.age = self.rng.choice([-1.0, 1.0], self.shape).astype(np.float32), 0
-        self.age += 1
-        return self.held
 
 
 def _actor(params: np.ndarray, obs_dim: int, action_dim: int, hidden: tuple[int, ...]):

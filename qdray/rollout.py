@@ -16,6 +16,9 @@ from qdray.td3 import BatchedActors
 #: ``|a|`` above this counts as at the bound of [-1, 1] (a saturated tanh).
 SATURATED = 0.99
 
+#: Steps the bang-bang random actions hold each draw at ±1 (temporally correlated torques).
+HOLD = 20
+
 
 @dataclass
 class Episodes:
@@ -142,3 +145,23 @@ def rollout(
         final_outcomes=out_buf[last, cols].copy(),
         reached_goal=term_buf[last, cols].copy(),
     )
+
+
+class RandomActions:
+    """``n`` policies that ignore the observation: ``"uniform"`` draws every action from U(-1, 1);
+    ``"held"`` draws each coordinate at ±1 and holds it ``HOLD`` steps (torques that move the
+    ant, where independent ones cancel). ``act`` as :class:`qdray.td3.BatchedActors`'s."""
+
+    def __init__(self, kind: str, rng: np.random.Generator, n: int, action_dim: int):
+        if kind not in ("uniform", "held"):
+            raise ValueError(f"kind: expected 'uniform' or 'held', got {kind!r}")
+        self.kind, self.rng, self.shape, self.age = kind, rng, (n, action_dim), HOLD
+        self.held = np.zeros(self.shape, np.float32)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        if self.kind == "uniform":
+            return self.rng.uniform(-1.0, 1.0, self.shape).astype(np.float32)
+        if self.age >= HOLD:
+            self.held, self.age = self.rng.choice([-1.0, 1.0], self.shape).astype(np.float32), 0
+        self.age += 1
+        return self.held

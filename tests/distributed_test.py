@@ -45,8 +45,9 @@ def _run(cfg, parts=None):
     return algo, reports
 
 
-def test_one_worker_on_ray_computes_what_one_process_computes():
-    cfg = load_config(SMOKE, ["qdrl.max_env_steps=4000", "seed=5"])
+@pytest.mark.parametrize("warm_up", [[], ["rollout.warmup_rounds=2"]], ids=["", "warm-up"])
+def test_one_worker_on_ray_computes_what_one_process_computes(warm_up):
+    cfg = load_config(SMOKE, ["qdrl.max_env_steps=4000", "seed=5", *warm_up])
     local, local_reports = _run(cfg)
     parts = RayParts(cfg, RunSeeds(cfg.seed))
     on_ray, ray_reports = _run(cfg, parts)
@@ -157,8 +158,8 @@ def _worker_that_dies_in_its_phase(phase: int, seed: np.random.SeedSequence, mar
             self._doomed = (seed.entropy, seed.spawn_key) == doomed_seed
             self._phases = 0
 
-        def evaluate(self, params, start, stop):
-            played = super().evaluate(params, start, stop)
+        def evaluate(self, params, start, stop, random_actions=None):
+            played = super().evaluate(params, start, stop, random_actions)
             self._phases += 1
             if self._doomed and self._phases == phase:
                 try:

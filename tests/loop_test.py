@@ -498,3 +498,41 @@ def test_an_iteration_reports_how_far_its_policies_moved_and_how_often_at_the_bo
     unselected = np.full(len(pinned), -1)
     [_], [_], [stats] = algo.evaluate(Generation(pinned, algo.roles.copy(), unselected))
     assert stats.scored_at_bound == stats.scored_action_coords
+
+
+@pytest.mark.parametrize("kind", ["held", "uniform"])
+def test_a_warm_up_fills_the_buffer_with_random_actions_and_earns_no_gradient_steps(kind):
+    cfg = load_config(
+        ANT_QUICK,
+        [
+            "qdrl.n_actors=2",
+            "env.max_episode_steps=50",
+            "qdrl.max_env_steps=400",
+            "qdrl.gradient_steps_ratio=0.05",
+            "td3.batch_size=32",
+            "rollout.warmup_rounds=2",
+            f"rollout.warmup_actions={kind}",
+        ],
+    )
+    reports = []
+    algo = train(QDRL(cfg), cfg.qdrl.max_env_steps, reports.append)
+    # Two rounds of two 50-step random episodes, then the initial population's and iteration 1's.
+    assert [r.env_steps for r in reports] == [300, 400]
+    assert algo.gradient_steps == int(100 * 0.05)  # the warm-up's 200 steps earn none
+    buffer = algo.parts.learner.buffer
+    assert len(buffer) == algo.env_steps == 400
+    actions = buffer.state_dict()["actions"]
+    warm, policies = actions[:200], actions[200:]
+    if kind == "held":
+        assert (np.abs(warm) == 1).all()
+        episode = warm[:50]  # held 20 steps, then drawn again
+        assert (episode[:20] == episode[0]).all() and (episode[20:40] == episode[20]).all()
+        assert (episode[19] != episode[20]).any()
+    else:
+        assert np.abs(warm).max() <= 1 and 0.4 < np.abs(warm).mean() < 0.6
+    assert np.abs(policies).mean() < 0.3  # untrained actors, near 0, plus noise of std 0.1
+
+
+def test_the_paper_s_run_has_no_warm_up():
+    assert load_config(SMOKE).rollout.warmup_rounds == 0
+    assert load_config(ANT_QUICK.parent / "qd-td3.toml").rollout.warmup_rounds == 0

@@ -37,7 +37,7 @@ class _PolicyWorker(Evaluator):
         torch.set_num_threads(1)
         super().__init__(cfg, num_envs, seed)
 
-    def evaluate_from(self, params, start: int, stop: int, state: dict | None):
+    def evaluate_from(self, params, start: int, stop: int, state: dict | None, random_actions=None):
         """``evaluate`` from the random state ``state`` (the one this worker ended its previous
         phase with; None in the first phase, which starts from the worker's seed). Returns the
         episodes, the state after them, and where this incarnation of the worker runs. A worker
@@ -45,7 +45,7 @@ class _PolicyWorker(Evaluator):
         episodes."""
         if state is not None:
             self.load_state_dict(state)
-        transitions, scored, stats = self.evaluate(params, start, stop)
+        transitions, scored, stats = self.evaluate(params, start, stop, random_actions)
         return transitions, scored, stats, self.state_dict(), self.where()
 
     node_id = _node_id
@@ -273,10 +273,12 @@ class RayParts:
     def update(self, params, roles, n_steps, outcomes) -> tuple[ray.ObjectRef, ray.ObjectRef]:
         return self.learner.update.options(num_returns=2).remote(params, roles, n_steps, outcomes)
 
-    def evaluate(self, worker, params, start, stop) -> tuple[ray.ObjectRef, ...]:
+    def evaluate(
+        self, worker, params, start, stop, random_actions=None
+    ) -> tuple[ray.ObjectRef, ...]:
         call = self.evaluators[worker].evaluate_from.options(num_returns=5)
         transitions, scored, stats, state, where = call.remote(
-            params, start, stop, self._states[worker]
+            params, start, stop, self._states[worker], random_actions
         )
         self._states[worker] = state
         self._where_pending[worker] = where
