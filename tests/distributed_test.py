@@ -217,11 +217,11 @@ def test_a_restart_is_a_line_and_a_metric_of_the_run(tmp_path, monkeypatch, caps
     evaluate = runtime.RayParts.evaluate
     calls = []
 
-    def kill_once(self, worker, params, start, stop):
+    def kill_once(self, worker, params, start, stop, random_actions=None):
         calls.append(worker)
         if len(calls) == 5:  # worker 0 in iteration 2: a phase in flight on a dead worker
             ray.kill(self.evaluators[worker], no_restart=False)
-        return evaluate(self, worker, params, start, stop)
+        return evaluate(self, worker, params, start, stop, random_actions)
 
     monkeypatch.setattr(runtime.RayParts, "evaluate", kill_once)
     args = ["run", str(SMOKE), "--quiet", "--set", "runtime.workers=2", "--summary", "s.json"]
