@@ -655,6 +655,8 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
             f"rollout.noise_correlation: must be in [0, 1), got {cfg.rollout.noise_correlation!r}"
         )
     t = cfg.td3
+    _check_positive("td3.saturation_penalty", t.saturation_penalty, strict=False)
+    _check_positive("td3.saturation_bound", t.saturation_bound)
     for key in ("lr", "batch_size", "policy_delay", "target_update_interval"):
         _check_positive(f"td3.{key}", getattr(t, key))
     for key in ("target_noise", "target_noise_clip"):

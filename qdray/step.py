@@ -27,6 +27,8 @@ against a plain per-actor TD3 written with ``torch.nn``):
 4. (every ``policy_delay`` critic steps) each actor's loss ``-mean_b Q_1(s, pi(s))`` against the
    updated twin 1 of its role, summed over actors (so each gets its own TD3 gradient), its
    gradient through Q_1 to the actions and back through the actor; Adam; actor targets move.
+   With ``td3.saturation_penalty`` (qdray's knob, off by default) each actor's loss also pays
+   for pre-tanh outputs beyond ``td3.saturation_bound`` (:func:`saturation_penalty`).
 """
 
 from __future__ import annotations
@@ -66,6 +68,10 @@ class StepSpec:
     use_target_actor: bool
     betas: tuple[float, float] = (0.9, 0.999)
     eps: float = 1e-8
+    #: the actor's saturation penalty (:func:`saturation_penalty`): its weight (0: none) and
+    #: the |pre-tanh output| it starts at
+    saturation_penalty: float = 0.0
+    saturation_bound: float = 2.0
     #: the eager path steps Adam with torch's fused kernel, a compiled or captured one with the
     #: formulas (the kernel cannot be traced); both are torch's Adam
     fused_adam: bool = True
@@ -156,6 +162,30 @@ def actor_loss(q_of_policy: Tensor) -> Tensor:
     return -q_of_policy.mean(dim=-1)
 
 
+def saturation_penalty(pre_tanh: Tensor, weight: float, bound: float) -> tuple[Tensor, Tensor]:
+    """qdray's penalty on an actor's tanh saturating (``td3.saturation_penalty``), added to its
+    loss: ``weight mean_b sum_j max(0, |u_bj| - bound)^2`` over its pre-tanh outputs ``u``.
+
+    Without it (TD3, the paper) an actor whose critic slopes one way for long drives its
+    outputs deep into the tanh's flat tails, where ``tanh'(u) = 1 - a^2`` passes back almost
+    no gradient: the actions stay at the bound whatever the critic learns later. The penalty's
+    own gradient does not pass through the tanh, so it pulls ``u`` back however deep it is.
+
+    Args:
+        pre_tanh: ``(..., B, a)``, the output layer before its tanh.
+        weight: the penalty's weight.
+        bound: where it starts.
+
+    Returns:
+        ``(...)`` the penalty per actor, and its gradient to ``pre_tanh`` (same shape).
+    """
+    excess = (pre_tanh.abs() - bound).clamp(min=0.0)
+    batch = pre_tanh.shape[-2]
+    penalty = weight * excess.square().sum(dim=-1).mean(dim=-1)
+    grad = (2.0 * weight / batch) * excess * pre_tanh.sign()
+    return penalty, grad
+
+
 # --- networks: forward with saved activations, backward by hand -----------------------------
 
 #: Products with an inner size (or, for a weight's gradient, an outer size) up to this many are
@@ -206,25 +236,41 @@ def _tmm(x: Tensor, g: Tensor) -> Tensor:
     return torch.stack([(x[..., j : j + 1] * g).sum(dim=1) for j in range(k)], dim=1)
 
 
-def actor_forward(layers: list[Tensor], obs: Tensor) -> tuple[Tensor, list[Tensor]]:
+def actor_forward(
+    layers: list[Tensor], obs: Tensor, pre_tanh: list[Tensor] | None = None
+) -> tuple[Tensor, list[Tensor]]:
     """``n`` stacked actors on ``obs (n, B, o)`` -> actions ``(n, B, a)`` in [-1, 1] and the
-    inputs of every layer ``[obs, h1, ..., h_{L-1}]`` (for :func:`actor_grads`)."""
+    inputs of every layer ``[obs, h1, ..., h_{L-1}]`` (for :func:`actor_grads`). Given a list
+    ``pre_tanh``, the output layer's values before the tanh are appended to it."""
     inputs, h = [], obs
     last = len(layers) - 2
     for i in range(0, len(layers), 2):
         inputs.append(h)
         h = _affine(h, layers[i], layers[i + 1])
-        h = h.relu_() if i < last else h.tanh_()
+        if i < last:
+            h = h.relu_()
+        elif pre_tanh is None:
+            h = h.tanh_()
+        else:
+            pre_tanh.append(h)
+            h = torch.tanh(h)
     return h, inputs
 
 
 def actor_grads(
-    layers: list[Tensor], inputs: list[Tensor], out: Tensor, grad_out: Tensor
+    layers: list[Tensor],
+    inputs: list[Tensor],
+    out: Tensor,
+    grad_out: Tensor,
+    grad_pre_tanh: Tensor | None = None,
 ) -> list[Tensor]:
     """Gradients of the actors' weights and biases, given the loss's gradient to their actions
-    ``grad_out (n, B, a)`` and :func:`actor_forward`'s ``out`` and ``inputs``."""
+    ``grad_out (n, B, a)`` and :func:`actor_forward`'s ``out`` and ``inputs``; plus, if given,
+    a gradient straight to the output layer's values before the tanh (a penalty on them)."""
     grads: list[Tensor] = [None] * len(layers)  # type: ignore[list-item]
     g = grad_out * (1.0 - out * out)  # tanh'
+    if grad_pre_tanh is not None:
+        g = g + grad_pre_tanh
     for i in range(len(layers) - 2, -1, -2):
         x = inputs[i // 2]
         grads[i] = _tmm(x, g)
@@ -526,7 +572,9 @@ def actor_update(
     actor_layers = split(actor[0], spec.actor_shapes)
     q1_layers = [t[0::2] for t in split(critic_flat, spec.critic_shapes)]
     actor_in = obs if flags.per_actor else obs.expand(n, batch, spec.obs_dim)
-    policy_actions, inputs = actor_forward(actor_layers, actor_in)  # (n, B, a)
+    penalised = spec.saturation_penalty > 0.0
+    pre_tanh: list[Tensor] | None = [] if penalised else None
+    policy_actions, inputs = actor_forward(actor_layers, actor_in, pre_tanh)  # (n, B, a)
     if flags.per_actor:
         x1 = critic_input(
             obs.reshape(n_kinds, n_k * batch, spec.obs_dim),
@@ -540,10 +588,17 @@ def actor_update(
             policy_actions.reshape(n_kinds, n_k * batch, a_dim),
             m=n_k,
         )
-    losses = actor_loss(q1.view(n_kinds, n_k, batch)).mean(dim=1)
+    per_actor_loss = actor_loss(q1.view(n_kinds, n_k, batch))
+    grad_pre = None
+    if pre_tanh is not None:
+        penalty, grad_pre = saturation_penalty(
+            pre_tanh[0], spec.saturation_penalty, spec.saturation_bound
+        )
+        per_actor_loss = per_actor_loss + penalty.view(n_kinds, n_k)
+    losses = per_actor_loss.mean(dim=1)
     grad_q1 = torch.full_like(q1, -1.0 / batch)
     grad_actions = critic_action_grad(q1_layers, q1_hidden, grad_q1).view(n, batch, a_dim)
-    grads = actor_grads(actor_layers, inputs, policy_actions, grad_actions)
+    grads = actor_grads(actor_layers, inputs, policy_actions, grad_actions, grad_pre)
     adam_(actor[0], _flat(grads), actor[1], actor[2], actor[3], spec)
     if actor_target is not None:
         actor_target.lerp_(actor[0], spec.tau)

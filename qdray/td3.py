@@ -98,6 +98,22 @@ class TD3Config:
             "actors and both critics, cheaper, N/2 times less critic data"
         },
     )
+    saturation_penalty: float = field(
+        default=0.0,
+        metadata={
+            "help": "weight w of a penalty on the actor's tanh saturating, added to each actor's "
+            "-Q loss: w mean_b sum_j max(0, |u_bj| - saturation_bound)^2 over its pre-tanh "
+            "outputs u; a saturated tanh passes back almost no gradient, this pulls it back "
+            "(qdray's knob; 0, the paper's and TD3's: no penalty)"
+        },
+    )
+    saturation_bound: float = field(
+        default=2.0,
+        metadata={
+            "help": "|u| the saturation penalty starts at: 2.0, tanh(2) = 0.964, so actions "
+            "inside +-0.96 pay nothing"
+        },
+    )
 
 
 # --- flat actor parameters -------------------------------------------------------------------
@@ -452,6 +468,8 @@ class PopulationLearner:
             target_noise=config.target_noise,
             target_noise_clip=config.target_noise_clip,
             use_target_actor=config.use_target_actor,
+            saturation_penalty=config.saturation_penalty,
+            saturation_bound=config.saturation_bound,
         )
         #: how the step runs (:func:`qdray.step.make_runner`): its ``backend`` ("eager",
         #: "compile" or "cuda_graph"), ``compile_seconds`` and ``graphs`` once it ran

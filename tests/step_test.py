@@ -70,6 +70,56 @@ def test_actor_gradients_by_hand_are_autograds():
         torch.testing.assert_close(g_got, g_want)
 
 
+def test_the_saturation_penalty_s_gradient_by_hand_is_autograds():
+    n, rows, weight, bound = 3, 7, 0.7, 2.0
+    dims = [OBS, *HIDDEN, ACT]
+    shapes = [s for i, o in zip(dims[:-1], dims[1:], strict=True) for s in ((n, i, o), (n, 1, o))]
+    layers = _stack(shapes, 2)
+    obs = 3 * torch.randn(n, rows, OBS, generator=_gen(3), dtype=torch.float64)
+    pre_tanh = []
+    out, inputs = step.actor_forward(layers, obs, pre_tanh)
+    (u,) = pre_tanh
+    # Some outputs beyond the bound and some inside it: both sides of the penalty's kink.
+    assert (u.abs() > bound).any() and (u.abs() < bound).any()
+    torch.testing.assert_close(out, torch.tanh(u))
+    penalty, grad_u = step.saturation_penalty(u.detach(), weight, bound)
+    excess = (u.detach().abs() - bound).clamp(min=0)
+    torch.testing.assert_close(penalty, weight * (excess**2).sum(-1).mean(-1))  # by hand
+    grad_out = torch.randn(n, rows, ACT, generator=_gen(4), dtype=torch.float64)
+    loss = (out * grad_out).sum() + step.saturation_penalty(u, weight, bound)[0].sum()
+    want = torch.autograd.grad(loss, layers)
+    got = step.actor_grads(layers, inputs, out.detach(), grad_out, grad_u)
+    for g_got, g_want in zip(got, want, strict=True):
+        torch.testing.assert_close(g_got, g_want)
+
+
+@pytest.mark.parametrize("backend", ["eager", "compile"])
+def test_the_saturation_penalty_pulls_saturated_actors_back_under_its_bound(backend):
+    from qdray.td3 import BatchedActors
+
+    roles = _roles((QUALITY, DIVERSITY))
+    params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(0))
+    params[:, -ACT:] = 6.0  # the output layer's biases: every action at tanh(6) = 0.99999
+    obs = np.random.default_rng(0).normal(size=(20, 4, OBS)).astype(np.float32)
+
+    def actions(p):
+        actors = BatchedActors(p, OBS, ACT, HIDDEN)
+        return np.abs(np.stack([actors.act(o) for o in obs]))
+
+    assert actions(params).min() > 0.999
+    after = {}
+    for weight in (0.0, 10.0):
+        learner = _learner(backend, saturation_penalty=weight, lr=1e-2)
+        learner.set_generation(params, roles)
+        losses = learner.update(*_phase(200, 0, per_actor=True))
+        assert np.isfinite(list(losses.values())).all()
+        after[weight] = actions(learner.actor_params())
+    # With the penalty the actions come back inside the bound (tanh(2) = 0.964, a soft wall);
+    # without it the actors stay saturated (their tanh passes back 1e-5 of the critic's slope).
+    assert after[10.0].max() < np.tanh(3.0) and after[10.0].mean() < 0.9
+    assert after[0.0].mean() > 0.99
+
+
 @pytest.mark.parametrize("fused", [True, False], ids=["kernel", "formulas"])
 def test_adam_is_torchs_adam(fused):
     spec = _learner().spec
