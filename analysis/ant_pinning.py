@@ -28,7 +28,7 @@ import torch
 from qdray.config import load_config
 from qdray.envs import ENVS, make_vec
 from qdray.loop import Evaluator, Learner, RunSeeds, _roles_for
-from qdray.rollout import SATURATED, RandomActions, rollout
+from qdray.rollout import RANDOM_KINDS, SATURATED, RandomActions, rollout
 from qdray.td3 import init_actor_params
 
 CONFIG = "experiments/ant_maze/qdray-ant-q-td3.toml"
@@ -36,7 +36,7 @@ CONFIG = "experiments/ant_maze/qdray-ant-q-td3.toml"
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--first", choices=["policy", "uniform", "held"], default="policy")
+    parser.add_argument("--first", choices=["policy", *RANDOM_KINDS], default="policy")
     parser.add_argument("--reward-shift", type=float, default=0.0)
     parser.add_argument("--generations", type=int, default=6)
     parser.add_argument("--seed", type=int, default=0)

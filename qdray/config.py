@@ -21,6 +21,7 @@ from typing import Any
 import tomllib
 
 from qdray.archive import ArchiveConfig
+from qdray.rollout import RANDOM_KINDS
 from qdray.td3 import BATCH_MODES, TD3Config
 
 
@@ -73,8 +74,6 @@ NOVELTY_DISTANCES = ("auto", "euclidean", "squared")
 
 SELECTION_QUALITY = ("discounted", "undiscounted", "final")
 ARCHIVE_EPISODES = ("noisy", "noiseless")
-#: What a warm-up episode plays (qdray.rollout.RandomActions).
-WARMUP_ACTIONS = ("held", "uniform")
 # The rules that split the selection into two disjoint halves, as the paper does, first; then
 # qdray's extensions, which may give a member both roles (selection.deal_roles).
 PARTITION_RULES = ("random", "novelty_half")
@@ -626,7 +625,7 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
         return cfg
     _check_choice("qdrl.selection_quality", cfg.qdrl.selection_quality, SELECTION_QUALITY)
     _check_choice("rollout.archive_episode", cfg.rollout.archive_episode, ARCHIVE_EPISODES)
-    _check_choice("rollout.warmup_actions", cfg.rollout.warmup_actions, WARMUP_ACTIONS)
+    _check_choice("rollout.warmup_actions", cfg.rollout.warmup_actions, RANDOM_KINDS)
     _check_positive("rollout.warmup_rounds", cfg.rollout.warmup_rounds, strict=False)
     _check_choice("qdrl.role_assignment", cfg.qdrl.role_assignment, ROLE_ASSIGNMENTS)
     _check_choice("preset", cfg.preset, PRESETS)

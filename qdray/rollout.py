@@ -18,6 +18,8 @@ SATURATED = 0.99
 
 #: Steps the bang-bang random actions hold each draw at ±1 (temporally correlated torques).
 HOLD = 20
+#: What :class:`RandomActions` plays: each torque at ±1 held ``HOLD`` steps, or U(-1, 1).
+RANDOM_KINDS = ("held", "uniform")
 
 
 @dataclass
@@ -153,8 +155,8 @@ class RandomActions:
     ant, where independent ones cancel). ``act`` as :class:`qdray.td3.BatchedActors`'s."""
 
     def __init__(self, kind: str, rng: np.random.Generator, n: int, action_dim: int):
-        if kind not in ("uniform", "held"):
-            raise ValueError(f"kind: expected 'uniform' or 'held', got {kind!r}")
+        if kind not in RANDOM_KINDS:
+            raise ValueError(f"kind: expected one of {RANDOM_KINDS}, got {kind!r}")
         self.kind, self.rng, self.shape, self.age = kind, rng, (n, action_dim), HOLD
         self.held = np.zeros(self.shape, np.float32)
 
