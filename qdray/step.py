@@ -572,8 +572,7 @@ def actor_update(
     actor_layers = split(actor[0], spec.actor_shapes)
     q1_layers = [t[0::2] for t in split(critic_flat, spec.critic_shapes)]
     actor_in = obs if flags.per_actor else obs.expand(n, batch, spec.obs_dim)
-    penalised = spec.saturation_penalty > 0.0
-    pre_tanh: list[Tensor] | None = [] if penalised else None
+    pre_tanh: list[Tensor] | None = [] if spec.saturation_penalty > 0.0 else None
     policy_actions, inputs = actor_forward(actor_layers, actor_in, pre_tanh)  # (n, B, a)
     if flags.per_actor:
         x1 = critic_input(

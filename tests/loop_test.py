@@ -375,21 +375,27 @@ def test_score_is_minus_the_final_distance_to_the_goal():
 ANT_QUICK = SMOKE.parents[1] / "ant_maze" / "quick.toml"
 
 
-@pytest.mark.parametrize("quality", ["discounted", "final"])
-def test_ant_maze_runs_with_short_episodes(quality):
+def run_tiny_ant(steps: int, *overrides):
+    """ANT-MAZE's quick config shrunk to seconds: 2 actors, 50-step episodes, ratio 0.05,
+    batches of 32, ``steps`` env steps."""
     cfg = load_config(
         ANT_QUICK,
         [
             "qdrl.n_actors=2",
             "env.max_episode_steps=50",
-            "qdrl.max_env_steps=300",
+            f"qdrl.max_env_steps={steps}",
             "qdrl.gradient_steps_ratio=0.05",
             "td3.batch_size=32",
-            f"qdrl.selection_quality={quality}",
+            *overrides,
         ],
     )
     reports = []
-    algo = train(QDRL(cfg), cfg.qdrl.max_env_steps, reports.append)
+    return train(QDRL(cfg), cfg.qdrl.max_env_steps, reports.append), reports
+
+
+@pytest.mark.parametrize("quality", ["discounted", "final"])
+def test_ant_maze_runs_with_short_episodes(quality):
+    algo, reports = run_tiny_ant(300, f"qdrl.selection_quality={quality}")
     assert algo.env_steps == 300 and [r.env_steps for r in reports] == [100, 200, 300]
     assert algo.gradient_steps == 2 * int(100 * 0.05)
     last = reports[-1].metrics
@@ -502,20 +508,7 @@ def test_an_iteration_reports_how_far_its_policies_moved_and_how_often_at_the_bo
 
 @pytest.mark.parametrize("kind", ["held", "uniform"])
 def test_a_warm_up_fills_the_buffer_with_random_actions_and_earns_no_gradient_steps(kind):
-    cfg = load_config(
-        ANT_QUICK,
-        [
-            "qdrl.n_actors=2",
-            "env.max_episode_steps=50",
-            "qdrl.max_env_steps=400",
-            "qdrl.gradient_steps_ratio=0.05",
-            "td3.batch_size=32",
-            "rollout.warmup_rounds=2",
-            f"rollout.warmup_actions={kind}",
-        ],
-    )
-    reports = []
-    algo = train(QDRL(cfg), cfg.qdrl.max_env_steps, reports.append)
+    algo, reports = run_tiny_ant(400, "rollout.warmup_rounds=2", f"rollout.warmup_actions={kind}")
     # Two rounds of two 50-step random episodes, then the initial population's and iteration 1's.
     assert [r.env_steps for r in reports] == [300, 400]
     assert algo.gradient_steps == int(100 * 0.05)  # the warm-up's 200 steps earn none
