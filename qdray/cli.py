@@ -161,12 +161,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
         qdrl__max_env_steps=args.max_env_steps,
         runtime__workers=args.workers,
         runtime__backend="local" if args.local else None,
+        qdrl__stop_at_goal=True if args.stop_at_goal else None,
     )
     options = RunOptions(
         summary_path=Path(args.summary) if args.summary else None,
         quiet=args.quiet,
         output_dir=Path(args.out) if args.out else None,
-        stop_at_goal=args.stop_at_goal,
         address=args.address,
     )
     if not args.quiet:
@@ -376,7 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--stop-at-goal",
         action="store_true",
         help="end the run when a policy reaches the goal (an archive episode ends in it; to "
-        "measure steps to goal)",
+        "measure steps to goal): qdrl.stop_at_goal, which a resume keeps",
     )
     run.add_argument("--out", metavar="DIR", help="also write archive.csv and coverage.png here")
     run.set_defaults(func=_cmd_run)

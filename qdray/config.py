@@ -120,6 +120,12 @@ class QDRLConfig:
     max_env_steps: int = _help(
         "env-step budget of the run (evaluation episodes counted)", default=200_000
     )
+    stop_at_goal: bool = _help(
+        "end the run before its budget once a policy has reached the goal (an archive episode "
+        "ended in it), to measure the steps to the goal; a resume keeps it (qdray run "
+        "--stop-at-goal sets it)",
+        default=False,
+    )
     selection_quality: str = _help(
         "quality score of an archive member for the Pareto selection and the better-return rule: "
         "'discounted' (Appendix B) or 'undiscounted' episode return, or 'final': the last "

@@ -168,7 +168,6 @@ class RunOptions:
     summary_path: Path | None = None  # also write the summary as JSON here
     quiet: bool = False  # no progress lines
     output_dir: Path | None = None  # also write archive.csv and coverage.png here
-    stop_at_goal: bool = False  # end when a policy reaches the goal (goal_reached_at)
     address: str | None = None  # Ray cluster to join (else RAY_ADDRESS, else embedded)
     tags: dict[str, str] | None = None  # more MLflow tags of the run (a sweep's)
     on_report: Any = None  # also called with every iteration's report
@@ -303,7 +302,7 @@ def _train_and_record(
         every = cfg.checkpoint.every
         if every and report.iteration % every == 0 and report.iteration > 0:
             checkpoint()
-        return options.stop_at_goal and algo.goal_reached_at is not None
+        return cfg.qdrl.stop_at_goal and algo.goal_reached_at is not None
 
     try:
         train(algo, cfg.qdrl.max_env_steps, on_iteration)

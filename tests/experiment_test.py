@@ -77,3 +77,22 @@ def test_a_resumed_runs_progress_starts_from_its_checkpoints_steps(workdir_with_
     assert resumed["env_steps"] >= 1_600
     # The fresh run counts from 0, the resumed one from its checkpoint's steps.
     assert [p.start_steps for p in made] == [0, first["env_steps"]]
+
+
+def test_stop_at_goal_is_a_setting_that_a_resume_keeps(workdir_with_store, monkeypatch):
+    import numpy as np
+
+    from qdray.envs import point_maze
+
+    overrides = ["runtime.backend=local", "qdrl.max_env_steps=800", "qdrl.stop_at_goal=true"]
+    cfg = load_config(SMOKE, overrides, seed=2)
+    first = run_experiment(cfg, RunOptions(quiet=True))
+    assert first["goal_reached_at"] is None and first["env_steps"] >= 800
+    # From here on every position is in the goal: the resumed run's first iteration reaches it.
+    monkeypatch.setattr(point_maze, "in_goal", lambda pos: np.ones(len(pos), dtype=bool))
+    resumed_cfg, state = load_resume(first["mlflow_run_id"])
+    assert resumed_cfg.qdrl.stop_at_goal  # saved with the run's config
+    resumed_cfg.qdrl.max_env_steps = first["env_steps"] + 400
+    resumed = run_experiment(resumed_cfg, RunOptions(quiet=True), state)
+    # It ends with the iteration that reached the goal, short of its budget.
+    assert resumed["goal_reached_at"] == resumed["env_steps"] < resumed_cfg.qdrl.max_env_steps
