@@ -369,6 +369,7 @@ def _train_and_record(
                 if cfg.is_es
                 else {"gradient_steps_ratio": cfg.qdrl.gradient_steps_ratio}
             ),
+            **({"stop_at_goal": True} if cfg.qdrl.stop_at_goal else {}),
         },
         "checkpoint": str(final),
     }

@@ -694,6 +694,9 @@ def test_summaries_give_the_table_a_store_would(tmp_path):
     for seed, goal in ((0, 100), (1, 200), (100, 250)):
         _summary_file(folder / f"qd-td3-seed{seed}.json", "qd-td3", seed, goal, 1_000, qd)
     _summary_file(folder / "ns-es-seed0.json", "ns-es", 0, 3_000, 10_000, es)
+    # The same variant run until it reached the goal: a row of its own, saying so.
+    stopped = {**es, "max_env_steps": 30_000, "stop_at_goal": True}
+    _summary_file(folder / "ns-es-seed2.json", "ns-es", 2, 4_000, 4_000, stopped)
     _summary_file(folder / "ns-es-seed1.json", "ns-es", 1, None, 10_000, es)
     # Another population of the same variant and seed, in a file given by name: a row of its own.
     other = _summary_file(
@@ -715,7 +718,7 @@ def test_summaries_give_the_table_a_store_would(tmp_path):
     )
 
     runs = qa.load_runs(summaries=[folder, other])
-    assert len(runs) == 7
+    assert len(runs) == 8
     assert runs.attrs["tracking_uri"] is None
     assert set(runs["env"]) == {qa.POINT_MAZE}
     labels = set(qa.with_budget_labels(runs)["setting"])
@@ -723,6 +726,7 @@ def test_summaries_give_the_table_a_store_would(tmp_path):
         "preset paper, 1e3 steps",
         "50 pairs, preset paper, 1e4 steps",
         "500 pairs, preset paper, 1e4 steps",
+        "50 pairs, preset paper, 3e4 steps, stopped at the goal",
     }
     shown = qa.table2_point_maze(runs).display.set_index(["Algorithm", "Measure"])
     tuning = "tuning seeds 0, 1, 2"

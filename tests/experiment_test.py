@@ -96,3 +96,9 @@ def test_stop_at_goal_is_a_setting_that_a_resume_keeps(workdir_with_store, monke
     resumed = run_experiment(resumed_cfg, RunOptions(quiet=True), state)
     # It ends with the iteration that reached the goal, short of its budget.
     assert resumed["goal_reached_at"] == resumed["env_steps"] < resumed_cfg.qdrl.max_env_steps
+    assert resumed["settings"]["stop_at_goal"] is True
+    # The analysis labels the run so, from its MLflow params as from its summary.
+    from qdray import analysis as qa
+
+    runs = qa.with_budget_labels(qa.load_runs(cfg.tracking.experiment))
+    assert runs["setting"].str.endswith("stopped at the goal").all()

@@ -160,7 +160,8 @@ def load_runs(
     ``shared``; ``shared`` for runs older than the knob), ``preset`` (``paper``, ``qdray``,
     ``qdray-fast``; none for runs older than presets), the params ``max_env_steps`` and
     ``gradient_steps_ratio`` (floats; NaN where absent), ``es_pairs`` (an ES run's mirrored pairs
-    an iteration, ``es.pairs``; NaN where absent), and one column per metric holding its
+    an iteration, ``es.pairs``; NaN where absent), ``stop_at_goal`` (whether the run ended at the
+    goal rather than at its budget, ``qdrl.stop_at_goal``), and one column per metric holding its
     last value (``summary/best_return``, ``archive/best_return``, ``score/best``, ...).
 
     Args:
@@ -221,6 +222,8 @@ def load_runs(
         # An ES run's population (mirrored pairs an iteration), for its label.
         pairs = run.data.params.get("es.pairs")
         row["es_pairs"] = float(pairs) if pairs is not None else np.nan
+        # A run that ended at the goal rather than at its budget (qdrl.stop_at_goal).
+        row["stop_at_goal"] = run.data.params.get("qdrl.stop_at_goal") == "True"
         row.update(run.data.metrics)
         rows.append(row)
     if not rows:
@@ -253,8 +256,8 @@ def load_summaries(paths: str | Path | Sequence[str | Path]) -> pd.DataFrame:
 
     ``paths`` are summary files or folders of them (``*.json``, not recursive; files without a
     ``variant`` and a ``seed`` are skipped). Each number of the summary becomes ``summary/<key>``;
-    ``env`` and the label's settings (``max_env_steps``, ``gradient_steps_ratio``, ``es_pairs``)
-    come from its ``settings`` (NaN in summaries written before they were). A row has no
+    ``env`` and the label's settings (``max_env_steps``, ``gradient_steps_ratio``, ``es_pairs``,
+    ``stop_at_goal``) come from its ``settings`` (NaN in summaries written before they were). A row has no
     store (``tracking_uri`` is None), so no metric history (curves leave it out); its artifacts
     (:func:`run_artifact`, ``archive.csv``) are the files of its ``out_dir``, the folder of its
     ``coverage_map`` (the run's ``--out``), where that is on this machine. ``experiment`` is the
@@ -305,6 +308,7 @@ def load_summaries(paths: str | Path | Sequence[str | Path]) -> pd.DataFrame:
         for key in ("max_env_steps", "gradient_steps_ratio", "es_pairs"):
             value = settings.get(key)
             row[key] = float(value) if value is not None else np.nan
+        row["stop_at_goal"] = bool(settings.get("stop_at_goal", False))
         for key, value in summary.items():
             if isinstance(value, int | float) and not isinstance(value, bool):
                 row[f"summary/{key}"] = float(value)
@@ -367,8 +371,8 @@ def short_steps(x: float) -> str:
 
 def with_budget_labels(runs: pd.DataFrame) -> pd.DataFrame:
     """``runs`` with each run's preset and budget added to its ``setting`` (``preset qdray-ant,
-    6e6 steps``; an ES run's population first, ``500 pairs, preset paper, 1e8 steps``), and
-    ``untrained`` for a run of no gradient steps (``gradient_steps_ratio`` 0: the floor of
+    6e6 steps``; an ES run's population first, ``500 pairs, preset paper, 1e8 steps``; ``stopped at the goal`` after the budget of a run
+    that ends there, ``qdrl.stop_at_goal``), and ``untrained`` for a run of no gradient steps (``gradient_steps_ratio`` 0: the floor of
     untrained policies): runs of one variant at different presets or budgets, which
     one experiment may hold, are then rows and curves of their own, each saying what it ran.
     Each label is built from the run's sweep setting (its ``member`` key), so labelling twice
@@ -390,6 +394,8 @@ def with_budget_labels(runs: pd.DataFrame) -> pd.DataFrame:
         budget = getattr(r, "max_env_steps", np.nan)
         if isinstance(budget, float) and not np.isnan(budget):
             parts.append(f"{short_steps(budget)} steps")
+        if getattr(r, "stop_at_goal", False) is True:
+            parts.append("stopped at the goal")
         settings.append(", ".join(parts))
     return runs.assign(setting=settings)
 
