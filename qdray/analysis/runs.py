@@ -257,8 +257,9 @@ def load_summaries(paths: str | Path | Sequence[str | Path]) -> pd.DataFrame:
     ``paths`` are summary files or folders of them (``*.json``, not recursive; files without a
     ``variant`` and a ``seed`` are skipped). Each number of the summary becomes ``summary/<key>``;
     ``env`` and the label's settings (``max_env_steps``, ``gradient_steps_ratio``, ``es_pairs``,
-    ``stop_at_goal``) come from its ``settings`` (NaN in summaries written before they were). A row has no
-    store (``tracking_uri`` is None), so no metric history (curves leave it out); its artifacts
+    ``stop_at_goal``) come from its ``settings`` (NaN, or False, in summaries written before they
+    were). A row has no store (``tracking_uri`` is None), so no metric history (curves leave it
+    out); its artifacts
     (:func:`run_artifact`, ``archive.csv``) are the files of its ``out_dir``, the folder of its
     ``coverage_map`` (the run's ``--out``), where that is on this machine. ``experiment`` is the
     folder's name; ``start_time`` the file's modification time, which orders the runs
@@ -371,8 +372,9 @@ def short_steps(x: float) -> str:
 
 def with_budget_labels(runs: pd.DataFrame) -> pd.DataFrame:
     """``runs`` with each run's preset and budget added to its ``setting`` (``preset qdray-ant,
-    6e6 steps``; an ES run's population first, ``500 pairs, preset paper, 1e8 steps``; ``stopped at the goal`` after the budget of a run
-    that ends there, ``qdrl.stop_at_goal``), and ``untrained`` for a run of no gradient steps (``gradient_steps_ratio`` 0: the floor of
+    6e6 steps``; an ES run's population first, ``500 pairs, preset paper, 1e8 steps``; ``stopped
+    at the goal`` after the budget of a run that ends there, ``qdrl.stop_at_goal``), and
+    ``untrained`` for a run of no gradient steps (``gradient_steps_ratio`` 0: the floor of
     untrained policies): runs of one variant at different presets or budgets, which
     one experiment may hold, are then rows and curves of their own, each saying what it ran.
     Each label is built from the run's sweep setting (its ``member`` key), so labelling twice
