@@ -7,7 +7,7 @@
 #       extension: .py
 #       format_name: percent
 #       format_version: '1.3'
-#       jupytext_version: 1.19.7
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -25,18 +25,19 @@
 # qdray's rows names its preset and budget: the paper's budget is 6e8 env steps, and the
 # `qdray-ant` preset's runs (experiment `qdray-ant-maze-one-machine`, `make ant-maze-seeds`) are
 # what one machine affords, with the floor of untrained policies (`make ant-maze-floor`) beside
-# them. Then the same runs per seed set (tuning seeds 0-2, confirmation seeds 100-102), Figure
-# 3b's curves, a coverage map of each variant's archive and the best member's episode; each run
-# logs its own curves (`score/best`), coverage maps (`coverage.png`) and episode (`episode.gif`)
-# to MLflow.
+# them. Then the same runs per seed set (tuning seeds 0-2, confirmation seeds 100-102) and seed
+# by seed, Figure 3b's curves, a coverage map of each variant's archive and the best member's
+# episode; each run logs its own curves (`score/best`), coverage maps (`coverage.png`) and
+# episode (`episode.gif`) to MLflow. Runs read from summaries (`QDRAY_SUMMARIES`) take their
+# curves from the store when it holds them.
 #
 # Parameters, from the environment: `QDRAY_SWEEP` (a sweep id) or else `QDRAY_EXPERIMENT`
 # (default `qdray-ant-maze,qdray-ant-maze-one-machine,qdray-ant-maze-es`, the ones that exist;
 # the last holds the ES family's ANT-MAZE runs, shown beside the ME-ES paper's rows);
 # `MLFLOW_TRACKING_URI` (default the `mlflow.db` of the working folder or the nearest one above
 # it, as `qdray run` writes it); `QDRAY_ANALYSIS_OUT` (default `analysis/output/`). Writes
-# `table2.md`, `table2.csv`, `table2_seed_sets.md`, `table2_seed_sets.csv`, `figure3b.png`,
-# `coverage_ant_maze.png` and `best_episode.gif`.
+# `table2.md`, `table2.csv`, `table2_seed_sets.md`, `table2_seed_sets.csv`, `table2_per_seed.md`,
+# `table2_per_seed.csv`, `figure3b.png`, `coverage_ant_maze.png` and `best_episode.gif`.
 
 # %%
 from IPython.display import Image, display
@@ -51,7 +52,8 @@ out = qa.output_dir()
 print(f"runs of {qa.describe_source(**source)} in {uri}; outputs in {out}")
 
 # %%
-runs = qa.with_budget_labels(qa.load_runs(**source, tracking_uri=uri))
+# Runs read from summaries get the store that holds them, where there is one: their curves.
+runs = qa.with_budget_labels(qa.with_store(qa.load_runs(**source, tracking_uri=uri), uri))
 ant = runs[runs["env"] == qa.ANT_MAZE]
 columns = ["variant", "setting", "seed", "status", "score/best", "summary/env_steps"]
 ant[[c for c in columns if c in ant]]
@@ -82,6 +84,17 @@ per_set = qa.table2_seed_sets(runs)
 for path in per_set.write(out):
     print("wrote", path)
 display(per_set)
+
+# %% [markdown]
+# The same runs seed by seed, with what only their metric histories hold: how many iterations'
+# best passed -30, how many never left the start, how the coverage grew, and how much of the
+# archive episodes' torques sat at their bound (an ant that holds one pose).
+
+# %%
+per_seed = qa.table2_per_seed(runs)
+for path in per_seed.write(out):
+    print("wrote", path)
+display(per_seed)
 
 # %% [markdown]
 # Figure 3b: the best score (minus the smallest final distance to the goal) against env steps,

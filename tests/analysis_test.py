@@ -565,6 +565,101 @@ def test_table2_seed_sets_gives_each_set_its_column_and_the_floor_its_rows(tmp_p
     assert sorted(per_seed["seed"]) == [0, 1, 2, 100, 101, 102]
 
 
+def test_table2_per_seed_reads_the_histories_of_the_summaries_runs_from_their_store(tmp_path):
+    """Summaries say which runs count; with_store gives them the store that holds their runs,
+    and table2_per_seed reads each seed's histories from it (a run the store lacks reads –)."""
+    from mlflow.entities import Metric, Param
+    from mlflow.tracking import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.create_experiment("one-machine", artifact_location=(tmp_path / "a").as_uri())
+    settings = {"max_env_steps": 4_000, "gradient_steps_ratio": 0.1}
+    folder = tmp_path / "summaries"
+    # Four iterations of 1,000 env steps: seed 0 passes -30 twice, its best (-25) at 3,000.
+    histories = {
+        0: ([-59.5, -28.0, -25.0, -40.0], [0.01, 0.10, 0.20, 0.30], [0.5, 0.6, 0.7, 0.4]),
+        100: ([-59.6, -59.2, -59.4, -45.0], [0.01, 0.01, 0.02, 0.05], None),
+    }
+    for seed, (best, coverage, at_bound) in histories.items():
+        tags = {"variant": "qd-td3", "env": ANT, "seed": str(seed)}
+        rid = client.create_run(exp, run_name=f"qd-td3-seed{seed}", tags=tags).info.run_id
+        metrics = []
+        for i, step in enumerate((1_000, 2_000, 3_000, 4_000)):
+            metrics.append(Metric("score/best", best[i], 0, step))
+            metrics.append(Metric("archive/coverage", coverage[i], 0, step))
+            if at_bound is not None:  # seed 100 stands for a run older than the metric
+                metrics.append(Metric("policy/at_bound", at_bound[i], 0, step))
+        client.log_batch(rid, metrics=metrics, params=[Param("preset", "qdray-ant")])
+        client.set_terminated(rid)
+        reached = {"steps_to_score_-30": 2_000} if seed == 0 else {}
+        summary = {
+            "best_score": max(best),
+            "archive_coverage": coverage[-1],
+            "archive_size": 40 + seed,
+            "wall_s": 600.0,
+            **reached,
+        }
+        _summary_file(
+            folder / f"qd-td3-seed{seed}.json",
+            "qd-td3",
+            seed,
+            None,
+            4_000,
+            settings,
+            env=ANT,
+            **{**summary, "mlflow_run_id": rid, "preset": "qdray-ant"},
+        )
+    # A run whose store did not travel (its id is in no store here).
+    _summary_file(
+        folder / "qd-td3-seed101.json",
+        "qd-td3",
+        101,
+        None,
+        4_000,
+        settings,
+        env=ANT,
+        best_score=-26.0,
+        archive_size=7,
+        preset="qdray-ant",
+    )
+    runs = qa.load_runs(summaries=[folder])
+    # A store that does not exist is not made, and attaches nothing.
+    missing = tmp_path / "none" / "mlflow.db"
+    assert qa.with_store(runs, f"sqlite:///{missing}")["tracking_uri"].isna().all()
+    assert not missing.exists()
+    stored = qa.with_store(runs, uri)
+    assert stored.set_index("seed")["tracking_uri"].to_dict() == {0: uri, 100: uri, 101: None}
+    assert runs["tracking_uri"].isna().all()  # the rows given are left as they were
+
+    t = qa.table2_per_seed(stored)
+    shown = t.display.set_index("Measure")
+    assert list(shown.columns[1:]) == [
+        "seed 0 (tuning)",
+        "seed 100 (confirmation)",
+        "seed 101 (confirmation)",
+    ]
+    row = shown.loc["best final distance (the run's best, one episode)"]
+    assert row.tolist()[1:] == ["-25.00, at 3e3", "-45.00, at 4e3", "-26.00"]
+    assert shown.loc["first reached -30 / -20 / -10", "seed 0 (tuning)"] == "2e3 / never / never"
+    passed = shown.loc["iterations whose best passed -30"]
+    assert passed.tolist()[1:] == ["2 of 4", "0 of 4", qa.DASH]
+    below = shown.loc["iterations whose best is below -59 (at the start)"]
+    assert below.tolist()[1:] == ["25%", "75%", qa.DASH]
+    coverage = shown.loc["archive coverage (10 × 10 grid), and at each quarter"]
+    assert coverage["seed 0 (tuning)"] == "0.30 (0.01 at 1e3, 0.10 at 2e3, 0.20 at 3e3)"
+    torques = shown.loc["archive episodes' torques at the bound, median over iterations"]
+    assert torques.tolist()[1:] == ["55%", "not logged", qa.DASH]
+    assert shown.loc["archive size"].tolist()[1:] == ["40", "140", "7"]
+    assert any("1 of these runs has no store" in n for n in t.notes)
+    # Without the store, every cell that needs a history reads –.
+    bare = qa.table2_per_seed(runs).display.set_index("Measure")
+    assert bare.loc["iterations whose best passed -30"].tolist()[1:] == [qa.DASH] * 3
+    assert bare.loc["best final distance (the run's best, one episode)", "seed 0 (tuning)"] == (
+        "-25.00"
+    )
+
+
 def _es_row(variant, seed, goal, score, steps, start=0):
     return {
         "run_id": f"{variant}-{seed}-{start}",

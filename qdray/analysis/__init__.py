@@ -18,6 +18,9 @@ store travelled with them: the tables, without curves.
 - :func:`table2_seed_sets`: qdray's ANT-MAZE rows on one machine, one column per seed set
   (tuning, confirmation): best final distance, env steps to -30/-20/-10, archive coverage, wall
   time; :func:`with_budget_labels` tells runs of other presets or budgets apart.
+- :func:`table2_per_seed`: the same runs one seed a column, with what only their metric
+  histories hold (iterations past -30, coverage over the run, torques at their bound);
+  :func:`with_store` gives rows of summaries the store that holds their runs.
 - :func:`figure3`: learning curves, one panel per maze (the paper's Figure 3).
 - :func:`figure5`: coverage maps of each variant from the runs' ``archive.csv`` (Figure 5).
 - :func:`run_notebooks`: executes the notebooks headless (``python -m qdray.analysis
@@ -66,14 +69,17 @@ from qdray.analysis.runs import (
     run_artifact,
     source_from_env,
     with_budget_labels,
+    with_store,
 )
 from qdray.analysis.tables import (
+    ANT_START_SCORE,
     CONFIRMATION_SEEDS,
     QUICK_BELOW_ENV_STEPS,
     TUNING_SEEDS,
     Table,
     table1,
     table2,
+    table2_per_seed,
     table2_point_maze,
     table2_seed_sets,
 )
@@ -81,6 +87,7 @@ from qdray.config import ES_VARIANTS
 from qdray.paper import LABELS, PAPER_SEEDS, PAPER_TABLE1, PAPER_TABLE2
 
 __all__ = [
+    "ANT_START_SCORE",
     "ES_VARIANTS",
     "ANT_MAZE",
     "CONFIRMATION_SEEDS",
@@ -128,6 +135,8 @@ __all__ = [
     "table1",
     "table2",
     "table2_point_maze",
+    "table2_per_seed",
     "table2_seed_sets",
     "with_budget_labels",
+    "with_store",
 ]

@@ -329,6 +329,31 @@ def load_summaries(paths: str | Path | Sequence[str | Path]) -> pd.DataFrame:
     return runs
 
 
+def with_store(runs: pd.DataFrame, tracking_uri: str | None = None) -> pd.DataFrame:
+    """``runs`` with a store attached to the rows of :func:`load_summaries` whose run it holds
+    (the summary's ``mlflow_run_id``): their metric histories (curves,
+    :func:`~qdray.analysis.tables.table2_per_seed`) and artifacts are then read from it, while
+    the summaries still say which runs count. The store is ``tracking_uri``, default
+    :func:`default_tracking_uri`. Rows that have a store already, or whose run the store does
+    not hold, are left as they are; a SQLite store whose file does not exist is not created."""
+    from mlflow.exceptions import MlflowException
+
+    out = runs.copy()
+    uri = tracking_uri or default_tracking_uri()
+    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///") :]).is_file():
+        return out
+    client = _client(uri)
+    for i, row in out.iterrows():
+        if isinstance(row.get("tracking_uri"), str) or not isinstance(row.get("run_id"), str):
+            continue
+        try:
+            client.get_run(row["run_id"])
+        except MlflowException:  # not a run of this store
+            continue
+        out.at[i, "tracking_uri"] = uri
+    return out
+
+
 def member_setting(member: str | None) -> str:
     """What sets a sweep member apart besides its config and seed: its key (tag
     ``qdray.member``, e.g. ``qd-td3,seed=0,lr=0.001``) without the config file's name, the seed and

@@ -7,6 +7,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from qdray.analysis.curves import first_step_at, learning_curves
@@ -25,6 +26,7 @@ from qdray.analysis.runs import (
     groups,
     label,
     latest_per_seed,
+    metric_history,
     short_steps,
     with_budget_labels,
 )
@@ -456,6 +458,143 @@ def table2_seed_sets(
     shown = pd.DataFrame(rows) if rows else pd.DataFrame(columns=["Algorithm", "Measure"])
     title = f"Table 2 per seed set: {ENV_LABELS.get(env, env)}"
     return Table("table2_seed_sets", title, pd.DataFrame(data), shown, notes)
+
+
+#: Where an ANT-MAZE episode has not left the start: untrained policies end 59.5 to 59.6 from
+#: the goal (the floor's runs), in the start's cell of the coverage grid.
+ANT_START_SCORE = -59.0
+
+
+def _seed_set(seed: int, sets: dict[str, tuple[int, ...]]) -> str:
+    return next((name for name, seeds in sets.items() if seed in seeds), "other")
+
+
+def _at_step(history: pd.DataFrame, step: float) -> float:
+    """The last value of a metric history logged at or before ``step`` (NaN: none)."""
+    before = history[history["step"] <= step]
+    return float(before["value"].iloc[-1]) if len(before) else math.nan
+
+
+def table2_per_seed(
+    runs: pd.DataFrame,
+    env: str = ANT_MAZE,
+    sets: dict[str, tuple[int, ...]] | None = None,
+    start_score: float = ANT_START_SCORE,
+) -> Table:
+    """qdray's ANT-MAZE runs one seed a column, with what :func:`table2_seed_sets` sums up and
+    what only a run's metric histories hold: for each variant and setting (the floor's untrained
+    runs left out), each seed's best final distance and the env step of the iteration that
+    scored it, the env steps at which it first reached -30, -20 and -10, how many iterations'
+    best (``score/best``) passed -30 and what share stayed below ``start_score`` (an ant that
+    never left the start, :data:`ANT_START_SCORE`), the archive's coverage at the end and at each
+    quarter of the run (``archive/coverage``), the archive's size, and the median over
+    iterations of the share of the archive episodes' torques at their bound
+    (``policy/at_bound``). Cells that need a history read "–" for runs without a store (rows of
+    :func:`load_summaries`; :func:`with_store` attaches one)."""
+    sets = sets or {"tuning": TUNING_SEEDS, "confirmation": CONFIRMATION_SEEDS}
+    picked, notes = _env_runs(with_budget_labels(runs), env)
+    untrained = picked["setting"].str.startswith("untrained")
+    if untrained.any():
+        notes.append("the floor's untrained runs are left out (Table 2 per seed set has them).")
+    picked = picked[~untrained]
+    seeds = sorted({int(s) for s in picked["seed"].dropna()})
+    columns = {s: f"seed {s} ({_seed_set(s, sets)})" for s in seeds}
+    marks = ENVS[env].score_marks
+    rows, data = [], []
+    for variant, setting in groups(picked) if len(picked) else []:
+        mine = picked[(picked["variant"] == variant) & (picked["setting"] == setting)]
+        name = label(variant, setting)
+        cells: dict[str, dict[int, str]] = {}
+        for _, run in mine.iterrows():
+            seed = int(run["seed"])
+            best_curve = metric_history(run, SCORE_METRIC)
+            coverage = metric_history(run, "archive/coverage")
+            at_bound = metric_history(run, "policy/at_bound")["value"].to_numpy()
+            stored = isinstance(run["tracking_uri"], str)
+            best = float(run.get("summary/best_score", math.nan))
+            if math.isnan(best) and len(best_curve):
+                best = float(best_curve["value"].max())
+            values: dict[str, tuple[float, str]] = {}
+            cell = DASH if math.isnan(best) else f"{best:.2f}"
+            if len(best_curve) and not math.isnan(best):
+                at = best_curve[best_curve["value"] >= best - 1e-6]["step"]
+                cell += f", at {_steps(float(at.iloc[0]))}" if len(at) else ""
+            values["best final distance (the run's best, one episode)"] = (best, cell)
+            reached = [float(run.get(f"summary/steps_to_score_{m:g}", math.nan)) for m in marks]
+            values[f"first reached {' / '.join(f'{m:g}' for m in marks)}"] = (
+                reached[0],
+                " / ".join("never" if math.isnan(x) else _steps(x) for x in reached),
+            )
+            n = len(best_curve)
+            past = int((best_curve["value"] > marks[0]).sum()) if n else 0
+            values[f"iterations whose best passed {marks[0]:g}"] = (
+                past if n else math.nan,
+                f"{past} of {n}" if n else DASH,
+            )
+            below = float((best_curve["value"] < start_score).mean()) if n else math.nan
+            values[f"iterations whose best is below {start_score:g} (at the start)"] = (
+                below,
+                DASH if math.isnan(below) else f"{100 * below:.0f}%",
+            )
+            final = float(run.get("summary/archive_coverage", math.nan))
+            budget = float(run.get("summary/env_steps", math.nan))
+            cell = DASH if math.isnan(final) else f"{final:.2f}"
+            if len(coverage) and not math.isnan(budget):
+                quarters = [budget * k / 4 for k in (1, 2, 3)]
+                each = [(q, _at_step(coverage, q)) for q in quarters]
+                shown = [f"{v:.2f} at {_steps(q)}" for q, v in each if not math.isnan(v)]
+                cell += f" ({', '.join(shown)})" if shown else ""
+            values["archive coverage (10 × 10 grid), and at each quarter"] = (final, cell)
+            size = float(run.get("summary/archive_size", math.nan))
+            values["archive size"] = (size, DASH if math.isnan(size) else f"{size:.0f}")
+            bound = float(np.median(at_bound)) if len(at_bound) else math.nan
+            values["archive episodes' torques at the bound, median over iterations"] = (
+                bound,
+                f"{100 * bound:.0f}%" if len(at_bound) else "not logged" if stored else DASH,
+            )
+            wall = float(run.get("summary/wall_s", math.nan)) / 60
+            values["wall time, min"] = (wall, DASH if math.isnan(wall) else f"{wall:.0f}")
+            for measure, (value, shown_cell) in values.items():
+                cells.setdefault(measure, {})[seed] = shown_cell
+                data.append(
+                    {
+                        "algorithm": name,
+                        "variant": variant,
+                        "setting": setting,
+                        "measure": measure,
+                        "seed_set": _seed_set(seed, sets),
+                        "seed": seed,
+                        "value": value,
+                    }
+                )
+        for measure, by_seed in cells.items():
+            rows.append(
+                {
+                    "Algorithm": name,
+                    "Measure": measure,
+                    **{col: by_seed.get(s, DASH) for s, col in columns.items()},
+                }
+            )
+    no_store = int(sum(not isinstance(u, str) for u in picked.get("tracking_uri", [])))
+    if no_store:
+        notes.append(
+            f"{no_store} of these runs {'has' if no_store == 1 else 'have'} no store (a summary "
+            "alone): the cells that need a metric history read –."
+        )
+    if not rows:
+        notes.append(f"no trained runs of {ENV_LABELS.get(env, env)}.")
+    notes.insert(
+        0,
+        "Best final distance: minus the smallest distance to the goal at the end of an archive "
+        f"episode, the run's best (one episode) and the env step of its iteration. Iterations: "
+        f"an iteration's best is its `{SCORE_METRIC}`; below {start_score:g}, the ant ended in "
+        "the start's cell. Coverage: the share of a 10 × 10 grid over the arena that holds an "
+        "archive outcome, at the end and at a quarter, half and three quarters of the run's env "
+        "steps.",
+    )
+    shown = pd.DataFrame(rows) if rows else pd.DataFrame(columns=["Algorithm", "Measure"])
+    title = f"Table 2 seed by seed: {ENV_LABELS.get(env, env)}"
+    return Table("table2_per_seed", title, pd.DataFrame(data), shown, notes)
 
 
 def _cells_with(digits: int):
