@@ -455,9 +455,16 @@ def table2_seed_sets(
         "10 × 10 grid over the arena that holds an archive outcome. Paper: Table 2 (5 seeds; "
         "6e8 env steps for QD-TD3, 3e8 for Q-TD3).",
     )
-    shown = pd.DataFrame(rows) if rows else pd.DataFrame(columns=["Algorithm", "Measure"])
     title = f"Table 2 per seed set: {ENV_LABELS.get(env, env)}"
-    return Table("table2_seed_sets", title, pd.DataFrame(data), shown, notes)
+    return _measures_table("table2_seed_sets", title, rows, data, notes)
+
+
+def _measures_table(
+    name: str, title: str, rows: list[dict], data: list[dict], notes: list[str]
+) -> Table:
+    """A table of (Algorithm, Measure) rows; those two columns alone when no run made a row."""
+    shown = pd.DataFrame(rows) if rows else pd.DataFrame(columns=["Algorithm", "Measure"])
+    return Table(name, title, pd.DataFrame(data), shown, notes)
 
 
 #: Where an ANT-MAZE episode has not left the start: untrained policies end 59.5 to 59.6 from
@@ -592,9 +599,8 @@ def table2_per_seed(
         "archive outcome, at the end and at a quarter, half and three quarters of the run's env "
         "steps.",
     )
-    shown = pd.DataFrame(rows) if rows else pd.DataFrame(columns=["Algorithm", "Measure"])
     title = f"Table 2 seed by seed: {ENV_LABELS.get(env, env)}"
-    return Table("table2_per_seed", title, pd.DataFrame(data), shown, notes)
+    return _measures_table("table2_per_seed", title, rows, data, notes)
 
 
 def _cells_with(digits: int):
