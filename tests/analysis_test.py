@@ -400,6 +400,15 @@ def test_notebooks_run_headless(store, tmp_path, monkeypatch):
     seed_sets = _csv(tmp_path / "table2_seed_sets.csv")
     assert set(seed_sets["variant"]) == {"qd-td3", "q-td3"}
     assert set(seed_sets["seed_set"]) == {"tuning"}  # seeds 0 and 1 only
+    per_seed = _csv(tmp_path / "table2_per_seed.csv")
+    assert set(per_seed["variant"]) == {"qd-td3", "q-td3"} and set(per_seed["seed"]) == {0, 1}
+    passed = per_seed[per_seed["measure"] == "iterations whose best passed -30"]
+    assert passed.set_index(["variant", "seed"])["value"].to_dict() == {
+        ("q-td3", 0): 4,
+        ("q-td3", 1): 4,
+        ("qd-td3", 0): 4,
+        ("qd-td3", 1): 3,
+    }
     executed = (tmp_path / "table2_ant_maze.ipynb").read_text()
     assert "QUICK RUNS ONLY" in executed and "their numbers mean nothing" in executed
     assert "logged no episode.gif" in executed  # the test runs log none
