@@ -661,6 +661,14 @@ def test_table2_per_seed_reads_the_histories_of_the_summaries_runs_from_their_st
     assert torques.tolist()[1:] == ["55%", "not logged", qa.DASH]
     assert shown.loc["archive size"].tolist()[1:] == ["40", "140", "7"]
     assert any("1 of these runs has no store" in n for n in t.notes)
+    # Table 2's final perf. is each seed's last score/best, here from the histories alone.
+    t2 = qa.table2(stored)
+    ours = t2.data[t2.data["source"] == "qdray"].set_index("variant")
+    qd = ours.loc["qd-td3"]
+    assert (qd["final_mean"], qd["final_std"]) == (pytest.approx(-42.5), pytest.approx(2.5))
+    assert any("final perf. over 2 of its 3 seeds" in n for n in t2.notes)
+    bare_t2 = qa.table2(runs).data
+    assert bare_t2[bare_t2["source"] == "qdray"]["final_mean"].isna().all()
     # Without the store, every cell that needs a history reads –.
     bare = qa.table2_per_seed(runs).display.set_index("Measure")
     assert bare.loc["iterations whose best passed -30"].tolist()[1:] == [qa.DASH] * 3

@@ -259,7 +259,7 @@ def load_summaries(paths: str | Path | Sequence[str | Path]) -> pd.DataFrame:
     ``env`` and the label's settings (``max_env_steps``, ``gradient_steps_ratio``, ``es_pairs``,
     ``stop_at_goal``) come from its ``settings`` (NaN, or False, in summaries written before they
     were). A row has no store (``tracking_uri`` is None), so no metric history (curves leave it
-    out); its artifacts
+    out) unless :func:`with_store` attaches the store that holds its run; its artifacts
     (:func:`run_artifact`, ``archive.csv``) are the files of its ``out_dir``, the folder of its
     ``coverage_map`` (the run's ``--out``), where that is on this machine. ``experiment`` is the
     folder's name; ``start_time`` the file's modification time, which orders the runs

@@ -223,6 +223,16 @@ def table1(
     )
 
 
+def _final(run: pd.Series, metric: str) -> float:
+    """A run's last value of ``metric``: its metric column, else the last of its history (a row
+    of summaries with a store attached, :func:`~qdray.analysis.runs.with_store`); NaN if none."""
+    value = run.get(metric, math.nan)
+    if value is not None and not (isinstance(value, float) and math.isnan(value)):
+        return float(value)
+    _, values = _history(run.get("tracking_uri"), run["run_id"], metric)
+    return float(values[-1]) if len(values) else math.nan
+
+
 def table2(
     runs: pd.DataFrame,
     env: str = ANT_MAZE,
@@ -235,7 +245,8 @@ def table2(
     For our runs, per variant (QD-TD3 and Q-TD3 always, the other variants when they have runs):
 
     - final perf.: the last ``score/best`` of each seed (minus the smallest final distance to the
-      goal among the population's episodes of the last iteration), mean ± std over seeds;
+      goal among the population's episodes of the last iteration), mean ± std over seeds; for
+      rows of summaries, the last of its history where a store is attached (:func:`_final`);
     - sampled steps: ``summary/env_steps``, mean over seeds;
     - steps to -10: the first env step at which the mean over seeds of the ``score/best`` curves
       reaches ``threshold`` (the paper: "the number of steps to reach an average performance of
@@ -254,7 +265,13 @@ def table2(
     for variant, setting in groups(picked, required=(QD_TD3, Q_TD3)):
         mine = picked[(picked["variant"] == variant) & (picked["setting"] == setting)]
         name = label(variant, setting)
-        final_mean, final_std = _mean_std(_metric(mine, metric))
+        finals = pd.Series([_final(run, metric) for _, run in mine.iterrows()], dtype=float)
+        final_mean, final_std = _mean_std(finals)
+        if 0 < finals.notna().sum() < len(finals):
+            notes.append(
+                f"{name}: final perf. over {finals.notna().sum()} of its {len(finals)} seeds "
+                f"(the others carry no {metric})."
+            )
         steps = _metric(mine, "summary/env_steps").fillna(_metric(mine, "env_steps"))
         sampled = float(steps.mean()) if steps.notna().any() else math.nan
         curve = (
