@@ -333,9 +333,11 @@ def with_store(runs: pd.DataFrame, tracking_uri: str | None = None) -> pd.DataFr
     """``runs`` with a store attached to the rows of :func:`load_summaries` whose run it holds
     (the summary's ``mlflow_run_id``): their metric histories (curves,
     :func:`~qdray.analysis.tables.table2_per_seed`) and artifacts are then read from it, while
-    the summaries still say which runs count. The store is ``tracking_uri``, default
-    :func:`default_tracking_uri`. Rows that have a store already, or whose run the store does
-    not hold, are left as they are; a SQLite store whose file does not exist is not created."""
+    the summaries still say which runs count. The run's last metric values fill the metric
+    columns the summary left empty (``score/best``, ...), as :func:`load_runs` gives them. The
+    store is ``tracking_uri``, default :func:`default_tracking_uri`. Rows that have a store
+    already, or whose run the store does not hold, are left as they are; a SQLite store whose
+    file does not exist is not created."""
     from mlflow.exceptions import MlflowException
 
     out = runs.copy()
@@ -343,14 +345,18 @@ def with_store(runs: pd.DataFrame, tracking_uri: str | None = None) -> pd.DataFr
     if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///") :]).is_file():
         return out
     client = _client(uri)
+    metrics = {}
     for i, row in out.iterrows():
         if isinstance(row.get("tracking_uri"), str) or not isinstance(row.get("run_id"), str):
             continue
         try:
-            client.get_run(row["run_id"])
+            metrics[i] = client.get_run(row["run_id"]).data.metrics
         except MlflowException:  # not a run of this store
             continue
         out.at[i, "tracking_uri"] = uri
+    found = pd.DataFrame.from_dict(metrics, orient="index")
+    for key in found.columns:
+        out[key] = out[key].fillna(found[key]) if key in out else found[key]
     return out
 
 

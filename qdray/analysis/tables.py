@@ -223,16 +223,6 @@ def table1(
     )
 
 
-def _final(run: pd.Series, metric: str) -> float:
-    """A run's last value of ``metric``: its metric column, else the last of its history (a row
-    of summaries with a store attached, :func:`~qdray.analysis.runs.with_store`); NaN if none."""
-    value = run.get(metric, math.nan)
-    if value is not None and not (isinstance(value, float) and math.isnan(value)):
-        return float(value)
-    _, values = _history(run.get("tracking_uri"), run["run_id"], metric)
-    return float(values[-1]) if len(values) else math.nan
-
-
 def table2(
     runs: pd.DataFrame,
     env: str = ANT_MAZE,
@@ -245,8 +235,8 @@ def table2(
     For our runs, per variant (QD-TD3 and Q-TD3 always, the other variants when they have runs):
 
     - final perf.: the last ``score/best`` of each seed (minus the smallest final distance to the
-      goal among the population's episodes of the last iteration), mean ± std over seeds; for
-      rows of summaries, the last of its history where a store is attached (:func:`_final`);
+      goal among the population's episodes of the last iteration), mean ± std over seeds (rows
+      of summaries carry it where :func:`~qdray.analysis.runs.with_store` attached a store);
     - sampled steps: ``summary/env_steps``, mean over seeds;
     - steps to -10: the first env step at which the mean over seeds of the ``score/best`` curves
       reaches ``threshold`` (the paper: "the number of steps to reach an average performance of
@@ -265,7 +255,7 @@ def table2(
     for variant, setting in groups(picked, required=(QD_TD3, Q_TD3)):
         mine = picked[(picked["variant"] == variant) & (picked["setting"] == setting)]
         name = label(variant, setting)
-        finals = pd.Series([_final(run, metric) for _, run in mine.iterrows()], dtype=float)
+        finals = _metric(mine, metric)
         final_mean, final_std = _mean_std(finals)
         if 0 < finals.notna().sum() < len(finals):
             notes.append(
