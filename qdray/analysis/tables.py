@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from qdray.analysis.curves import first_step_at, learning_curves
+from qdray.analysis.curves import _on_grid, first_step_at, learning_curves
 from qdray.analysis.runs import (
     ANT_MAZE,
     DASH,
@@ -483,12 +483,6 @@ def _seed_set(seed: int, sets: dict[str, tuple[int, ...]]) -> str:
     return next((name for name, seeds in sets.items() if seed in seeds), "other")
 
 
-def _at_step(history: pd.DataFrame, step: float) -> float:
-    """The last value of a metric history logged at or before ``step`` (NaN: none)."""
-    before = history[history["step"] <= step]
-    return float(before["value"].iloc[-1]) if len(before) else math.nan
-
-
 def table2_per_seed(
     runs: pd.DataFrame,
     env: str = ANT_MAZE,
@@ -554,9 +548,12 @@ def table2_per_seed(
             budget = float(run.get("summary/env_steps", math.nan))
             cell = DASH if math.isnan(final) else f"{final:.2f}"
             if len(coverage) and not math.isnan(budget):
-                quarters = [budget * k / 4 for k in (1, 2, 3)]
-                each = [(q, _at_step(coverage, q)) for q in quarters]
-                shown = [f"{v:.2f} at {_steps(q)}" for q, v in each if not math.isnan(v)]
+                first = coverage["step"].iloc[0]
+                quarters = np.array([budget * k / 4 for k in (1, 2, 3) if budget * k / 4 >= first])
+                at = _on_grid(
+                    coverage["step"].to_numpy(), coverage["value"].to_numpy(), quarters, "previous"
+                )
+                shown = [f"{v:.2f} at {_steps(q)}" for q, v in zip(quarters, at, strict=True)]
                 cell += f" ({', '.join(shown)})" if shown else ""
             values["archive coverage (10 × 10 grid), and at each quarter"] = (final, cell)
             size = float(run.get("summary/archive_size", math.nan))
