@@ -598,10 +598,11 @@ def table2_per_seed(
         0,
         "Best final distance: minus the smallest distance to the goal at the end of an archive "
         f"episode, the run's best (one episode) and the env step of its iteration. Iterations: "
-        f"an iteration's best is its `{SCORE_METRIC}`; below {start_score:g}, the ant ended in "
-        "the start's cell. Coverage: the share of a 10 × 10 grid over the arena that holds an "
-        "archive outcome, at the end and at a quarter, half and three quarters of the run's env "
-        "steps.",
+        f"an iteration's best is its `{SCORE_METRIC}`, and the count includes the initial "
+        "population's evaluation (iteration 0, one more than the summary's `iterations`); below "
+        f"{start_score:g}, the ant ended in the start's cell. Coverage: the share of a 10 × 10 "
+        "grid over the arena that holds an archive outcome, at the end and at a quarter, half "
+        "and three quarters of the run's env steps.",
     )
     title = f"Table 2 seed by seed: {ENV_LABELS.get(env, env)}"
     return _measures_table("table2_per_seed", title, rows, data, notes)
