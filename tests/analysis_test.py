@@ -740,6 +740,41 @@ def test_table2_point_maze_counts_ratios_and_bounds_by_hand():
     assert kept["goal_reached_at"].tolist() == [1000.0]
 
 
+def test_table2_point_maze_takes_its_ratios_to_the_qdray_preset():
+    nan = float("nan")
+    paper, qdray = "preset paper, 2e6 steps", "preset qdray, 2e5 steps"
+
+    def row(variant, seed, goal, steps, setting):
+        return {**_es_row(variant, seed, goal, -0.05, steps), "setting": setting}
+
+    rows = [
+        # The paper's preset sorts first, but the ratios are to the qdray preset's runs.
+        row("qd-td3", 0, nan, 2_000_000.0, paper),
+        row("qd-td3", 1, 1_000_000.0, 2_000_000.0, paper),
+        row("qd-td3", 0, 100_000.0, 200_000.0, qdray),
+        row("qd-td3", 1, 300_000.0, 200_000.0, qdray),
+        row("ns-es", 0, 4_000_000.0, 1e7, ""),
+        row("ns-es", 1, 8_000_000.0, 1e7, ""),
+    ]
+    tuning = "tuning seeds 0, 1, 2"
+    table = qa.table2_point_maze(pd.DataFrame(rows))
+    shown = table.display.set_index(["Algorithm", "Measure"])
+    # NS-ES: 6e6 over the qdray preset's 2e5; the paper's preset: (2e6 + 1e6) / 2 = 1.5e6 over
+    # 2e5, a lower bound (its seed 0 never reached the goal).
+    assert shown.loc[("NS-ES", "ratio to QD-TD3"), tuning] == "30"
+    assert shown.loc[("NS-ES", "ratio, seed by seed"), tuning] == "40, 26.7"
+    assert shown.loc[(f"QD-TD3 ({qdray})", "ratio to QD-TD3"), tuning] == "1"
+    assert shown.loc[(f"QD-TD3 ({paper})", "ratio to QD-TD3"), tuning] == "≥ 7.5"
+    assert shown.loc[(f"QD-TD3 ({paper})", "ratio, seed by seed"), tuning] == "≥ 20, 3.33"
+    assert f"Ratio to QD-TD3: to QD-TD3 ({qdray})." in table.notes
+    # Asked for by name, the paper's preset is the reference.
+    by_paper = qa.table2_point_maze(pd.DataFrame(rows), reference=paper)
+    shown = by_paper.display.set_index(["Algorithm", "Measure"])
+    assert shown.loc[("NS-ES", "ratio to QD-TD3"), tuning] == "≤ 4"
+    with pytest.raises(qa.AnalysisError, match="no QD-TD3 runs with setting 'preset x'"):
+        qa.table2_point_maze(pd.DataFrame(rows), reference="preset x")
+
+
 def test_es_runs_are_labelled_with_their_population():
     runs = pd.DataFrame(
         [

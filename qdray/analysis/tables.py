@@ -21,6 +21,7 @@ from qdray.analysis.runs import (
     TABLE1_METRIC,
     THRESHOLD,
     VARIANTS,
+    AnalysisError,
     _history,
     _metric,
     groups,
@@ -623,6 +624,7 @@ def _bound_mark(mine_done: bool, qd_done: bool) -> str:
 def table2_point_maze(
     runs: pd.DataFrame,
     sets: dict[str, tuple[int, ...]] | None = None,
+    reference: str | None = None,
 ) -> Table:
     """Table 2's comparison on POINT-MAZE: QD-TD3 against the ES family, per seed set.
 
@@ -641,10 +643,18 @@ def table2_point_maze(
       evaluated means);
     - ratio, seed by seed: each seed's steps to the goal over QD-TD3's on the same seed, bounded
       in the same way; measured where both got there;
-    - ratio to QD-TD3: the mean over the set of the steps to the goal, over QD-TD3's (the first
-      QD-TD3 setting). A seed that never reached the goal counts its whole budget, so the ratio is
-      a lower bound, written ``≥``, when one of the variant's seeds did not get there, and an
-      upper bound (``≤``) when one of QD-TD3's did not.
+    - ratio to QD-TD3: the mean over the set of the steps to the goal, over QD-TD3's. A seed
+      that never reached the goal counts its whole budget, so the ratio is a lower bound, written
+      ``≥``, when one of the variant's seeds did not get there, and an upper bound (``≤``) when
+      one of QD-TD3's did not.
+
+    The ratios are to one QD-TD3 setting: ``reference`` (a ``setting`` label, such as
+    ``"preset qdray, 2e5 steps"``); by default the first of qdray's own ``qdray`` preset, or
+    the first QD-TD3 setting when no run has that preset. Other QD-TD3 settings (the paper's
+    preset) are rows of their own, their ratios to it too.
+
+    Raises:
+        AnalysisError: ``reference`` names no QD-TD3 setting of ``runs``.
     """
     from qdray.config import ES_VARIANTS
 
@@ -676,7 +686,17 @@ def table2_point_maze(
         return sum(vals) / len(vals), not any(math.isnan(x) for x in reached)
 
     group_list = groups(picked, required=(QD_TD3,)) if len(picked) else []
-    qd = next((g for g in group_list if g[0] == QD_TD3), None)
+    qd_settings = [g for g in group_list if g[0] == QD_TD3]
+    if reference is not None:
+        qd = next((g for g in qd_settings if g[1] == reference), None)
+        if qd is None:
+            raise AnalysisError(
+                f"table2_point_maze: no QD-TD3 runs with setting {reference!r} (there are: "
+                f"{', '.join(repr(g[1]) for g in qd_settings) or 'none'})"
+            )
+    else:
+        preset = [g for g in qd_settings if "preset qdray," in f"{g[1]},"]
+        qd = (preset or qd_settings or [None])[0]
     qd_mean, qd_seed = {}, {}
     if qd is not None:
         mine = picked[(picked["variant"] == qd[0]) & (picked["setting"] == qd[1])]
