@@ -31,8 +31,9 @@
 # `QDRAY_SWEEP` (a sweep id) or else `QDRAY_EXPERIMENT`
 # (default `qdray-point-maze,qdray-point-maze-es`, the ones that exist); `MLFLOW_TRACKING_URI`
 # (default the `mlflow.db` of the working folder or the nearest one above it);
-# `QDRAY_ANALYSIS_OUT` (default `analysis/output/`). Writes `table2_point_maze.md`,
-# `table2_point_maze.csv`, `figure_point_maze_es.png` and `coverage_point_maze_es.png`.
+# `QDRAY_ANALYSIS_OUT` (default `analysis/output/`). Writes `table2_point_maze.md` and `.csv`,
+# `table2_point_maze_ratios.md` and `.csv`, `figure_point_maze_es.png` and
+# `coverage_point_maze_es.png`.
 
 # %%
 from IPython.display import Image, display
@@ -56,6 +57,16 @@ table = qa.table2_point_maze(runs)
 for path in table.write(out):
     print("wrote", path)
 display(table)
+
+# %% [markdown]
+# The table's ratios are to one QD-TD3 row, qdray's `qdray` preset when the runs hold it. The
+# same ratios to each QD-TD3 setting in turn (the paper's preset too, where its runs are there):
+
+# %%
+ratios = qa.table2_point_maze_ratios(runs)
+for path in ratios.write(out):
+    print("wrote", path)
+display(ratios)
 
 # %% [markdown]
 # The best score (minus the final distance to the goal of the best episode) against env steps,

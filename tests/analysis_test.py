@@ -417,6 +417,11 @@ def test_notebooks_run_headless(store, tmp_path, monkeypatch):
     # Table 2 on POINT-MAZE: the store's QD-TD3 runs (no ES run there) and its pictures.
     md_es = (tmp_path / "table2_point_maze.md").read_text()
     assert "| QD-TD3 | final performance |" in md_es
+    ratios_md = (tmp_path / "table2_point_maze_ratios.md").read_text()
+    # The store's two QD-TD3 settings (one labelled by its preset), each rated against the other.
+    assert "| QD-TD3 | QD-TD3 (preset paper) | ratio to QD-TD3 |" in ratios_md
+    assert "| QD-TD3 (preset paper) | QD-TD3 | ratio to QD-TD3 |" in ratios_md
+    assert "the ratios to each QD-TD3 setting" in ratios_md
     for png in ("figure_point_maze_es.png", "coverage_point_maze_es.png"):
         assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
     # A sweep: the POINT-MAZE table from its two members.
@@ -773,6 +778,16 @@ def test_table2_point_maze_takes_its_ratios_to_the_qdray_preset():
     assert shown.loc[("NS-ES", "ratio to QD-TD3"), tuning] == "≤ 4"
     with pytest.raises(qa.AnalysisError, match="no QD-TD3 runs with setting 'preset x'"):
         qa.table2_point_maze(pd.DataFrame(rows), reference="preset x")
+    # The ratios to each QD-TD3 setting in turn, the reference's own row left out.
+    ratios = qa.table2_point_maze_ratios(pd.DataFrame(rows)).display
+    ratios = ratios.set_index(["reference", "Algorithm", "Measure"])
+    assert ratios.loc[(f"QD-TD3 ({paper})", "NS-ES", "ratio to QD-TD3"), tuning] == "≤ 4"
+    assert ratios.loc[(f"QD-TD3 ({qdray})", "NS-ES", "ratio, seed by seed"), tuning] == "40, 26.7"
+    assert ratios.loc[(f"QD-TD3 ({qdray})", f"QD-TD3 ({paper})", "ratio to QD-TD3"), tuning] == (
+        "≥ 7.5"
+    )
+    assert len(ratios) == 8  # two references, two other rows each, two measures
+    assert qa.table2_point_maze_ratios(pd.DataFrame(rows[4:])).display.empty
 
 
 def test_es_runs_are_labelled_with_their_population():

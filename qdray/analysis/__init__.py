@@ -14,7 +14,7 @@ store travelled with them: the tables, without curves.
 - :func:`table2`: ANT-MAZE (the paper's Table 2): final score, sampled steps, steps to -10 and the
   ratio to QD-TD3 of our runs, with the paper's rows quoted.
 - :func:`table2_point_maze`: Table 2's comparison on POINT-MAZE, QD-TD3 against the ES family,
-  one column per seed set;
+  one column per seed set; :func:`table2_point_maze_ratios`, its ratios to each QD-TD3 setting;
 - :func:`table2_seed_sets`: qdray's ANT-MAZE rows on one machine, one column per seed set
   (tuning, confirmation): best final distance, env steps to -30/-20/-10, archive coverage, wall
   time; :func:`with_budget_labels` tells runs of other presets or budgets apart.
@@ -81,6 +81,7 @@ from qdray.analysis.tables import (
     table2,
     table2_per_seed,
     table2_point_maze,
+    table2_point_maze_ratios,
     table2_seed_sets,
 )
 from qdray.config import ES_VARIANTS
@@ -135,6 +136,7 @@ __all__ = [
     "table1",
     "table2",
     "table2_point_maze",
+    "table2_point_maze_ratios",
     "table2_per_seed",
     "table2_seed_sets",
     "with_budget_labels",

@@ -798,6 +798,40 @@ def table2_point_maze(
     )
 
 
+def table2_point_maze_ratios(
+    runs: pd.DataFrame, sets: dict[str, tuple[int, ...]] | None = None
+) -> Table:
+    """The ratios of :func:`table2_point_maze` to each QD-TD3 setting in turn: a table of
+    ``reference`` (the QD-TD3 row the ratios are to), ``Algorithm``, ``Measure`` (the two ratio
+    measures) and one column per seed set, with every other row of the table under each
+    reference. With the paper's preset and qdray's in one table, the first table's ratios are to
+    qdray's; this one gives the paper's too. Empty when the runs hold no QD-TD3 setting."""
+    labelled = with_budget_labels(runs)
+    qd = labelled[(labelled["variant"] == QD_TD3) & (labelled["env"] == POINT_MAZE)]
+    measures = ("ratio to QD-TD3", "ratio, seed by seed")
+    parts, data, notes = [], [], []
+    for setting in sorted(set(qd["setting"])):
+        table = table2_point_maze(labelled, sets, reference=setting)
+        name = label(QD_TD3, setting)
+        shown = table.display
+        shown = shown[shown["Measure"].isin(measures) & (shown["Algorithm"] != name)]
+        parts.append(shown.assign(reference=name))
+        data.append(table.data.assign(reference=name))
+        notes = notes or [n for n in table.notes if not n.startswith("Ratio to QD-TD3: to ")]
+    if parts:
+        shown = pd.concat(parts, ignore_index=True)
+        shown = shown[["reference", *[c for c in shown.columns if c != "reference"]]]
+    else:
+        shown = pd.DataFrame(columns=["reference", "Algorithm", "Measure"])
+    return Table(
+        "table2_point_maze_ratios",
+        "Table 2 on POINT-MAZE: the ratios to each QD-TD3 setting",
+        pd.concat(data, ignore_index=True) if data else pd.DataFrame(),
+        shown,
+        notes,
+    )
+
+
 MEASURES_POINT_MAZE_TABLE2 = (
     "final performance",
     "sampled steps",
