@@ -788,6 +788,9 @@ def test_table2_point_maze_takes_its_ratios_to_the_qdray_preset():
     )
     assert len(ratios) == 8  # two references, two other rows each, two measures
     assert qa.table2_point_maze_ratios(pd.DataFrame(rows[4:])).display.empty
+    # A QD-TD3 setting whose runs are all outside the seed sets is no reference (nor a row).
+    outside = [*rows, row("qd-td3", 7, 50_000.0, 100_000.0, "preset qdray, 1e5 steps")]
+    assert len(qa.table2_point_maze_ratios(pd.DataFrame(outside)).display) == 8
 
 
 def test_es_runs_are_labelled_with_their_population():
