@@ -695,6 +695,7 @@ def table2_point_maze(
                 f"{', '.join(repr(g[1]) for g in qd_settings) or 'none'})"
             )
     else:
+        # "preset qdray" as a whole part of the label (not "preset qdray-ant", "qdray-fast").
         preset = [g for g in qd_settings if "preset qdray," in f"{g[1]},"]
         qd = (preset or qd_settings or [None])[0]
     qd_mean, qd_seed = {}, {}
