@@ -808,14 +808,12 @@ def table2_point_maze_ratios(
     reference. With the paper's preset and qdray's in one table, the first table's ratios are to
     qdray's; this one gives the paper's too. Empty when the runs hold no QD-TD3 setting."""
     labelled = with_budget_labels(runs)
-    wanted = {
-        s for seeds in (sets or {"": TUNING_SEEDS + CONFIRMATION_SEEDS}).values() for s in seeds
-    }
-    qd = labelled[(labelled["variant"] == QD_TD3) & (labelled["env"] == POINT_MAZE)]
-    qd = qd[qd["seed"].isin(wanted)]  # a setting with no run in the sets has no row to rate
+    # The QD-TD3 settings with a run in the table (its env, seed sets, latest run per seed).
+    shown_runs = table2_point_maze(labelled, sets).data
+    qd = shown_runs[shown_runs["variant"] == QD_TD3] if len(shown_runs) else shown_runs
     measures = ("ratio to QD-TD3", "ratio, seed by seed")
     parts, data, notes = [], [], []
-    for setting in sorted(set(qd["setting"])):
+    for setting in sorted(set(qd.get("setting", ()))):
         table = table2_point_maze(labelled, sets, reference=setting)
         name = label(QD_TD3, setting)
         shown = table.display
