@@ -22,7 +22,7 @@ import tomllib
 
 from qdray.archive import ArchiveConfig
 from qdray.rollout import RANDOM_KINDS
-from qdray.td3 import BATCH_MODES, TD3Config
+from qdray.td3 import BATCH_MODES, REWARD_SHAPINGS, TD3Config
 
 
 class ConfigError(ValueError):
@@ -184,6 +184,15 @@ class RolloutConfig:
     noise_correlation: float = _help(
         "correlation in time of that noise, an AR(1) (Ornstein-Uhlenbeck) coefficient in [0, 1): "
         "0 draws it afresh every step (TD3); its std stays action_noise",
+        default=0.0,
+    )
+    noise_exponent: float = _help(
+        "colour of that noise instead: beta > 0 draws each episode's noise as Gaussian noise "
+        "with a 1 / f^beta power spectrum along its steps, per actor and action coordinate, std "
+        "rollout.action_noise (the colorednoise package): 1 is pink noise, which beat white and "
+        "Ornstein-Uhlenbeck noise across continuous-control tasks (Eberhard et al., ICLR 2023, "
+        "'Pink Noise Is All You Need'), 2 red; 0, TD3's and the paper's: white, or AR(1) with "
+        "rollout.noise_correlation (qdray's knob; not combined with noise_correlation)",
         default=0.0,
     )
     archive_episode: str = _help(
@@ -659,7 +668,21 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
         raise ConfigError(
             f"rollout.noise_correlation: must be in [0, 1), got {cfg.rollout.noise_correlation!r}"
         )
+    if not 0 <= cfg.rollout.noise_exponent <= 3:
+        raise ConfigError(
+            f"rollout.noise_exponent: must be in [0, 3], got {cfg.rollout.noise_exponent!r}"
+        )
+    if cfg.rollout.noise_exponent and cfg.rollout.noise_correlation:
+        raise ConfigError(
+            "rollout.noise_exponent: coloured noise is not combined with "
+            f"rollout.noise_correlation ({cfg.rollout.noise_correlation!r}); set one of them"
+        )
     t = cfg.td3
+    _check_choice("td3.reward_shaping", t.reward_shaping, REWARD_SHAPINGS)
+    if t.reward_shaping != "none" and ENVS[cfg.env.id].state_reward is None:
+        raise ConfigError(f"td3.reward_shaping: {cfg.env.id} gives no state reward to shape with")
+    _check_positive("td3.actor_lr", t.actor_lr, strict=False)
+    _check_positive("td3.actor_start_steps", t.actor_start_steps, strict=False)
     _check_positive("td3.saturation_penalty", t.saturation_penalty, strict=False)
     _check_positive("td3.saturation_bound", t.saturation_bound)
     for key in ("lr", "batch_size", "policy_delay", "target_update_interval"):

@@ -181,9 +181,12 @@ class Learner:
         batch = self.buffer.get(idx, outcomes=False)
         reference = self._novelty_reference(archive_outcomes)
         rewards_d = diversity_reward(self._novelty_at(idx, reference), self.cfg.qdrl)
+        rewards_q = batch.rewards
+        if self.cfg.td3.reward_shaping == "potential":
+            rewards_q = shaped_rewards(self.cfg, batch)
         self.learner.set_generation(params, roles)
         losses = self.learner.update(
-            batch.obs, batch.actions, batch.rewards, rewards_d, batch.next_obs, batch.terminated
+            batch.obs, batch.actions, rewards_q, rewards_d, batch.next_obs, batch.terminated
         )
         losses["time/update_s"] = time.perf_counter() - started
         # The step's compile time (paid once, in the first phase; 0 eagerly) and how it runs.
@@ -240,6 +243,41 @@ class Learner:
         scores = np.empty(len(self.buffer), np.float32)  # filled at the drawn rows only
         scores[rows] = novelty(outcomes[first], reference, self.cfg.archive.k)[inverse]
         return scores[idx]
+
+
+def shaped_rewards(cfg: ExperimentConfig, batch) -> np.ndarray:
+    """The quality critic's potential-shaped rewards (``td3.reward_shaping = "potential"``):
+    ``r + gamma (1 - terminated) Phi(s') - Phi(s)`` with ``Phi(s) = R(s) / (1 - gamma)``, R the
+    env's reward of being at s (``EnvInfo.state_reward``), as float32 of the batch's shape.
+
+    Where the env's reward is R(s') itself (both mazes), this is ``(R(s') - R(s)) / (1 - gamma)``
+    along an episode: on ANT-MAZE the progress toward the goal, a few units a step, in place of
+    a reward of about -60. A shaping by a potential keeps the optimal policy and the ordering of
+    policies from a start state (Ng, Harada and Russell 1999); the terminal state's potential is
+    0, so an episode that ends in the goal keeps it too. Truncated episodes bootstrap as before.
+    Computed in float64: the two terms are about 6,000 each on ANT-MAZE, their difference a few.
+    """
+    info = ENVS[cfg.env.id]
+    if info.state_reward is None:
+        raise ConfigError(f"td3.reward_shaping: {cfg.env.id} gives no state reward to shape with")
+    scale = 1.0 / (1.0 - cfg.td3.gamma)
+    phi = info.state_reward(batch.obs, cfg.env) * scale
+    phi_next = info.state_reward(batch.next_obs, cfg.env) * scale
+    return potential_shaping(batch.rewards, phi, phi_next, batch.terminated, cfg.td3.gamma)
+
+
+def potential_shaping(
+    rewards: np.ndarray,
+    phi: np.ndarray,
+    phi_next: np.ndarray,
+    terminated: np.ndarray,
+    gamma: float,
+) -> np.ndarray:
+    """``r + gamma (1 - terminated) Phi(s') - Phi(s)`` as float32, from float64 potentials: a
+    terminal state's potential counts as 0, as its value does in the critic's target."""
+    shaped = np.asarray(rewards, np.float64) - phi
+    shaped += gamma * np.where(terminated, 0.0, phi_next)
+    return shaped.astype(np.float32)
 
 
 def reference_rows(rng: np.random.Generator, size: int, wanted: int) -> np.ndarray:
@@ -325,7 +363,15 @@ class Evaluator:
             noisy = rollout(self.env, actors, self.rng, 0.0, gamma)
         else:
             actors = BatchedActors(params, info.obs_dim, info.action_dim, self.cfg.td3.actor_hidden)
-            noisy = rollout(self.env, actors, self.rng, r.action_noise, gamma, r.noise_correlation)
+            noisy = rollout(
+                self.env,
+                actors,
+                self.rng,
+                r.action_noise,
+                gamma,
+                r.noise_correlation,
+                r.noise_exponent,
+            )
         if r.archive_episode == "noisy" or random_actions is not None:
             transitions, scored = noisy, noisy
         else:

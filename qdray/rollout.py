@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from colorednoise import powerlaw_psd_gaussian
 
 from qdray.td3 import BatchedActors
 
@@ -83,6 +84,7 @@ def rollout(
     action_noise: float,
     gamma: float,
     noise_correlation: float = 0.0,
+    noise_exponent: float = 0.0,
 ) -> Episodes:
     """Plays one episode per actor, ``env.num_envs == n`` environments stepped together.
 
@@ -95,6 +97,11 @@ def rollout(
         noise_correlation: the noise is an AR(1) (discrete Ornstein-Uhlenbeck) process
             ``e_t = rho e_{t-1} + sqrt(1 - rho^2) action_noise z_t`` with this ``rho``; 0 gives
             independent noise at every step. Its std is ``action_noise`` whatever ``rho``.
+        noise_exponent: beta > 0 draws each episode's noise instead as coloured Gaussian noise,
+            power spectrum proportional to 1 / f^beta along the episode's steps, independently
+            per actor and action coordinate, std ``action_noise`` (``colorednoise``'s
+            ``powerlaw_psd_gaussian``): 1 is pink noise (Eberhard et al. 2023), 2 red (Brownian).
+            0 keeps the AR(1) noise above; the two are not combined.
     """
     n, horizon = env.num_envs, env.max_episode_steps
     obs_buf = np.empty((horizon + 1, n, env.obs_dim), np.float32)
@@ -107,13 +114,22 @@ def rollout(
 
     obs_buf[0] = env.reset(rng)
     noise = np.zeros((n, env.action_dim))
-    if action_noise > 0:
+    coloured = action_noise > 0 and noise_exponent > 0
+    if coloured:
+        # (horizon, n, a): the whole episode's noise, each coordinate's series over the steps.
+        series = powerlaw_psd_gaussian(
+            noise_exponent, (n, env.action_dim, horizon), random_state=rng
+        )
+        episode_noise = np.moveaxis(series, -1, 0) * action_noise
+    elif action_noise > 0:
         noise = rng.normal(0.0, action_noise, noise.shape)
         innovation = np.sqrt(1.0 - noise_correlation**2) * action_noise
     t = 0
     while t < horizon and running.any():
         action = actors.act(obs_buf[t])
-        if action_noise > 0:
+        if coloured:
+            action = np.clip(action + episode_noise[t], -1.0, 1.0)
+        elif action_noise > 0:
             if t > 0:
                 noise *= noise_correlation
                 noise += rng.normal(0.0, innovation, noise.shape)

@@ -62,7 +62,7 @@ class StepSpec:
     actor_shapes: tuple[tuple[int, ...], ...]
     gamma: float
     tau: float
-    lr: float
+    lr: float  # the critics' Adam step (and the actors' unless actor_lr says otherwise)
     target_noise: float
     target_noise_clip: float
     use_target_actor: bool
@@ -72,6 +72,8 @@ class StepSpec:
     #: the |pre-tanh output| it starts at
     saturation_penalty: float = 0.0
     saturation_bound: float = 2.0
+    #: the actors' Adam step; None: lr (Table 3 has one rate for both)
+    actor_lr: float | None = None
     #: the eager path steps Adam with torch's fused kernel, a compiled or captured one with the
     #: formulas (the kernel cannot be traced); both are torch's Adam
     fused_adam: bool = True
@@ -377,10 +379,17 @@ def critic_action_grad(layers: list[Tensor], hidden: list[Tensor], grad_q: Tenso
 
 
 def adam_(
-    param: Tensor, grad: Tensor, exp_avg: Tensor, exp_avg_sq: Tensor, step: Tensor, spec: StepSpec
+    param: Tensor,
+    grad: Tensor,
+    exp_avg: Tensor,
+    exp_avg_sq: Tensor,
+    step: Tensor,
+    spec: StepSpec,
+    lr: float | None = None,
 ) -> None:
     """torch's Adam (no weight decay, no amsgrad) on one flat tensor, in place; ``step`` is the
-    0-d float step count, incremented first as torch does.
+    0-d float step count, incremented first as torch does; ``lr``: its step size (None:
+    ``spec.lr``).
 
     Eagerly, with ``spec.fused_adam``, torch's fused kernel; otherwise the same update written
     out (what a compiled step runs: ``m <- m + (1 - b1)(g - m)``, ``v <- b2 v + (1 - b2) g^2``,
@@ -388,6 +397,7 @@ def adam_(
     to float rounding (tested).
     """
     beta1, beta2 = spec.betas
+    lr = spec.lr if lr is None else lr
     step.add_(1)
     if spec.fused_adam and FUSED_ADAM is not None and not torch.compiler.is_compiling():
         FUSED_ADAM(
@@ -398,7 +408,7 @@ def adam_(
             [],
             [step],
             amsgrad=False,
-            lr=spec.lr,
+            lr=lr,
             beta1=beta1,
             beta2=beta2,
             weight_decay=0.0,
@@ -411,7 +421,7 @@ def adam_(
     bias1 = 1 - torch.pow(beta1, step)
     bias2_sqrt = (1 - torch.pow(beta2, step)).sqrt()
     denom = exp_avg_sq.sqrt().div_(bias2_sqrt).add_(spec.eps)
-    param.sub_(exp_avg / denom * (spec.lr / bias1))
+    param.sub_(exp_avg / denom * (lr / bias1))
 
 
 # --- the step -------------------------------------------------------------------------------
@@ -598,7 +608,7 @@ def actor_update(
     grad_q1 = torch.full_like(q1, -1.0 / batch)
     grad_actions = critic_action_grad(q1_layers, q1_hidden, grad_q1).view(n, batch, a_dim)
     grads = actor_grads(actor_layers, inputs, policy_actions, grad_actions, grad_pre)
-    adam_(actor[0], _flat(grads), actor[1], actor[2], actor[3], spec)
+    adam_(actor[0], _flat(grads), actor[1], actor[2], actor[3], spec, spec.actor_lr)
     if actor_target is not None:
         actor_target.lerp_(actor[0], spec.tau)
     return losses

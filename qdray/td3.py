@@ -51,6 +51,7 @@ QUALITY = 0
 DIVERSITY = 1
 KIND_NAMES = {QUALITY: "quality", DIVERSITY: "diversity"}
 BATCH_MODES = ("per_actor", "shared")
+REWARD_SHAPINGS = ("none", "potential")
 
 
 @dataclass
@@ -114,6 +115,43 @@ class TD3Config:
             "inside +-0.96 pay nothing"
         },
     )
+    actor_lr: float = field(
+        default=0.0,
+        metadata={
+            "help": "Adam learning rate of the actors; 0: td3.lr, as Table 3 has one rate for "
+            "both (qdray's knob: an actor slower than its critic follows the critic's settled "
+            "slope rather than its fitting error)"
+        },
+    )
+    actor_start_steps: int = field(
+        default=0,
+        metadata={
+            "help": "critic steps over the learner's life before any actor step: the critics "
+            "fit the values first, as TD3's start_timesteps gives them data first (qdray's "
+            "knob; 0, the paper's: the actors train from the first generation's policy delay)"
+        },
+    )
+    reward_shaping: str = field(
+        default="none",
+        metadata={
+            "help": "the quality critic's reward: 'none' (the env's, the paper's) or "
+            "'potential': r + gamma (1 - terminated) Phi(s') - Phi(s) with Phi(s) = R(s) / "
+            "(1 - gamma), R(s) the env's reward at s (minus the goal distance): on ANT-MAZE "
+            "(d(s) - d(s')) / (1 - gamma), the progress toward the goal, in place of a value "
+            "of about -6,000 whose action slope is fitting error. Potential-based shaping keeps "
+            "the optimal policy (Ng et al. 1999); the archive, the selection and every reported "
+            "number keep the env's reward (qdray's knob)"
+        },
+    )
+
+
+def sign_agreement(grads: np.ndarray) -> np.ndarray:
+    """How much the critic's action slope agrees in sign across states: for ``grads (n, B, a)``
+    (:meth:`PopulationLearner.action_gradients`), ``|mean_b sign(g)|`` averaged over the action
+    coordinates, one number per actor in [0, 1]. 1: the slope pushes every coordinate the same
+    way at every state, so the actor is driven to one constant action (the bound, under Adam);
+    about 0: the push depends on the state, as it must for a gait."""
+    return np.abs(np.sign(grads).mean(axis=1)).mean(axis=-1)
 
 
 # --- flat actor parameters -------------------------------------------------------------------
@@ -465,6 +503,7 @@ class PopulationLearner:
             gamma=config.gamma,
             tau=config.tau,
             lr=config.lr,
+            actor_lr=config.actor_lr or config.lr,
             target_noise=config.target_noise,
             target_noise_clip=config.target_noise_clip,
             use_target_actor=config.use_target_actor,
@@ -476,7 +515,7 @@ class PopulationLearner:
         per_actor = config.batch_mode == "per_actor"
         flag_sets = [
             step.Flags(per_actor, with_actor, target)
-            for with_actor in {True, config.policy_delay == 1}
+            for with_actor in {True, config.policy_delay == 1 and not config.actor_start_steps}
             for target in {True, config.target_update_interval == 1}
         ]
         self.runner = step.make_runner(backend, self.spec, self.device, flag_sets)
@@ -539,6 +578,31 @@ class PopulationLearner:
         flat = flatten_layers(self._actors).cpu().numpy()
         out = np.empty_like(flat)
         out[self._order] = flat
+        return out
+
+    def action_gradients(self, obs: np.ndarray) -> np.ndarray:
+        """Each actor's critic slope at its own actions: ``dQ_1/da`` of its role's twin 1 at
+        ``(s, pi_i(s))`` for the states ``obs (B, o)``, ``(n, B, a)`` in set_generation's order.
+        What the actor step follows (a diagnostic; the step itself is :mod:`qdray.step`'s)."""
+        self._require_generation()
+        n, spec = self.n_actors, self.spec
+        with torch.no_grad():
+            states = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)
+            batch = states.shape[0]
+            actions, _ = step.actor_forward(self._actors, states.expand(n, batch, spec.obs_dim))
+            q1_layers = [t[0::2] for t in self._critic]
+            kinds = len(self.kinds)
+            x = step.critic_input(
+                states.expand(kinds, batch, spec.obs_dim).repeat(1, self.actors_per_kind, 1),
+                actions.reshape(kinds, self.actors_per_kind * batch, spec.action_dim),
+            )
+            _, hidden = step.critic_forward(q1_layers, x)
+            ones = torch.ones(kinds, self.actors_per_kind * batch, device=self.device)
+            grads = step.critic_action_grad(q1_layers, hidden, ones).reshape(
+                n, batch, spec.action_dim
+            )
+        out = np.empty((n, batch, spec.action_dim), np.float32)
+        out[self._order] = grads.cpu().numpy()
         return out
 
     def _require_generation(self) -> None:
@@ -629,7 +693,11 @@ class PopulationLearner:
         for g in range(lead[0]):
             self._total_steps += 1
             self._generation_steps += 1
-            with_actor = self._generation_steps % cfg.policy_delay == 0
+            # The delayed actor step, once the critics have had td3.actor_start_steps.
+            with_actor = (
+                self._generation_steps % cfg.policy_delay == 0
+                and self._total_steps > cfg.actor_start_steps
+            )
             noise = None
             if cfg.target_noise > 0:
                 noise = torch.randn(noise_shape, generator=self._generator, device=self.device)

@@ -55,6 +55,37 @@ def test_variant_files_run_the_paper_preset_as_the_paper_defines_it(path):
     # Novelty against the archive's outcomes (eq. 1's NS(o, A)), unscaled.
     q = cfg.qdrl
     assert (q.novelty_reference, q.novelty_scale, q.novelty_transform) == ("archive", 1.0, "linear")
+    # qdray's ANT-MAZE knobs are off: white noise, the env's reward, one learning rate, actors
+    # trained from the first generation.
+    t = cfg.td3
+    assert (r.noise_exponent, t.reward_shaping, t.actor_lr, t.actor_start_steps) == (
+        0.0,
+        "none",
+        0.0,
+        0,
+    )
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("rollout.noise_exponent=-1", "rollout.noise_exponent: must be in"),
+        ("rollout.noise_exponent=4", "rollout.noise_exponent: must be in"),
+        ("td3.reward_shaping=progress", "td3.reward_shaping: 'progress' is not allowed"),
+        ("td3.actor_lr=-1e-4", "td3.actor_lr: must be >= 0"),
+        ("td3.actor_start_steps=-1", "td3.actor_start_steps: must be >= 0"),
+    ],
+)
+def test_the_ant_maze_knobs_refuse_bad_values(override, message):
+    with pytest.raises(ConfigError, match=message):
+        load_config(ANT / "q-td3.toml", [override])
+
+
+def test_coloured_noise_is_not_combined_with_ar1_noise():
+    with pytest.raises(ConfigError, match="not combined with rollout.noise_correlation"):
+        load_config(
+            ANT / "q-td3.toml", ["rollout.noise_exponent=1", "rollout.noise_correlation=0.5"]
+        )
 
 
 @pytest.mark.parametrize("name", [name for name, keys in PRESETS.items() if keys])

@@ -1,14 +1,27 @@
 """The loop: every variant runs, the same seed gives the same run, the roles and selection hold."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from conftest import SMOKE
 
 from qdray.archive import novelty
 from qdray.config import PARTITION_RULES, ROLE_ASSIGNMENTS, load_config
-from qdray.loop import QDRL, Generation, _unique_rows, drawn_rows, score_mark_key, train
+from qdray.envs import ant_maze
+from qdray.loop import (
+    QDRL,
+    Generation,
+    _unique_rows,
+    drawn_rows,
+    potential_shaping,
+    score_mark_key,
+    shaped_rewards,
+    train,
+)
+from qdray.replay import Batch
 from qdray.selection import deal_roles
-from qdray.td3 import DIVERSITY, QUALITY, BatchedActors
+from qdray.td3 import DIVERSITY, QUALITY, BatchedActors, PopulationLearner
 
 VARIANTS = ["qd-td3", "d-td3-pareto", "d-td3", "q-td3-pareto", "q-td3"]
 
@@ -529,3 +542,115 @@ def test_a_warm_up_fills_the_buffer_with_random_actions_and_earns_no_gradient_st
 def test_the_paper_s_run_has_no_warm_up():
     assert load_config(SMOKE).rollout.warmup_rounds == 0
     assert load_config(ANT_QUICK.parent / "qd-td3.toml").rollout.warmup_rounds == 0
+
+
+# --- qdray's reward shaping (td3.reward_shaping = "potential") -----------------------------------
+
+
+def _ant_obs(xy: np.ndarray) -> np.ndarray:
+    """ANT-MAZE observations whose torso is at ``xy (n, 2)`` (the rest zeros)."""
+    obs = np.zeros((len(xy), 29), np.float32)
+    obs[:, :2] = (xy - ant_maze.OBS_XY_SHIFT) / ant_maze.OBS_XY_SCALE
+    return obs
+
+
+def test_potential_shaping_on_ant_maze_is_the_progress_toward_the_goal_by_hand():
+    cfg = load_config(ANT_QUICK, ["td3.reward_shaping=potential", "td3.gamma=0.99"])
+    goal = ant_maze.GOAL
+    # From 60 to 59.9 from the goal (progress 0.1), from 20 to 20.05 (back 0.05), and a step
+    # that ends in a terminal state at distance 3 (its potential counts as 0).
+    s = np.array([goal + [-60.0, 0.0], goal + [0.0, 20.0], goal + [4.0, 0.0]])
+    s_next = np.array([goal + [-59.9, 0.0], goal + [0.0, 20.05], goal + [3.0, 0.0]])
+    rewards = -np.linalg.norm(s_next - goal, axis=1).astype(np.float32)  # the env's: -d(s')
+    batch = Batch(
+        obs=_ant_obs(s),
+        actions=np.zeros((3, 8), np.float32),
+        outcomes=None,
+        rewards=rewards,
+        next_obs=_ant_obs(s_next),
+        terminated=np.array([False, False, True]),
+    )
+    shaped = shaped_rewards(cfg, batch)
+    assert shaped.dtype == np.float32 and shaped.shape == (3,)
+    # (d(s) - d(s')) / (1 - gamma), and r - Phi(s) = -3 + 4 / 0.01 into the terminal state;
+    # the torso's x, y come back from float32 observations to about 4e-6 (times 100 here).
+    np.testing.assert_allclose(shaped, [10.0, -5.0, -3.0 + 400.0], atol=2e-3)
+
+
+def test_potential_shaping_keeps_the_greedy_actions_of_a_tabular_maze():
+    """Q* by value iteration on a grid with a wall, the env's reward against the shaped one:
+    the same greedy action in every state, though the values differ."""
+    size, gamma = 7, 0.9
+    goal = np.array([6.0, 0.0])
+    wall = {(3, y) for y in range(0, 6)}  # the straight way is walled: the route goes round
+    states = [(x, y) for x in range(size) for y in range(size) if (x, y) not in wall]
+    index = {s: i for i, s in enumerate(states)}
+    moves = [(1, 0), (-1, 0), (0, 1), (0, -1), (0, 0)]
+
+    def after(s, m):
+        t = (s[0] + m[0], s[1] + m[1])
+        return t if t in index else s
+
+    def distance(s):
+        return np.linalg.norm(np.asarray(s, float) - goal)
+
+    terminal = {tuple(goal.astype(int))}
+    nxt = np.array([[index[after(s, m)] for m in moves] for s in states])
+    env_reward = np.array([[-distance(after(s, m)) for m in moves] for s in states])
+    done = np.array([[after(s, m) in terminal for m in moves] for s in states])
+    # The env's potential, R(s) / (1 - gamma), with noise: any potential keeps the greedy
+    # actions, and an arbitrary one shows a wrong discount or terminal state where R's would not.
+    noise = np.random.default_rng(0).normal(0.0, 20.0, len(states))
+    phi = np.array([-distance(s) / (1 - gamma) for s in states]) + noise
+    shaped = potential_shaping(env_reward, phi[:, None], phi[nxt], done, gamma).astype(float)
+
+    def q_star(reward):
+        q = np.zeros(reward.shape)
+        for _ in range(2_000):
+            q = reward + gamma * np.where(done, 0.0, q.max(axis=1)[nxt])
+        return q
+
+    q_env, q_shaped = q_star(env_reward), q_star(shaped)
+    live = [i for i, s in enumerate(states) if s not in terminal]
+    assert not np.allclose(q_env[live], q_shaped[live])
+    # The same greedy actions: each one's greedy choice is optimal for the other (ties, as
+    # between two equally short ways round, may fall either way).
+    for i in live:
+        assert q_env[i, q_shaped[i].argmax()] == pytest.approx(q_env[i].max(), abs=1e-6)
+        assert q_shaped[i, q_env[i].argmax()] == pytest.approx(q_shaped[i].max(), abs=1e-6)
+    # The wall matters: from (2, 0) the greedy move is not the one straight toward the goal.
+    assert moves[q_env[index[(2, 0)]].argmax()] != (1, 0)
+
+
+def test_with_shaping_the_quality_critic_learns_progress_and_the_archive_the_envs_return(
+    monkeypatch,
+):
+    seen = []
+    update = PopulationLearner.update
+
+    def spy(self, obs, actions, rewards, *rest):
+        seen.append(np.array(rewards))
+        return update(self, obs, actions, rewards, *rest)
+
+    monkeypatch.setattr(PopulationLearner, "update", spy)
+    algo, _ = run_tiny_ant(300, "qdrl.variant=q-td3", "td3.reward_shaping=potential")
+    buffer = algo.parts.learner.buffer
+    stored = buffer.get(np.arange(len(buffer)))
+    # The buffer keeps the env's reward, minus the distance after each step (about -60)...
+    np.testing.assert_allclose(
+        stored.rewards, -np.linalg.norm(stored.outcomes - ant_maze.GOAL, axis=1), rtol=1e-5
+    )
+    # ...and the archive the returns of it: 50 steps of about -60, discounted (Appendix B).
+    assert (algo.archive.quality < -2_000).all()
+    # The critic learns progress: a resting ant moves thousandths a step, times 100.
+    assert seen and all(np.abs(r).mean() < 5.0 for r in seen)
+
+
+def test_shaping_refuses_an_env_without_a_state_reward(monkeypatch):
+    from qdray.config import ConfigError
+    from qdray.envs import ENVS
+
+    info = ENVS["qdray/AntMaze-v0"]
+    monkeypatch.setitem(ENVS, "qdray/AntMaze-v0", dataclasses.replace(info, state_reward=None))
+    with pytest.raises(ConfigError, match="td3.reward_shaping"):
+        load_config(ANT_QUICK, ["td3.reward_shaping=potential"])

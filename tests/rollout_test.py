@@ -87,6 +87,29 @@ def test_noise_has_the_asked_std_and_correlation():
         assert abs(lag1 - rho) < 0.03
 
 
+def test_coloured_noise_has_the_asked_std_and_power_law():
+    """rollout.noise_exponent: each coordinate's noise over an episode has the std asked and a
+    power spectrum falling as 1 / f^beta (the log-log slope of the mean periodogram)."""
+    env = make_vec("qdray/PointMaze-v0", 400)
+    zero = ConstantActors(np.zeros((400, 2)))
+    for beta in (1.0, 2.0):
+        ep = rollout(
+            env, zero, np.random.default_rng(3), action_noise=0.1, gamma=0.99, noise_exponent=beta
+        )
+        noise = ep.actions.reshape(400, 200, 2).transpose(0, 2, 1).reshape(800, 200)
+        assert abs(noise.std() - 0.1) < 0.1 * (0.1 if beta == 1 else 0.3)
+        power = (np.abs(np.fft.rfft(noise, axis=1)) ** 2).mean(axis=0)[1:]
+        freqs = np.fft.rfftfreq(200)[1:]
+        slope = np.polyfit(np.log(freqs), np.log(power), 1)[0]
+        assert abs(slope + beta) < 0.2, (beta, slope)
+        # The same seed, the same noise; coloured noise is not white (its lag-1 correlation).
+        again = rollout(
+            env, zero, np.random.default_rng(3), action_noise=0.1, gamma=0.99, noise_exponent=beta
+        )
+        np.testing.assert_array_equal(again.actions, ep.actions)
+        assert np.mean(noise[:, 1:] * noise[:, :-1]) / noise.var() > 0.3
+
+
 def test_concatenate_keeps_episode_order():
     env = make_vec("qdray/PointMaze-v0", 2)
     a = rollout(env, ConstantActors([[1, 0], [0, 1]]), np.random.default_rng(3), 0.0, 0.99)

@@ -23,6 +23,7 @@ from qdray.td3 import (
     critic_targets,
     flatten_layers,
     init_actor_params,
+    sign_agreement,
     unflatten_layers,
 )
 
@@ -509,3 +510,69 @@ def test_the_learners_adam_is_torchs_fused_adam_on_one_flat_buffer():
     opt = torch.optim.Adam([learner._critic_net.flat.clone()], lr=3e-4, fused=True)
     opt.load_state_dict(state)
     assert float(next(iter(opt.state.values()))["step"]) == 3
+
+
+# --- qdray's ANT-MAZE knobs: the actors' own learning rate, their late start, the slope probe --
+
+
+def test_actor_lr_sets_the_actors_first_adam_step_by_hand():
+    # Adam's first step moves every parameter with a non-zero gradient by lr * g / (|g| + eps),
+    # i.e. by the learning rate itself: the actors by td3.actor_lr, the critics by td3.lr.
+    roles = np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY])
+    params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(0))
+    moved = {}
+    for actor_lr in (0.0, 1e-2):
+        learner = _learner(policy_delay=1, lr=1e-3, actor_lr=actor_lr)
+        critic_before = learner.state_dict()["critic"][0].clone()
+        learner.set_generation(params, roles)
+        learner.update(*_phase(1))
+        step_sizes = np.abs(learner.actor_params() - params)
+        moved[actor_lr] = np.median(step_sizes[step_sizes > 0])
+        critic_step = (learner.state_dict()["critic"][0] - critic_before).abs()
+        assert torch.median(critic_step[critic_step > 0]).item() == pytest.approx(1e-3, rel=1e-3)
+    assert moved[0.0] == pytest.approx(1e-3, rel=1e-3)  # 0: the critics' td3.lr
+    assert moved[1e-2] == pytest.approx(1e-2, rel=1e-3)
+
+
+def test_actor_start_steps_holds_the_actors_for_that_many_critic_steps():
+    roles = np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY])
+    params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(0))
+    learner = _learner(policy_delay=1, actor_start_steps=3)
+    learner.set_generation(params, roles)
+    out = learner.update(*_phase(3))
+    assert np.array_equal(learner.actor_params(), params)  # three critic steps, no actor step
+    assert np.isnan(out["actor_loss/quality"])
+    # The count is the learner's life, not the generation's: a new generation does not restart it.
+    learner.set_generation(params, roles)
+    out = learner.update(*_phase(1, seed=1))
+    assert not np.array_equal(learner.actor_params(), params)
+    assert np.isfinite(out["actor_loss/quality"])
+
+
+def test_action_gradients_match_autograd_through_the_reference_critic():
+    learner = _learner()
+    roles = np.array([DIVERSITY, QUALITY, DIVERSITY, QUALITY])  # grouped by role inside
+    params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(1))
+    learner.set_generation(params, roles)
+    learner.update(*_phase(2))
+    params = learner.actor_params()
+    obs = np.random.default_rng(3).normal(size=(7, OBS)).astype(np.float32)
+    grads = learner.action_gradients(obs)
+    critics = _reference_critics(learner.state_dict())  # [q.Q1, q.Q2, d.Q1, d.Q2]
+    for i, role in enumerate(roles):
+        actor = _reference_actor(params[i])
+        a = actor(torch.from_numpy(obs)).detach().requires_grad_(True)
+        q1 = critics[2 * learner.kinds.index(int(role))]
+        q1(torch.cat([torch.from_numpy(obs), a], dim=1)).sum().backward()
+        np.testing.assert_allclose(grads[i], a.grad.numpy(), rtol=1e-4, atol=1e-6)
+
+
+def test_sign_agreement_by_hand():
+    grads = np.array(
+        [
+            [[1.0, -2.0], [3.0, 0.5], [0.2, -1.0], [4.0, 1.0]],  # coord 0: all +, coord 1: 2 vs 2
+            [[-1.0, -2.0], [-3.0, -0.5], [-0.2, -1.0], [-4.0, 1.0]],  # all -, 3 - vs 1 +
+        ]
+    )
+    # Actor 0: (|1| + |0|) / 2 = 0.5; actor 1: (|-1| + |-0.5|) / 2 = 0.75.
+    np.testing.assert_allclose(sign_agreement(grads), [0.5, 0.75])

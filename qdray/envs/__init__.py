@@ -59,6 +59,10 @@ class EnvInfo:
             `make_vec` it sets (a key left at its false default, 0, is not passed); the other
             `env.*` keys are refused for it when set.
         episode_picture: a run logs a picture of its best member's episode (`render.py`).
+        state_reward: ``state_reward(obs, env_config)``, the env's reward of being at the
+            state of each observation ``(..., obs_dim)`` (float64) under the config's `env`
+            section: the potential of qdray's reward shaping (``td3.reward_shaping =
+            "potential"``); None where the env has none.
     """
 
     id: str
@@ -74,6 +78,7 @@ class EnvInfo:
     score_marks: tuple[float, ...] = ()
     config_keys: dict[str, str] = field(default_factory=dict)
     episode_picture: bool = False
+    state_reward: Callable[..., np.ndarray] | None = None
 
     def scores(self, final_outcomes: Any) -> np.ndarray | None:
         """The paper's score of each episode: minus the distance from its final outcome
@@ -91,6 +96,14 @@ class EnvInfo:
             if value:
                 out[keyword] = value
         return out
+
+
+def _point_maze_state_reward(obs: np.ndarray, env_config: Any) -> np.ndarray:
+    return point_maze.state_reward(obs, env_config.reward)
+
+
+def _ant_maze_state_reward(obs: np.ndarray, env_config: Any) -> np.ndarray:
+    return ant_maze.state_reward(obs)
 
 
 ENVS: dict[str, EnvInfo] = {
@@ -118,6 +131,7 @@ ENVS: dict[str, EnvInfo] = {
         ),
         goal=(float(point_maze.GOAL[0]), float(point_maze.GOAL[1]), point_maze.GOAL_HALF_SIZE),
         config_keys={"reward": "reward_type"},
+        state_reward=_point_maze_state_reward,
     ),
     ANT_MAZE_ID: EnvInfo(
         id=ANT_MAZE_ID,
@@ -137,6 +151,7 @@ ENVS: dict[str, EnvInfo] = {
         score_marks=(-30.0, -20.0, -10.0),
         config_keys={"max_episode_steps": "max_episode_steps"},
         episode_picture=True,
+        state_reward=_ant_maze_state_reward,
     ),
 }
 

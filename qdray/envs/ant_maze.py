@@ -218,6 +218,17 @@ def goal_distance(xy: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("ij,ij->i", diff, diff))
 
 
+def state_reward(obs: np.ndarray) -> np.ndarray:
+    """The reward of being at the state of each observation ``(..., 29)``: minus the torso's
+    distance to the goal, its x, y read back from the observation's normalised ones (float32,
+    so to about 4e-6), ``(...)`` float64. The potential of qdray's reward shaping
+    (``td3.reward_shaping``): any function of the state keeps the optimal policy, so the
+    rounding changes nothing but the shaped reward's last digits."""
+    obs = np.asarray(obs)
+    xy = obs[..., :2].astype(np.float64) * OBS_XY_SCALE + OBS_XY_SHIFT
+    return -goal_distance(xy.reshape(-1, 2)).reshape(obs.shape[:-1])
+
+
 def reset_data(model: mujoco.MjModel, data: mujoco.MjData, qpos, qvel) -> None:
     """Puts `data` in a fresh state (warmstart included) at `qpos`, `qvel`, as gymnasium does."""
     mujoco.mj_resetData(model, data)

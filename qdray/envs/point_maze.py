@@ -119,6 +119,15 @@ def step_reward(pos: np.ndarray, squared: bool = False) -> np.ndarray:
     return -squared_distance if squared else -np.sqrt(squared_distance)
 
 
+def state_reward(obs: np.ndarray, reward_type: str = "distance") -> np.ndarray:
+    """The reward of being at the state of each observation ``(..., 2)`` (the observation is the
+    position): what `step_reward` gives a step that arrives there, ``(...)`` float64. The
+    potential of qdray's reward shaping (``td3.reward_shaping``)."""
+    obs = np.asarray(obs)
+    flat = step_reward(obs.reshape(-1, 2), squared=_check_reward_type(reward_type))
+    return flat.reshape(obs.shape[:-1])
+
+
 def in_goal(pos: np.ndarray) -> np.ndarray:
     """Whether each position lies in the goal square (closed: its border counts).
 
