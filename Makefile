@@ -15,7 +15,7 @@ SEED ?= 0
 # presets were measured on POINT-MAZE only.
 PRESET ?= qdray-fast
 
-.PHONY: help install run smoke test test-fast lint format bench point-maze-seeds point-maze-es ant-maze-seeds \
+.PHONY: help install run smoke test test-fast lint format bench point-maze-seeds point-maze-es ant-maze-seeds ant-maze-probe \
   ant-maze-floor ray-start ray-stop submit \
   submit-sweep reproduce-point-maze reproduce-point-maze-quick reproduce-ant-maze \
   reproduce-ant-maze-quick tables mlflow-ui mlflow-server gpu-check gpu-wheels clean
@@ -289,6 +289,34 @@ ant-maze-seeds: install  ## ANT-MAZE Table 2 on one machine: the qdray-ant prese
 	      --set checkpoint.dir=$$run/checkpoints --summary $$run.json --out $$run || exit 1; \
 	  fi; done; done
 	$(ANALYSIS) table2_ant_maze --experiment qdray-ant-maze-one-machine --out $(ANT_OUT)/analysis
+
+# A probe of a learning change on ANT-MAZE (docs/results.md, "The ant walks"): the qdray-ant
+# preset's PROBE_VARIANTS on PROBE_SEEDS (the tuning seeds 0-2) for PROBE_STEPS env steps (1e6:
+# 1e5 gradient steps at the preset's ratio 0.1) with PROBE_ARGS on top, one run at a time as the
+# preset runs (two policy workers, the learner on both cores), resumable from each run's last
+# checkpoint. Summaries: $(PROBE_OUT)/$(PROBE)-<variant>-seed<s>.json; metrics: MLflow
+# experiment qdray-ant-probes; then the probe table of every probe there (analysis/ant_probes.py).
+PROBE ?= baseline
+PROBE_ARGS ?=
+PROBE_SEEDS ?= 0 1 2
+PROBE_VARIANTS ?= q-td3
+PROBE_STEPS ?= 1000000
+PROBE_OUT ?= results/ant_maze/probes
+ant-maze-probe: install  ## probe an ANT-MAZE learning change: PROBE=name PROBE_ARGS="--set k=v ..." on PROBE_SEEDS at PROBE_STEPS, resumable; then the probe table
+	@mkdir -p $(PROBE_OUT)
+	@for s in $(PROBE_SEEDS); do for v in $(PROBE_VARIANTS); do \
+	  name=$(PROBE)-$$v-seed$$s; run=$(PROBE_OUT)/$$name; test -f $$run.json && continue; \
+	  saved=$$(ls -t $$run/checkpoints/*/checkpoint.pt 2>/dev/null | head -n 1); \
+	  if [ -n "$$saved" ]; then \
+	    echo "probe $$name: continuing from $$saved"; \
+	    $(BIN)/qdray resume $$(dirname $$saved) --quiet --summary $$run.json --out $$run || exit 1; \
+	  else \
+	    echo "probe $$name"; \
+	    $(BIN)/qdray run experiments/ant_maze/qdray-ant-$$v.toml --seed $$s --quiet \
+	      --max-env-steps $(PROBE_STEPS) $(PROBE_ARGS) --set tracking.experiment=qdray-ant-probes \
+	      --set tracking.run_name=$$name --set checkpoint.dir=$$run/checkpoints \
+	      --summary $$run.json --out $$run || exit 1; \
+	  fi; done; done
 
 # Table 2 on POINT-MAZE: QD-TD3 (the qdray preset, 200,000 env steps) and the ES family
 # (ES_VARIANTS, experiments/point_maze/<variant>.toml, 1e8 env steps) on ES_SEEDS (tuning seeds

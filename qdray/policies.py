@@ -175,7 +175,38 @@ def report(checkpoint: str | Path, steps: int | None = None) -> dict[str, Any]:
         "gradient_steps": int(counters["gradient_steps"]),
         "episodes": [asdict(e) for e in episodes],
         "buffer": buffer,
+        "slope_agreement": slope_agreement(cfg, state),
     }
+
+
+#: buffer states the critic's slope is read at (slope_agreement)
+SLOPE_STATES = 2048
+
+
+def slope_agreement(cfg, state: dict[str, Any], states: int = SLOPE_STATES) -> list[float] | None:
+    """The sign agreement across states of each generation member's critic slope ``dQ_1/da``
+    at its own actions (:func:`qdray.td3.sign_agreement`), at ``states`` states drawn from the
+    checkpoint's replay buffer (seeded: the same states each time), in generation order. None
+    for a checkpoint without critics or buffer (no gradient step yet, or the ES family)."""
+    from qdray.td3 import PopulationLearner, sign_agreement
+
+    learner_state = state.get("learner", {})
+    replay = learner_state.get("buffer")
+    if "learner" not in learner_state or replay is None or not len(replay["obs"]):
+        return None
+    from qdray.envs import ENVS
+
+    info = ENVS[cfg.env.id]
+    saved = learner_state["learner"]
+    learner = PopulationLearner(
+        cfg.td3, info.obs_dim, info.action_dim, cfg.qdrl.n_actors, tuple(saved["kinds"]), 0
+    )
+    learner.load_state_dict(saved)
+    generation = state["generation"]
+    learner.set_generation(np.asarray(generation["params"]), np.asarray(generation["roles"]))
+    rows = np.random.default_rng(0).integers(0, len(replay["obs"]), states)
+    grads = learner.action_gradients(np.asarray(replay["obs"])[rows])
+    return [float(x) for x in sign_agreement(grads)]
 
 
 def format_report(rep: dict[str, Any]) -> list[str]:
@@ -197,6 +228,13 @@ def format_report(rep: dict[str, Any]) -> list[str]:
         lines.append(
             f"replay buffer: {buf['transitions']:,} transitions, outcomes spread over {spread}, "
             f"mean |a| {buf['mean_abs_action']:.3f}, {buf['saturated']:.1%} at the bound"
+        )
+    agreement = rep.get("slope_agreement")
+    if agreement is not None:
+        lines.append(
+            "the critic's slope dQ/da at each member's actions, sign agreement over "
+            f"{SLOPE_STATES} buffer states (1: the same push at every state, 0: none): "
+            + ", ".join(f"{x:.2f}" for x in agreement)
         )
     lines.append(
         "moved: distance from the first outcome to the last; score: minus the final distance to "

@@ -99,3 +99,22 @@ def test_an_es_checkpoint_is_refused(tmp_path, capsys):
     path = save_checkpoint(tmp_path / "es", {"config": to_toml(cfg), "state": {"counters": {}}})
     assert main(["policies", str(path)]) == 2
     assert "only the TD3 family's" in capsys.readouterr().err
+
+
+def test_the_report_reads_the_critics_slope_at_the_generations_actions(tmp_path):
+    from qdray.loop import QDRL, train
+    from qdray.policies import SLOPE_STATES
+    from qdray.td3 import sign_agreement
+
+    cfg = load_config(SMOKE, ["qdrl.max_env_steps=2400", "runtime.backend=local"])
+    algo = train(QDRL(cfg), cfg.qdrl.max_env_steps)
+    path = save_checkpoint(tmp_path / "run", {"config": to_toml(cfg), "state": algo.state_dict()})
+    rep = report(path, steps=5)
+    buffer, learner = algo.parts.learner.buffer, algo.parts.learner.learner
+    # The learner still holds the generation it trained last, the checkpoint's generation.
+    np.testing.assert_array_equal(learner.actor_params(), algo.generation_params())
+    rows = np.random.default_rng(0).integers(0, len(buffer), SLOPE_STATES)
+    grads = learner.action_gradients(buffer.get(rows).obs)
+    assert grads.shape == (cfg.qdrl.n_actors, SLOPE_STATES, INFO.action_dim)
+    np.testing.assert_allclose(rep["slope_agreement"], sign_agreement(grads), rtol=1e-6)
+    assert all(0.0 <= x <= 1.0 for x in rep["slope_agreement"])

@@ -1,0 +1,183 @@
+"""The ANT-MAZE probe table: what each learning change does to TD3 on the ant, seed by seed.
+
+A probe is ``make ant-maze-probe PROBE=<name> PROBE_ARGS="--set ..."``: the qdray-ant preset's
+Q-TD3 (or QD-TD3) on the tuning seeds 0-2 for 1e6 env steps (1e5 gradient steps), with the change
+on top. This script turns each probe run into committed data beside its summary, then the table:
+
+- ``<run>.curves.csv``: the run's metric history, an iteration a row (read from its MLflow run);
+- ``<run>.probe.json``: the critic's slope at the final generation's actions, read from the
+  run's last checkpoint (which is not committed: its replay buffer is 140 MB);
+- ``probes.md``: one row per probe, each measure as the mean over seeds and each seed's value.
+
+The measures (docs/results.md, "The ant walks"):
+
+- at the bound: the share of the archive episodes' torque coordinates with |a| > 0.99, the
+  median over the last 10 iterations (the final generations);
+- moved: how far an archive episode's ant went from its first step to its last, the mean over
+  the last 10 iterations' episodes; and the most any episode of the run moved;
+- slope agreement: |mean over 2,048 buffer states of sign(dQ_1/da)|, averaged over the action
+  coordinates and the final generation's actors (1: the critic pushes every torque the same way
+  at every state, which drives an actor to the bound; about 0: a push that depends on the state);
+- best final distance: the run's best score (minus the final distance to the goal, one episode),
+  the first env step it reached -30 (the dead end), and the archive's coverage (10 x 10 grid).
+
+    .venv/bin/python analysis/ant_probes.py                      # export new runs, write the table
+    .venv/bin/python analysis/ant_probes.py --table-only         # the table from committed data
+
+The export reads the MLflow store of the runs (MLFLOW_TRACKING_URI, else ./mlflow.db); runs
+already exported are not read again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+PROBES = Path(__file__).resolve().parents[1] / "results" / "ant_maze" / "probes"
+NAME = re.compile(r"^(?P<probe>.+)-(?P<variant>q-td3|qd-td3)-seed(?P<seed>\d+)$")
+#: the metrics a probe's curves.csv keeps, an iteration a row
+CURVES = (
+    "score/best",
+    "score/best_so_far",
+    "archive/coverage",
+    "archive/size",
+    "policy/at_bound",
+    "policy/moved_mean",
+    "policy/moved_max",
+    "q_mean/quality",
+    "critic_loss/quality",
+    "actor_loss/quality",
+    "q_mean/diversity",
+    "gradient_steps",
+    "time/iteration_s",
+)
+LAST = 10  # the final iterations whose medians and means the table gives
+
+
+def export(summary_path: Path, tracking_uri: str | None = None) -> bool:
+    """Writes ``<run>.curves.csv`` and ``<run>.probe.json`` beside a probe's summary, unless they
+    are there. Returns whether it wrote them."""
+    from qdray.analysis.runs import metric_history
+
+    curves_path = summary_path.with_suffix(".curves.csv")
+    probe_path = summary_path.with_suffix(".probe.json")
+    if curves_path.exists() and probe_path.exists():
+        return False
+    summary = json.loads(summary_path.read_text())
+    from qdray.tracking import tracking_uri as current_uri
+
+    run = {"tracking_uri": tracking_uri or current_uri(), "run_id": summary["mlflow_run_id"]}
+    columns = {}
+    for key in CURVES:
+        history = metric_history(run, key)
+        if len(history):
+            columns[key] = history.set_index("step")["value"]
+    if "score/best" not in columns:
+        raise SystemExit(f"{summary_path}: its MLflow run {run['run_id']} has no history here")
+    curves = pd.DataFrame(columns)
+    curves.index = curves.index.astype(int)
+    curves.index.name = "env_steps"
+    curves.to_csv(curves_path)
+    probe_path.write_text(json.dumps(slope_of(summary), indent=2) + "\n")
+    return True
+
+
+def slope_of(summary: dict) -> dict:
+    """The final generation's critic slope agreement, from the run's last checkpoint."""
+    from qdray.checkpoint import load_checkpoint
+    from qdray.config import load_config_text
+    from qdray.policies import SLOPE_STATES, slope_agreement
+
+    saved = load_checkpoint(summary["checkpoint"])
+    cfg = load_config_text(saved["config"])
+    agreement = slope_agreement(cfg, saved["state"])
+    counters = saved["state"]["counters"]
+    return {
+        "slope_agreement": agreement,
+        "slope_states": SLOPE_STATES,
+        "checkpoint_env_steps": int(counters["env_steps"]),
+        "checkpoint_gradient_steps": int(counters["gradient_steps"]),
+    }
+
+
+def measures(summary_path: Path) -> dict:
+    """One probe run's measures, from its committed summary, curves and probe files."""
+    summary = json.loads(summary_path.read_text())
+    curves = pd.read_csv(summary_path.with_suffix(".curves.csv"), index_col="env_steps")
+    probe = json.loads(summary_path.with_suffix(".probe.json").read_text())
+    last = curves.tail(LAST)
+    agreement = probe["slope_agreement"]
+    return {
+        "at_bound": float(last["policy/at_bound"].median()),
+        "moved": float(last["policy/moved_mean"].mean()),
+        "moved_max": float(curves["policy/moved_max"].max()),
+        "slope_agreement": float(np.mean(agreement)) if agreement else float("nan"),
+        "best": float(summary["best_score"]),
+        "to_30": summary.get("steps_to_score_-30"),
+        "coverage": float(summary["archive_coverage"]),
+        "env_steps": int(summary["env_steps"]),
+        "gradient_steps": int(summary["gradient_steps"]),
+        "wall_min": float(summary["wall_s"]) / 60,
+    }
+
+
+def _cell(values: list[float], digits: int, percent: bool = False) -> str:
+    fmt = (lambda x: f"{100 * x:.0f}%") if percent else (lambda x: f"{x:.{digits}f}")
+    return f"{fmt(float(np.mean(values)))} ({', '.join(fmt(v) for v in values)})"
+
+
+def _steps(values: list[int | None]) -> str:
+    reached = [v for v in values if v is not None]
+    cells = ", ".join("never" if v is None else f"{v / 1e6:.2f}e6" for v in values)
+    return f"{len(reached)}/{len(values)}: {cells}"
+
+
+def table(directory: Path = PROBES) -> str:
+    """``probes.md``'s table: one row per probe and variant, in the order first exported."""
+    rows: dict[tuple[str, str], list[tuple[int, dict]]] = {}
+    for path in sorted(directory.glob("*.json")):
+        match = NAME.match(path.stem)
+        if match is None or not path.with_suffix(".curves.csv").exists():
+            continue
+        key = (match["probe"], match["variant"])
+        rows.setdefault(key, []).append((int(match["seed"]), measures(path)))
+    header = (
+        "| probe | variant | seeds | at the bound | moved (last 10 its.) | moved, run's max | "
+        "slope agreement | best final distance | reached -30 | coverage | env steps | wall, min |"
+    )
+    lines = [header, "|" + "---|" * 12]
+    for (probe, variant), runs in rows.items():
+        runs.sort(key=lambda item: item[0])
+        seeds = [s for s, _ in runs]
+        m = {k: [r[k] for _, r in runs] for k in runs[0][1]}
+        lines.append(
+            f"| {probe} | {variant} | {', '.join(map(str, seeds))} | "
+            f"{_cell(m['at_bound'], 0, percent=True)} | {_cell(m['moved'], 1)} | "
+            f"{_cell(m['moved_max'], 1)} | {_cell(m['slope_agreement'], 2)} | "
+            f"{_cell(m['best'], 1)} | {_steps(m['to_30'])} | {_cell(m['coverage'], 2)} | "
+            f"{_cell([x / 1e6 for x in m['env_steps']], 2)}e6 | {_cell(m['wall_min'], 0)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--dir", type=Path, default=PROBES)
+    parser.add_argument("--table-only", action="store_true", help="no export: committed data")
+    args = parser.parse_args()
+    if not args.table_only:
+        for path in sorted(args.dir.glob("*.json")):
+            if NAME.match(path.stem) and export(path):
+                print(f"exported {path.stem}")
+    text = table(args.dir)
+    (args.dir / "probes.md").write_text(text)
+    print(text, end="")
+
+
+if __name__ == "__main__":
+    main()
