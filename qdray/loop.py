@@ -156,6 +156,8 @@ class Learner:
             cfg.replay.capacity, info.obs_dim, info.action_dim, info.outcome_dim
         )
         self.rng = np.random.default_rng(seeds.replay)
+        # td3.obs_normalization's running statistics of every observation stored; None: off
+        self.obs_stats = RunningStats(info.obs_dim) if cfg.td3.obs_normalization else None
         # qdray's novelty reference of visited states; None: the archive's outcomes (the paper)
         self.visited = (
             VisitedCells(cfg.qdrl.visited_cell, info.outcome_dim)
@@ -184,6 +186,8 @@ class Learner:
         rewards_q = batch.rewards
         if self.cfg.td3.reward_shaping == "potential":
             rewards_q = shaped_rewards(self.cfg, batch)
+        if self.obs_stats is not None:  # frozen for the phase; the generation folds them in
+            self.learner.set_normalizer(*self.obs_stats.mean_std())
         self.learner.set_generation(params, roles)
         losses = self.learner.update(
             batch.obs, batch.actions, rewards_q, rewards_d, batch.next_obs, batch.terminated
@@ -213,6 +217,8 @@ class Learner:
         }
         if self.visited is not None:
             state["visited"] = self.visited.state_dict()
+        if self.obs_stats is not None:
+            state["obs_stats"] = self.obs_stats.state_dict()
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -224,6 +230,11 @@ class Learner:
                 self.visited.load_state_dict(state["visited"])
             else:  # a checkpoint of a run without the set: every outcome it kept is a visit
                 self.visited.add(state["buffer"]["outcomes"])
+        if self.obs_stats is not None:
+            if "obs_stats" in state:
+                self.obs_stats.load_state_dict(state["obs_stats"])
+            else:  # a checkpoint of a run without them: the observations its buffer kept
+                self.obs_stats.add(state["buffer"]["obs"])
 
     def add(self, *parts: Episodes) -> int:
         """Stores the transitions of the given rollouts; returns the buffer's size."""
@@ -231,6 +242,8 @@ class Learner:
             self.buffer.add(ep.obs, ep.actions, ep.outcomes, ep.rewards, ep.next_obs, ep.terminated)
             if self.visited is not None:
                 self.visited.add(ep.outcomes)
+            if self.obs_stats is not None:
+                self.obs_stats.add(ep.obs)
         return len(self.buffer)
 
     def _novelty_at(self, idx: np.ndarray, reference: np.ndarray) -> np.ndarray:
@@ -243,6 +256,45 @@ class Learner:
         scores = np.empty(len(self.buffer), np.float32)  # filled at the drawn rows only
         scores[rows] = novelty(outcomes[first], reference, self.cfg.archive.k)[inverse]
         return scores[idx]
+
+
+class RunningStats:
+    """The running mean and variance of every observation stored (``td3.obs_normalization``),
+    merged batch by batch in float64 (Chan et al.'s parallel update), as the ME-ES code keeps its
+    policies' observation statistics; its std is floored at ``MIN_STD``."""
+
+    #: the smallest std a coordinate is divided by: the ME-ES code's variance floor of 1e-2, so
+    #: a coordinate that barely varies (the torso's x, y while the ant stands) is not blown up
+    MIN_STD = 0.1
+
+    def __init__(self, dim: int) -> None:
+        self.count = 0
+        self.mean = np.zeros(dim)
+        self.m2 = np.zeros(dim)  # the sum of squared deviations from the mean
+
+    def add(self, x: np.ndarray) -> None:
+        x = np.asarray(x, np.float64)
+        if not len(x):
+            return
+        n, mean = len(x), x.mean(axis=0)
+        delta, total = mean - self.mean, self.count + len(x)
+        self.m2 += ((x - mean) ** 2).sum(axis=0) + delta**2 * self.count * n / total
+        self.mean += delta * n / total
+        self.count = total
+
+    def mean_std(self) -> tuple[np.ndarray, np.ndarray]:
+        """float32 mean and std (the identity's 0 and 1 before any observation)."""
+        if self.count == 0:
+            return np.zeros_like(self.mean, np.float32), np.ones_like(self.mean, np.float32)
+        std = np.sqrt(np.maximum(self.m2 / self.count, self.MIN_STD**2))
+        return self.mean.astype(np.float32), std.astype(np.float32)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"count": self.count, "mean": self.mean.copy(), "m2": self.m2.copy()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.count = int(state["count"])
+        self.mean, self.m2 = np.array(state["mean"]), np.array(state["m2"])
 
 
 def shaped_rewards(cfg: ExperimentConfig, batch) -> np.ndarray:

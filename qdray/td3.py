@@ -131,6 +131,18 @@ class TD3Config:
             "knob; 0, the paper's: the actors train from the first generation's policy delay)"
         },
     )
+    obs_normalization: bool = field(
+        default=False,
+        metadata={
+            "help": "the learner's critics and actors see observations standardised by the "
+            "replay buffer's running mean and std (std at least 0.1, as the ME-ES code floors "
+            "it), frozen for each update phase; the actors are stored, archived and played in "
+            "raw coordinates (the standardisation folded into their first layer), so an "
+            "archived policy stays what it was, and the critics are re-expressed when the "
+            "statistics move, so their values stay what they were (qdray's knob; false, the "
+            "paper's: raw observations)"
+        },
+    )
     reward_shaping: str = field(
         default="none",
         metadata={
@@ -482,6 +494,10 @@ class PopulationLearner:
         self._critic_target_flat = self._critic_net.flat.clone()
         self._critic_target = step.split(self._critic_target_flat, self._critic_net.shapes)
         self._total_steps = 0  # critic steps over the learner's life (drives target updates)
+        # The observations' standardisation (td3.obs_normalization): the networks inside the
+        # learner see (s - mean) / std; the identity until set_normalizer moves it.
+        self._obs_mean = torch.zeros(obs_dim, device=self.device)
+        self._obs_std = torch.ones(obs_dim, device=self.device)
 
         self._actor_net: _Net | None = None
         self._actors: list[Tensor] | None = None
@@ -559,6 +575,12 @@ class PopulationLearner:
         flat = torch.from_numpy(np.ascontiguousarray(actor_params[self._order], dtype=np.float32))
         flat = flat.to(self.device)
         layers = unflatten_layers(flat, self._actor_sizes)
+        if self.config.obs_normalization:
+            # x @ W + b = ((x - mean) / std) @ (std W) + (b + mean @ W): the same policy, its
+            # first layer over standardised observations.
+            w, b = layers[0], layers[1]
+            layers[1] = b + torch.matmul(self._obs_mean, w).unsqueeze(1)
+            layers[0] = w * self._obs_std[None, :, None]
         if self._actor_net is None:
             self._actor_net = _Net(layers, self.device)
             if self.config.use_target_actor:
@@ -575,10 +597,48 @@ class PopulationLearner:
     def actor_params(self) -> np.ndarray:
         """``(n, p)`` float32 flat parameters of the generation, in set_generation's order."""
         self._require_generation()
-        flat = flatten_layers(self._actors).cpu().numpy()
+        layers = list(self._actors)
+        if self.config.obs_normalization:  # back to raw observations (set_generation's inverse)
+            w = layers[0] / self._obs_std[None, :, None]
+            layers[0], layers[1] = w, layers[1] - torch.matmul(self._obs_mean, w).unsqueeze(1)
+        flat = flatten_layers(layers).cpu().numpy()
         out = np.empty_like(flat)
         out[self._order] = flat
         return out
+
+    def set_normalizer(self, mean: np.ndarray, std: np.ndarray) -> None:
+        """The observations' standardisation from now on (``td3.obs_normalization``): the
+        learner's networks see ``(s - mean) / std``. The critics and their targets are
+        re-expressed so that each computes the same values of raw observations as before (their
+        first layer's observation rows and bias; Adam's moments of those rows rescaled with
+        them); the generation must be set again after it (set_generation folds the new
+        statistics into the actors)."""
+        mean_t = torch.as_tensor(np.asarray(mean, np.float32), device=self.device)
+        std_t = torch.as_tensor(np.asarray(std, np.float32), device=self.device)
+        if mean_t.shape != (self.obs_dim,) or std_t.shape != (self.obs_dim,):
+            raise ValueError(f"mean, std: expected shape ({self.obs_dim},) each")
+        if not bool((std_t > 0).all()):
+            raise ValueError("std: every coordinate must be > 0")
+        ratio = std_t / self._obs_std  # new std over old
+        shift = (mean_t - self._obs_mean) / self._obs_std
+        exp_avg = step.split(self._critic_net.exp_avg, self._critic_net.shapes)
+        exp_avg_sq = step.split(self._critic_net.exp_avg_sq, self._critic_net.shapes)
+        with torch.no_grad():
+            for layers in (self._critic, self._critic_target):
+                w, b = layers[0], layers[2]  # (C, o, h1) observation rows, (C, 1, h1)
+                b.add_(torch.matmul(shift, w).unsqueeze(1))
+                w.mul_(ratio[None, :, None])
+            # A row's gradient scales inversely with its parameter's scale.
+            exp_avg[0].div_(ratio[None, :, None])
+            exp_avg_sq[0].div_(ratio.square()[None, :, None])
+            self._obs_mean.copy_(mean_t)
+            self._obs_std.copy_(std_t)
+        self._actors = None  # its first layer was folded with the old statistics
+
+    def _standardised(self, obs: Tensor) -> Tensor:
+        if not self.config.obs_normalization:
+            return obs
+        return (obs - self._obs_mean) / self._obs_std
 
     def action_gradients(self, obs: np.ndarray) -> np.ndarray:
         """Each actor's critic slope at its own actions: ``dQ_1/da`` of its role's twin 1 at
@@ -588,6 +648,7 @@ class PopulationLearner:
         n, spec = self.n_actors, self.spec
         with torch.no_grad():
             states = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)
+            states = self._standardised(states)
             batch = states.shape[0]
             actions, _ = step.actor_forward(self._actors, states.expand(n, batch, spec.obs_dim))
             q1_layers = [t[0::2] for t in self._critic]
@@ -672,6 +733,7 @@ class PopulationLearner:
             return t.to(self.device, non_blocking=True) if self.device.type != "cpu" else t
 
         obs_t, actions_t, next_obs_t = as_tensor(obs), as_tensor(actions), as_tensor(next_obs)
+        obs_t, next_obs_t = self._standardised(obs_t), self._standardised(next_obs_t)
         terminated_t = as_tensor(terminated, bool)
         if per_actor:
             # (G, K, n_k, B): the reward of each actor's own role on its own batch. Row j of the
@@ -753,6 +815,8 @@ class PopulationLearner:
             "critic_optimizer": self._critic_net.optimizer_state(self.config.lr),
             "generator": self._generator.get_state(),
             "total_steps": self._total_steps,
+            "obs_mean": self._obs_mean.cpu().clone(),
+            "obs_std": self._obs_std.cpu().clone(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -775,5 +839,8 @@ class PopulationLearner:
         self._critic_net.load_optimizer_state(state["critic_optimizer"])
         self._generator.set_state(state["generator"])
         self._total_steps = int(state["total_steps"])
+        if "obs_mean" in state:  # checkpoints from before td3.obs_normalization: the identity
+            self._obs_mean.copy_(state["obs_mean"].to(self.device))
+            self._obs_std.copy_(state["obs_std"].to(self.device))
         self._actors = None  # the buffers stay, for the next generation
         self._generation_steps = 0

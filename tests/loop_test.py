@@ -654,3 +654,33 @@ def test_shaping_refuses_an_env_without_a_state_reward(monkeypatch):
     monkeypatch.setitem(ENVS, "qdray/AntMaze-v0", dataclasses.replace(info, state_reward=None))
     with pytest.raises(ConfigError, match="td3.reward_shaping"):
         load_config(ANT_QUICK, ["td3.reward_shaping=potential"])
+
+
+def test_running_stats_are_the_mean_and_std_of_every_observation_floored():
+    from qdray.loop import RunningStats
+
+    rng = np.random.default_rng(0)
+    chunks = [rng.normal([1.0, -2.0, 0.0], [2.0, 0.5, 0.01], (n, 3)) for n in (5, 1, 40, 7)]
+    stats = RunningStats(3)
+    assert [x.tolist() for x in stats.mean_std()] == [[0.0] * 3, [1.0] * 3]  # the identity
+    for c in chunks:
+        stats.add(c)
+    everything = np.concatenate(chunks)
+    mean, std = stats.mean_std()
+    np.testing.assert_allclose(mean, everything.mean(0), rtol=1e-6)
+    expected = np.maximum(everything.std(0), RunningStats.MIN_STD)
+    np.testing.assert_allclose(std, expected, rtol=1e-6)
+    assert std[2] == pytest.approx(RunningStats.MIN_STD)  # the floor, not 0.01
+
+
+def test_a_run_with_normalised_observations_resumes_as_it_ran():
+    algo, _ = run_tiny_ant(200, "qdrl.variant=q-td3", "td3.obs_normalization=true")
+    stats = algo.parts.learner.obs_stats
+    buffer = algo.parts.learner.buffer
+    assert stats.count == len(buffer) == 200
+    state = algo.state_dict()
+    again, _ = run_tiny_ant(200, "qdrl.variant=q-td3", "td3.obs_normalization=true")
+    again.load_state_dict(state)
+    for run in (algo, again):
+        train(run, 300)
+    np.testing.assert_array_equal(algo.generation_params(), again.generation_params())

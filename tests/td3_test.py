@@ -576,3 +576,99 @@ def test_sign_agreement_by_hand():
     )
     # Actor 0: (|1| + |0|) / 2 = 0.5; actor 1: (|-1| + |-0.5|) / 2 = 0.75.
     np.testing.assert_allclose(sign_agreement(grads), [0.5, 0.75])
+
+
+# --- td3.obs_normalization: standardised inside the learner, raw outside -----------------------
+
+
+def _stats(seed: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return rng.normal(size=OBS).astype(np.float32), rng.uniform(0.2, 3.0, OBS).astype(np.float32)
+
+
+def test_normalised_actors_are_stored_and_played_in_raw_coordinates():
+    learner = _learner(obs_normalization=True)
+    roles = np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY])
+    params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(0))
+    obs = np.random.default_rng(1).normal(size=(9, OBS)).astype(np.float32)
+    learner.set_generation(params, roles)
+    before = learner.action_gradients(obs)
+    critics_before = [
+        net(torch.from_numpy(np.c_[obs, obs[:, :ACT]]))
+        for net in _reference_critics(learner.state_dict())
+    ]
+    mean, std = _stats()
+    learner.set_normalizer(mean, std)
+    with pytest.raises(RuntimeError, match="no generation"):
+        learner.actor_params()  # the generation must be set again, with the new statistics
+    learner.set_generation(params, roles)
+    np.testing.assert_allclose(learner.actor_params(), params, rtol=1e-5, atol=1e-6)
+    # The same policies and critics of raw observations: the same slope at the same states...
+    np.testing.assert_allclose(learner.action_gradients(obs), before, rtol=1e-4, atol=1e-5)
+    # ...and the same values: the critics now read standardised observations.
+    inside = (obs - mean) / std
+    critics_after = [
+        net(torch.from_numpy(np.c_[inside, obs[:, :ACT]].astype(np.float32)))
+        for net in _reference_critics(learner.state_dict())
+    ]
+    for a, b in zip(critics_after, critics_before, strict=True):
+        np.testing.assert_allclose(a.detach().numpy(), b.detach().numpy(), rtol=1e-4, atol=1e-5)
+    assert not np.allclose(
+        learner.state_dict()["critic"][0].numpy(), _learner().state_dict()["critic"][0].numpy()
+    )  # re-expressed, not left as initialised
+
+
+def test_a_normalised_learner_trains_as_a_plain_one_on_standardised_observations():
+    """Learner A standardises raw batches itself; learner B is given the standardised batches and
+    the same networks in standardised coordinates: after the same steps they agree."""
+    roles = np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY])
+    params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(2))
+    mean, std = _stats()
+    a = _learner(seed=3, obs_normalization=True, policy_delay=1)
+    a.set_normalizer(mean, std)
+    a.set_generation(params, roles)
+    b = _learner(seed=3, policy_delay=1)
+    b.load_state_dict(a.state_dict() | {"obs_mean": torch.zeros(OBS), "obs_std": torch.ones(OBS)})
+    inside = flatten_layers(a._actors).numpy()  # A's actors over standardised observations
+    b.set_generation(inside[np.argsort(a._order)], roles)
+    obs, actions, rewards, novelty, next_obs, terminated = _phase(4, actors=4)
+    a.update(obs, actions, rewards, novelty, next_obs, terminated)
+    b.update((obs - mean) / std, actions, rewards, novelty, (next_obs - mean) / std, terminated)
+    for x, y in zip(a.state_dict()["critic"], b.state_dict()["critic"], strict=True):
+        np.testing.assert_allclose(x.numpy(), y.numpy(), rtol=1e-4, atol=1e-5)
+    # B's actors, brought back to raw observations, are A's.
+    trained = unflatten_layers(torch.from_numpy(b.actor_params()), a._actor_sizes)
+    w = trained[0] / torch.from_numpy(std)[None, :, None]
+    trained[0], trained[1] = w, trained[1] - torch.matmul(torch.from_numpy(mean), w).unsqueeze(1)
+    np.testing.assert_allclose(
+        flatten_layers(trained).numpy(), a.actor_params(), rtol=1e-4, atol=1e-5
+    )
+    assert not np.allclose(a.actor_params(), params)  # they trained
+
+
+def test_the_normaliser_is_checkpointed_with_the_learner():
+    a = _learner(obs_normalization=True)
+    a.set_normalizer(*_stats())
+    b = _learner(obs_normalization=True)
+    b.load_state_dict(a.state_dict())
+    roles = np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY])
+    params = init_actor_params(4, OBS, ACT, HIDDEN, _gen(0))
+    for learner in (a, b):
+        learner.set_generation(params, roles)
+        learner.update(*_phase(2))
+    np.testing.assert_array_equal(a.actor_params(), b.actor_params())
+
+
+def test_moving_statistics_rescale_adams_moments_of_the_rows_they_rescale():
+    learner = _learner(obs_normalization=True)
+    roles = np.array([QUALITY, QUALITY, DIVERSITY, DIVERSITY])
+    learner.set_generation(init_actor_params(4, OBS, ACT, HIDDEN, _gen(0)), roles)
+    learner.update(*_phase(3))
+    net = learner._critic_net
+    before = [t.clone() for t in (net.exp_avg, net.exp_avg_sq)]
+    rows = int(np.prod(net.shapes[0]))  # the first layer's observation rows come first
+    learner.set_normalizer(np.zeros(OBS), np.full(OBS, 2.0))  # every std doubled, no shift
+    # A parameter twice as large gets half the gradient: m halves, v quarters; the rest stays.
+    torch.testing.assert_close(net.exp_avg[:rows], before[0][:rows] / 2)
+    torch.testing.assert_close(net.exp_avg_sq[:rows], before[1][:rows] / 4)
+    torch.testing.assert_close(net.exp_avg[rows:], before[0][rows:])
