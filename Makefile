@@ -317,6 +317,7 @@ ant-maze-probe: install  ## probe an ANT-MAZE learning change: PROBE=name PROBE_
 	      --set tracking.run_name=$$name --set checkpoint.dir=$$run/checkpoints \
 	      --summary $$run.json --out $$run || exit 1; \
 	  fi; done; done
+	$(BIN)/python analysis/ant_probes.py --dir $(PROBE_OUT)
 
 # Table 2 on POINT-MAZE: QD-TD3 (the qdray preset, 200,000 env steps) and the ES family
 # (ES_VARIANTS, experiments/point_maze/<variant>.toml, 1e8 env steps) on ES_SEEDS (tuning seeds

@@ -4,9 +4,10 @@ preset play one whole episode each under each kind of exploration noise, no grad
 The question is what the critic gets to see before it has learned anything: an ant that stays
 where it started (TD3's white noise, std 0.1, is filtered away by the ant's heavy, damped joints)
 or one that moves. Each setting plays the four initial actors of each tuning seed (0, 1, 2), the
-same actors and start states for every setting, and reports how far each episode's torso went
+same actors and start states for every setting (and, for comparison, the warm-up's random
+actions in their place), and reports how far each episode's torso went
 (first step to last), the share of torque coordinates at the bound, and the lag-1
-autocorrelation of the noise.
+autocorrelation of the noise (the mean of x_t x_{t-1} over the mean of x_t^2).
 
     .venv/bin/python analysis/ant_noise.py            # writes results/ant_maze/probes/noise.md
 
@@ -24,7 +25,7 @@ import torch
 from qdray.config import load_config
 from qdray.envs import ENVS, make_vec
 from qdray.loop import RunSeeds
-from qdray.rollout import SATURATED, rollout
+from qdray.rollout import RANDOM_KINDS, SATURATED, RandomActions, rollout
 from qdray.td3 import BatchedActors, init_actor_params
 
 CONFIG = Path(__file__).resolve().parents[1] / "experiments" / "ant_maze" / "qdray-ant-q-td3.toml"
@@ -57,6 +58,19 @@ def main() -> None:
         "| exploration noise | moved, mean (min-max) | at the bound | noise lag-1 correlation |",
         "|---|---|---|---|",
     ]
+    for kind in RANDOM_KINDS:  # the warm-up's random actions, for comparison (no policy)
+        moved, bound = [], []
+        for seed in args.seeds:
+            rng = np.random.default_rng(seed)
+            actors = RandomActions(kind, rng, n, info.action_dim)
+            ep = rollout(env, actors, rng, 0.0, cfg.td3.gamma)
+            moved += ep.moved.tolist()
+            bound.append(float(np.mean(np.abs(ep.actions) > SATURATED)))
+        lines.append(
+            f"| warm-up actions '{kind}' (no policy, no noise) | {np.mean(moved):.2f} "
+            f"({min(moved):.2f}-{max(moved):.2f}) | {np.mean(bound):.1%} | – |"
+        )
+        print(lines[-1], flush=True)
     for label, std, rho, beta in SETTINGS:
         moved, bound, lag1 = [], [], []
         for seed in args.seeds:
@@ -74,7 +88,7 @@ def main() -> None:
             obs = ep.obs.reshape(n, -1, info.obs_dim)
             own = np.stack([actors.act(obs[:, t]) for t in range(obs.shape[1])], axis=1)
             noise = ep.actions.reshape(n, -1, info.action_dim) - own
-            lag1.append(float(np.mean(noise[:, 1:] * noise[:, :-1]) / noise.var()))
+            lag1.append(float(np.mean(noise[:, 1:] * noise[:, :-1]) / np.mean(noise**2)))
         lines.append(
             f"| {label} | {np.mean(moved):.2f} ({min(moved):.2f}-{max(moved):.2f}) | "
             f"{np.mean(bound):.1%} | {np.mean(lag1):.2f} |"

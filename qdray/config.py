@@ -212,7 +212,9 @@ class RolloutConfig:
     warmup_actions: str = _help(
         "what a warm-up episode plays: 'held' (each torque drawn at -1 or +1 and held 20 steps, "
         "which moves the ant where independent draws cancel) or 'uniform' (every action drawn "
-        "from U(-1, 1), TD3's reference code's)",
+        "from U(-1, 1), TD3's reference code's) or 'sine' (each torque a sinusoid of amplitude "
+        "1 with its own period, 20-80 steps, 0.5-2 Hz on ANT-MAZE, and phase: periodic torques, "
+        "as a gait has)",
         default="held",
     )
 

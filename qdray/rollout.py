@@ -19,8 +19,12 @@ SATURATED = 0.99
 
 #: Steps the bang-bang random actions hold each draw at ±1 (temporally correlated torques).
 HOLD = 20
-#: What :class:`RandomActions` plays: each torque at ±1 held ``HOLD`` steps, or U(-1, 1).
-RANDOM_KINDS = ("held", "uniform")
+#: What :class:`RandomActions` plays: each torque at ±1 held ``HOLD`` steps, U(-1, 1), or a
+#: slow sinusoid of its own.
+RANDOM_KINDS = ("held", "uniform", "sine")
+#: The sinusoids' periods, in env steps, drawn log-uniformly: 20 to 80 steps, 0.5-2 Hz at
+#: ANT-MAZE's 0.025 s a step (a walking gait's band).
+SINE_PERIODS = (20.0, 80.0)
 
 
 @dataclass
@@ -168,17 +172,27 @@ def rollout(
 class RandomActions:
     """``n`` policies that ignore the observation: ``"uniform"`` draws every action from U(-1, 1);
     ``"held"`` draws each coordinate at ±1 and holds it ``HOLD`` steps (torques that move the
-    ant, where independent ones cancel). ``act`` as :class:`qdray.td3.BatchedActors`'s."""
+    ant, where independent ones cancel); ``"sine"`` gives each coordinate a sinusoid of
+    amplitude 1, its own period (log-uniform in ``SINE_PERIODS`` steps) and phase, drawn once
+    per episode: periodic torques, as a gait has. ``act`` as :class:`qdray.td3.BatchedActors`'s."""
 
     def __init__(self, kind: str, rng: np.random.Generator, n: int, action_dim: int):
         if kind not in RANDOM_KINDS:
             raise ValueError(f"kind: expected one of {RANDOM_KINDS}, got {kind!r}")
         self.kind, self.rng, self.shape, self.age = kind, rng, (n, action_dim), HOLD
         self.held = np.zeros(self.shape, np.float32)
+        if kind == "sine":
+            low, high = np.log(SINE_PERIODS)
+            self.omega = 2 * np.pi / np.exp(rng.uniform(low, high, self.shape))
+            self.phase = rng.uniform(0.0, 2 * np.pi, self.shape)
+            self.t = 0
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         if self.kind == "uniform":
             return self.rng.uniform(-1.0, 1.0, self.shape).astype(np.float32)
+        if self.kind == "sine":
+            self.t += 1
+            return np.sin(self.omega * (self.t - 1) + self.phase).astype(np.float32)
         if self.age >= HOLD:
             self.held, self.age = self.rng.choice([-1.0, 1.0], self.shape).astype(np.float32), 0
         self.age += 1

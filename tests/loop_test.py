@@ -519,7 +519,7 @@ def test_an_iteration_reports_how_far_its_policies_moved_and_how_often_at_the_bo
     assert stats.scored_at_bound == stats.scored_action_coords
 
 
-@pytest.mark.parametrize("kind", ["held", "uniform"])
+@pytest.mark.parametrize("kind", ["held", "uniform", "sine"])
 def test_a_warm_up_fills_the_buffer_with_random_actions_and_earns_no_gradient_steps(kind):
     algo, reports = run_tiny_ant(400, "rollout.warmup_rounds=2", f"rollout.warmup_actions={kind}")
     # Two rounds of two 50-step random episodes, then the initial population's and iteration 1's.
@@ -534,6 +534,21 @@ def test_a_warm_up_fills_the_buffer_with_random_actions_and_earns_no_gradient_st
         episode = warm[:50]  # held 20 steps, then drawn again
         assert (episode[:20] == episode[0]).all() and (episode[20:40] == episode[20]).all()
         assert (episode[19] != episode[20]).any()
+    elif kind == "sine":
+        episode = warm[:50].astype(float)  # per torque a * sin(omega t + phase), a = 1
+        t = np.arange(50)
+        for j in range(episode.shape[1]):
+            # The period lies in 20-80 steps: fit omega on a grid, the residual is rounding.
+            omegas = 2 * np.pi / np.linspace(20, 80, 2001)
+            basis = [np.c_[np.sin(w * t), np.cos(w * t)] for w in omegas]
+            fits = [np.linalg.lstsq(b, episode[:, j], rcond=None) for b in basis]
+            best = min(
+                range(len(omegas)),
+                key=lambda i: np.sum((basis[i] @ fits[i][0] - episode[:, j]) ** 2),
+            )
+            amplitude = np.hypot(*fits[best][0])
+            assert amplitude == pytest.approx(1.0, abs=0.02)
+        assert not np.allclose(warm[:50], warm[50:100])  # each episode draws its own
     else:
         assert np.abs(warm).max() <= 1 and 0.4 < np.abs(warm).mean() < 0.6
     assert np.abs(policies).mean() < 0.3  # untrained actors, near 0, plus noise of std 0.1
