@@ -291,25 +291,31 @@ ant-maze-seeds: install  ## ANT-MAZE Table 2 on one machine: the qdray-ant prese
 	$(ANALYSIS) table2_ant_maze --experiment qdray-ant-maze-one-machine --out $(ANT_OUT)/analysis
 
 # A probe of a learning change on ANT-MAZE (docs/results.md, "The ant walks"): the qdray-ant
-# preset's PROBE_VARIANTS on PROBE_SEEDS (the tuning seeds 0-2) for PROBE_STEPS env steps (1e6:
-# 1e5 gradient steps at the preset's ratio 0.1) with PROBE_ARGS on top, one run at a time as the
+# preset's PROBE_VARIANTS on PROBE_SEEDS (the tuning seeds 0-2) for PROBE_STEPS env steps
+# (1,020,000: 85 evaluations of 12,000 env steps, 84 update phases of 1,200 gradient steps, so
+# 100,800 gradient steps, no fewer than 1e5) with PROBE_ARGS on top, one run at a time as the
 # preset runs (two policy workers, the learner on both cores), resumable from each run's last
-# checkpoint. Summaries: $(PROBE_OUT)/$(PROBE)-<variant>-seed<s>.json; metrics: MLflow
-# experiment qdray-ant-probes; then the probe table of every probe there (analysis/ant_probes.py).
+# checkpoint; a run summarised at a smaller budget is resumed to this one. Summaries:
+# $(PROBE_OUT)/$(PROBE)-<variant>-seed<s>.json; metrics: MLflow experiment qdray-ant-probes;
+# then the probe table of every probe there (analysis/ant_probes.py).
 PROBE ?= baseline
 PROBE_ARGS ?=
 PROBE_SEEDS ?= 0 1 2
 PROBE_VARIANTS ?= q-td3
-PROBE_STEPS ?= 1000000
+PROBE_STEPS ?= 1020000
 PROBE_OUT ?= results/ant_maze/probes
 ant-maze-probe: install  ## probe an ANT-MAZE learning change: PROBE=name PROBE_ARGS="--set k=v ..." on PROBE_SEEDS at PROBE_STEPS, resumable; then the probe table
 	@mkdir -p $(PROBE_OUT)
 	@for s in $(PROBE_SEEDS); do for v in $(PROBE_VARIANTS); do \
-	  name=$(PROBE)-$$v-seed$$s; run=$(PROBE_OUT)/$$name; test -f $$run.json && continue; \
+	  name=$(PROBE)-$$v-seed$$s; run=$(PROBE_OUT)/$$name; budget=""; \
+	  if [ -f $$run.json ]; then \
+	    played=$$($(BIN)/python -c "import json, sys; print(json.load(open(sys.argv[1]))['env_steps'])" $$run.json); \
+	    [ $$played -ge $(PROBE_STEPS) ] && continue; budget="--max-env-steps $(PROBE_STEPS)"; \
+	  fi; \
 	  saved=$$(ls -t $$run/checkpoints/*/checkpoint.pt 2>/dev/null | head -n 1); \
 	  if [ -n "$$saved" ]; then \
-	    echo "probe $$name: continuing from $$saved"; \
-	    $(BIN)/qdray resume $$(dirname $$saved) --quiet --summary $$run.json --out $$run || exit 1; \
+	    echo "probe $$name: continuing from $$saved $$budget"; \
+	    $(BIN)/qdray resume $$(dirname $$saved) --quiet $$budget --summary $$run.json --out $$run || exit 1; \
 	  else \
 	    echo "probe $$name"; \
 	    $(BIN)/qdray run experiments/ant_maze/qdray-ant-$$v.toml --seed $$s --quiet \

@@ -1,8 +1,9 @@
 """The ANT-MAZE probe table: what each learning change does to TD3 on the ant, seed by seed.
 
 A probe is ``make ant-maze-probe PROBE=<name> PROBE_ARGS="--set ..."``: the qdray-ant preset's
-Q-TD3 (or QD-TD3) on the tuning seeds 0-2 for 1e6 env steps (1e5 gradient steps), with the change
-on top. This script turns each probe run into committed data beside its summary, then the table:
+Q-TD3 (or QD-TD3) on the tuning seeds 0-2 for 1,020,000 env steps (100,800 gradient steps),
+with the change on top. This script turns each probe run into committed data beside its
+summary, then the table:
 
 - ``<run>.curves.csv``: the run's metric history, an iteration a row (read from its MLflow run);
 - ``<run>.probe.json``: the critic's slope at the final generation's actions, read from the
@@ -24,8 +25,8 @@ The measures (docs/results.md, "The ant walks"):
     .venv/bin/python analysis/ant_probes.py                      # export new runs, write the table
     .venv/bin/python analysis/ant_probes.py --table-only         # the table from committed data
 
-The export reads the MLflow store of the runs (MLFLOW_TRACKING_URI, else ./mlflow.db); runs
-already exported are not read again.
+The export reads the MLflow store of the runs (MLFLOW_TRACKING_URI, else ./mlflow.db); a run
+already exported at its summary's env steps is not read again.
 """
 
 from __future__ import annotations
@@ -66,9 +67,11 @@ def export(summary_path: Path, tracking_uri: str | None = None) -> bool:
 
     curves_path = summary_path.with_suffix(".curves.csv")
     probe_path = summary_path.with_suffix(".probe.json")
-    if curves_path.exists() and probe_path.exists():
-        return False
     summary = json.loads(summary_path.read_text())
+    if curves_path.exists() and probe_path.exists():
+        exported = json.loads(probe_path.read_text())["checkpoint_env_steps"]
+        if exported == summary["env_steps"]:  # else the run went on since
+            return False
     from qdray.tracking import tracking_uri as current_uri
 
     run = {"tracking_uri": tracking_uri or current_uri(), "run_id": summary["mlflow_run_id"]}
