@@ -8,7 +8,8 @@ summary, then the table:
 - ``<run>.curves.csv``: the run's metric history, an iteration a row (read from its MLflow run);
 - ``<run>.probe.json``: the critic's slope at the final generation's actions, read from the
   run's last checkpoint (which is not committed: its replay buffer is 140 MB);
-- ``probes.md``: one row per probe, each measure as the mean over seeds and each seed's value.
+- ``probes.md``: one row per probe, each measure as the mean over seeds and each seed's value;
+- ``probes.png``: each probe's curves, one line a seed.
 
 The measures (docs/results.md, "The ant walks"):
 
@@ -168,6 +169,57 @@ def table(directory: Path = PROBES) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: the panels of probes.png: (column of curves.csv, title)
+PANELS = (
+    ("score/best", "the iteration's best final distance"),
+    ("policy/moved_mean", "how far its ants moved, mean"),
+    ("policy/at_bound", "torques at the bound"),
+    ("archive/coverage", "archive coverage"),
+)
+
+
+def figure(directory: Path = PROBES) -> Path:
+    """``probes.png``: each probe's curves against env steps, one colour a probe, one line a
+    seed, from the committed curves."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = []
+    for path in sorted(directory.glob("*.curves.csv")):
+        match = NAME.match(path.name[: -len(".curves.csv")])
+        if match is not None:
+            runs.append((match["probe"], match["variant"], match["seed"], pd.read_csv(path)))
+    probes = list(dict.fromkeys((p, v) for p, v, _, _ in runs))
+    colours = dict(zip(probes, plt.rcParams["axes.prop_cycle"].by_key()["color"], strict=False))
+    fig, axes = plt.subplots(1, len(PANELS), figsize=(4.2 * len(PANELS), 3.4))
+    for ax, (column, title) in zip(axes, PANELS, strict=True):
+        labelled = set()
+        for probe, variant, _, curves in runs:
+            label = None if (probe, variant) in labelled else f"{probe} ({variant})"
+            labelled.add((probe, variant))
+            ax.plot(
+                curves["env_steps"] / 1e6,
+                curves[column],
+                color=colours[(probe, variant)],
+                lw=0.9,
+                alpha=0.8,
+                label=label,
+            )
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("env steps (millions)")
+        ax.grid(alpha=0.3)
+    axes[0].axhline(-30, color="grey", lw=0.6, ls="--")
+    axes[0].legend(fontsize=7, loc="lower right")
+    fig.suptitle("ANT-MAZE probes: the qdray-ant preset with each change, one line a seed")
+    fig.tight_layout()
+    out = directory / "probes.png"
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--dir", type=Path, default=PROBES)
@@ -180,6 +232,7 @@ def main() -> None:
     text = table(args.dir)
     (args.dir / "probes.md").write_text(text)
     print(text, end="")
+    print(f"figure: {figure(args.dir)}")
 
 
 if __name__ == "__main__":
