@@ -14,9 +14,12 @@ summary, then the table:
 The measures (docs/results.md, "The ant walks"):
 
 - at the bound: the share of the archive episodes' torque coordinates with |a| > 0.99, the
-  median over the last 10 iterations (the final generations);
+  median over the last 10 iterations (the final generations; those episodes carry the
+  exploration noise, clipped at the bound); noiseless: the final generation's members each
+  played once without noise from the checkpoint (``qdray policies``), the median member;
 - moved: how far an archive episode's ant went from its first step to its last, the mean over
-  the last 10 iterations' episodes; and the most any episode of the run moved;
+  the last 10 iterations' episodes; noiseless, the mean over the final generation played so;
+  and the most any episode of the run moved;
 - slope agreement: |mean over 2,048 buffer states of sign(dQ_1/da)|, averaged over the action
   coordinates and the final generation's actors (1: the critic pushes every torque the same way
   at every state, which drives an actor to the bound; about 0: a push that depends on the state);
@@ -92,20 +95,22 @@ def export(summary_path: Path, tracking_uri: str | None = None) -> bool:
 
 
 def slope_of(summary: dict) -> dict:
-    """The final generation's critic slope agreement, from the run's last checkpoint."""
-    from qdray.checkpoint import load_checkpoint
-    from qdray.config import load_config_text
-    from qdray.policies import SLOPE_STATES, slope_agreement
+    """From the run's last checkpoint: the final generation's critic slope agreement, and each
+    member played once without noise (``qdray policies``: how far it moved, its torques at the
+    bound, its final distance)."""
+    from qdray.policies import SLOPE_STATES, report
 
-    saved = load_checkpoint(summary["checkpoint"])
-    cfg = load_config_text(saved["config"])
-    agreement = slope_agreement(cfg, saved["state"])
-    counters = saved["state"]["counters"]
+    rep = report(summary["checkpoint"])
+    members = [e for e in rep["episodes"] if e["who"].startswith("generation member")]
     return {
-        "slope_agreement": agreement,
+        "slope_agreement": rep["slope_agreement"],
         "slope_states": SLOPE_STATES,
-        "checkpoint_env_steps": int(counters["env_steps"]),
-        "checkpoint_gradient_steps": int(counters["gradient_steps"]),
+        "noiseless": [
+            {k: e[k] for k in ("who", "moved", "saturated", "score", "action_spread")}
+            for e in members
+        ],
+        "checkpoint_env_steps": rep["env_steps"],
+        "checkpoint_gradient_steps": rep["gradient_steps"],
     }
 
 
@@ -116,8 +121,11 @@ def measures(summary_path: Path) -> dict:
     probe = json.loads(summary_path.with_suffix(".probe.json").read_text())
     last = curves.tail(LAST)
     agreement = probe["slope_agreement"]
+    noiseless = probe.get("noiseless") or [{"saturated": np.nan, "moved": np.nan}]
     return {
         "at_bound": float(last["policy/at_bound"].median()),
+        "at_bound_noiseless": float(np.median([e["saturated"] for e in noiseless])),
+        "moved_noiseless": float(np.mean([e["moved"] for e in noiseless])),
         "moved": float(last["policy/moved_mean"].mean()),
         "moved_max": float(curves["policy/moved_max"].max()),
         "slope_agreement": float(np.mean(agreement)) if agreement else float("nan"),
@@ -151,17 +159,20 @@ def table(directory: Path = PROBES) -> str:
         key = (match["probe"], match["variant"])
         rows.setdefault(key, []).append((int(match["seed"]), measures(path)))
     header = (
-        "| probe | variant | seeds | at the bound | moved (last 10 its.) | moved, run's max | "
-        "slope agreement | best final distance | reached -30 | coverage | env steps | wall, min |"
+        "| probe | variant | seeds | at the bound | at the bound, noiseless | moved (last 10 its.) "
+        "| moved, noiseless | moved, run's max | slope agreement | best final distance | "
+        "reached -30 | coverage | env steps | wall, min |"
     )
-    lines = [header, "|" + "---|" * 12]
+    lines = [header, "|" + "---|" * 14]
     for (probe, variant), runs in rows.items():
         runs.sort(key=lambda item: item[0])
         seeds = [s for s, _ in runs]
         m = {k: [r[k] for _, r in runs] for k in runs[0][1]}
         lines.append(
             f"| {probe} | {variant} | {', '.join(map(str, seeds))} | "
-            f"{_cell(m['at_bound'], 0, percent=True)} | {_cell(m['moved'], 1)} | "
+            f"{_cell(m['at_bound'], 0, percent=True)} | "
+            f"{_cell(m['at_bound_noiseless'], 0, percent=True)} | {_cell(m['moved'], 1)} | "
+            f"{_cell(m['moved_noiseless'], 1)} | "
             f"{_cell(m['moved_max'], 1)} | {_cell(m['slope_agreement'], 2)} | "
             f"{_cell(m['best'], 1)} | {_steps(m['to_30'])} | {_cell(m['coverage'], 2)} | "
             f"{_cell([x / 1e6 for x in m['env_steps']], 2)}e6 | {_cell(m['wall_min'], 0)} |"
