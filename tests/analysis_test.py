@@ -926,3 +926,51 @@ def test_summaries_before_their_settings_and_bad_paths(tmp_path):
         qa.load_summaries(tmp_path)
     with pytest.raises(ValueError, match="give summaries"):
         qa.load_runs(experiment="x", summaries=[tmp_path])
+
+
+def _ant_probes():
+    """``analysis/ant_probes.py``, the script, as a module."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "analysis" / "ant_probes.py"
+    spec = importlib.util.spec_from_file_location("ant_probes", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_ant_probe_table_reads_each_runs_committed_files(tmp_path):
+    script = _ant_probes()
+    for seed, (best, bound, slope) in {0: (-25.0, 0.2, 0.1), 2: (-27.0, 0.4, 0.3)}.items():
+        name = tmp_path / f"shape-q-td3-seed{seed}"
+        summary = {
+            "best_score": best,
+            "steps_to_score_-30": 180_000 if seed == 0 else None,
+            "archive_coverage": 0.2,
+            "env_steps": 1_020_000,
+            "gradient_steps": 100_800,
+            "wall_s": 1_200.0,
+        }
+        name.with_suffix(".json").write_text(json.dumps(summary))
+        steps = np.arange(1, 16) * 12_000
+        pd.DataFrame(
+            {
+                "env_steps": steps,
+                # The last 10 iterations' median, not the first five's 0.9.
+                "policy/at_bound": [0.9] * 5 + [bound] * 10,
+                "policy/moved_mean": [1.0] * 5 + [30.0] * 10,
+                "policy/moved_max": [35.0] * 15,
+            }
+        ).to_csv(name.with_suffix(".curves.csv"), index=False)
+        noiseless = [{"saturated": bound / 2, "moved": 33.0}] * 4
+        probe = {"slope_agreement": [slope] * 4, "noiseless": noiseless}
+        name.with_suffix(".probe.json").write_text(json.dumps(probe))
+    (tmp_path / "noise.md").write_text("not a run")
+    lines = script.table(tmp_path).splitlines()
+    assert len(lines) == 3  # the header, its rule, one probe
+    cells = [c.strip() for c in lines[2].strip("|").split("|")]
+    assert cells[:3] == ["shape", "q-td3", "0, 2"]
+    assert cells[3] == "30% (20%, 40%)"  # at the bound, the last 10 iterations
+    assert cells[4] == "15% (10%, 20%)"  # played without noise
+    assert cells[5] == "30.0 (30.0, 30.0)" and cells[8] == "0.20 (0.10, 0.30)"
+    assert cells[9] == "-26.0 (-25.0, -27.0)" and cells[10] == "1/2: 0.18e6, never"
