@@ -9,6 +9,7 @@ summary, then the table:
 - ``<run>.probe.json``: the critic's slope at the final generation's actions, read from the
   run's last checkpoint (which is not committed: its replay buffer is 140 MB);
 - ``probes.md``: one row per probe, each measure as the mean over seeds and each seed's value;
+  ``probes-seed0.md`` the same on tuning seed 0 alone;
 - ``probes.png``: each probe's curves, one line a seed.
 
 The measures (docs/results.md, "The ant walks"):
@@ -149,12 +150,16 @@ def _steps(values: list[int | None]) -> str:
     return f"{len(reached)}/{len(values)}: {cells}"
 
 
-def table(directory: Path = PROBES) -> str:
-    """``probes.md``'s table: one row per probe and variant, in the order first exported."""
+def table(directory: Path = PROBES, seeds: set[int] | None = None) -> str:
+    """``probes.md``'s table: one row per probe and variant, in the order first exported; with
+    ``seeds``, those seeds' runs alone (``probes-seed0.md``: every probe on the one seed that all
+    have run, the leave-one-out's comparison)."""
     rows: dict[tuple[str, str], list[tuple[int, dict]]] = {}
     for path in sorted(directory.glob("*.json")):
         match = NAME.match(path.stem)
         if match is None or not path.with_suffix(".curves.csv").exists():
+            continue
+        if seeds is not None and int(match["seed"]) not in seeds:
             continue
         key = (match["probe"], match["variant"])
         rows.setdefault(key, []).append((int(match["seed"]), measures(path)))
@@ -243,6 +248,7 @@ def main() -> None:
     text = table(args.dir)
     (args.dir / "probes.md").write_text(text)
     print(text, end="")
+    (args.dir / "probes-seed0.md").write_text(table(args.dir, seeds={0}))
     print(f"figure: {figure(args.dir)}")
 
 
