@@ -455,15 +455,19 @@ def test_plot_coverage_still_writes_a_png(tmp_path):
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def _point_maze_seeds():
-    """``analysis/point_maze_seeds.py``, the script, as a module."""
+def _script(name: str):
+    """``analysis/<name>.py``, the script, as a module."""
     import importlib.util
 
-    path = Path(__file__).resolve().parents[1] / "analysis" / "point_maze_seeds.py"
-    spec = importlib.util.spec_from_file_location("point_maze_seeds", path)
+    path = Path(__file__).resolve().parents[1] / "analysis" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def _point_maze_seeds():
+    return _script("point_maze_seeds")
 
 
 def test_seed_curves_read_each_summarys_mlflow_run(store, point_runs, tmp_path):
@@ -928,19 +932,8 @@ def test_summaries_before_their_settings_and_bad_paths(tmp_path):
         qa.load_runs(experiment="x", summaries=[tmp_path])
 
 
-def _ant_probes():
-    """``analysis/ant_probes.py``, the script, as a module."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "analysis" / "ant_probes.py"
-    spec = importlib.util.spec_from_file_location("ant_probes", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_the_ant_probe_table_reads_each_runs_committed_files(tmp_path):
-    script = _ant_probes()
+    script = _script("ant_probes")
     for seed, (best, bound, slope) in {0: (-25.0, 0.2, 0.1), 2: (-27.0, 0.4, 0.3)}.items():
         name = tmp_path / f"shape-q-td3-seed{seed}"
         summary = {
