@@ -44,7 +44,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-PROBES = Path(__file__).resolve().parents[1] / "results" / "ant_maze" / "probes"
+ROOT = Path(__file__).resolve().parents[1]
+PROBES = ROOT / "results" / "ant_maze" / "probes"
 NAME = re.compile(r"^(?P<probe>.+)-(?P<variant>q-td3|qd-td3)-seed(?P<seed>\d+)$")
 #: the metrics a probe's curves.csv keeps, an iteration a row
 CURVES = (
@@ -92,7 +93,16 @@ def export(summary_path: Path, tracking_uri: str | None = None) -> bool:
     curves.index.name = "env_steps"
     curves.to_csv(curves_path)
     probe_path.write_text(json.dumps(slope_of(summary), indent=2) + "\n")
+    # The committed summary names its checkpoint from the repository's root, not this machine's.
+    summary["checkpoint"] = str(_from_root(summary["checkpoint"]))
+    summary_path.write_text(json.dumps(summary, indent=2) + "\n")
     return True
+
+
+def _from_root(path: str) -> Path:
+    """``path`` relative to the repository's root where it lies under it."""
+    absolute = (ROOT / path).resolve()
+    return absolute.relative_to(ROOT) if absolute.is_relative_to(ROOT) else absolute
 
 
 def slope_of(summary: dict) -> dict:
@@ -101,7 +111,7 @@ def slope_of(summary: dict) -> dict:
     bound, its final distance)."""
     from qdray.policies import SLOPE_STATES, report
 
-    rep = report(summary["checkpoint"])
+    rep = report(ROOT / summary["checkpoint"])  # a relative path is from the root
     members = [e for e in rep["episodes"] if e["who"].startswith("generation member")]
     return {
         "slope_agreement": rep["slope_agreement"],
