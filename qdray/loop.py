@@ -309,9 +309,7 @@ def shaped_rewards(cfg: ExperimentConfig, batch) -> np.ndarray:
     0, so an episode that ends in the goal keeps it too. Truncated episodes bootstrap as before.
     Computed in float64: the two terms are about 6,000 each on ANT-MAZE, their difference a few.
     """
-    info = ENVS[cfg.env.id]
-    if info.state_reward is None:
-        raise ConfigError(f"td3.reward_shaping: {cfg.env.id} gives no state reward to shape with")
+    info = ENVS[cfg.env.id]  # the config refused shaping for an env without a state reward
     scale = 1.0 / (1.0 - cfg.td3.gamma)
     phi = info.state_reward(batch.obs, cfg.env) * scale
     phi_next = info.state_reward(batch.next_obs, cfg.env) * scale
