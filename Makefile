@@ -25,11 +25,13 @@ help:  ## list the targets
 
 install: $(BIN)/.installed  ## create .venv and install qdray with its dependencies
 
+# setuptools tells every editable install how it found the package (a note, not a warning of a
+# fault): the filter keeps `make install` to pip's own progress.
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q "$(TORCH_SPEC)"
-	$(BIN)/pip install -q -e ".[dev,analysis]"
+	PYTHONWARNINGS="ignore:Editable installation" $(BIN)/pip install -q -e ".[dev,analysis]"
 	touch $@
 
 run: install  ## the main job: QD-TD3 on POINT-MAZE, one seed, 200,000 steps, preset qdray-fast (PRESET=paper: the paper's algorithm; CONFIG=, SEED=)
