@@ -215,8 +215,8 @@ def deal_roles(
 
     Dealt at random, a member at the edge of the explored region goes to a quality actor half
     the time, whose gradient takes it back to the reward's dead end, and a diversity actor often
-    starts from a quality-trained policy that heads there (docs/results.md, "Which member gets
-    which role"). Ties go to the first in ``chosen``'s order.
+    starts from a quality-trained policy that heads there (docs/results-history.md, "Which
+    member gets which role"). Ties go to the first in ``chosen``'s order.
 
     Args:
         how: one of ``ROLE_ASSIGNMENTS``.
