@@ -29,6 +29,12 @@ than a node spans several.
 A member is known by its key (``qd-td3,seed=0,lr=0.001``) through the tags ``sweep_id`` and
 ``qdray.member``, so running the same sweep again skips the members that finished, resumes from
 its last checkpoint each member that was stopped, and starts the others.
+
+For tests, ``QDRAY_TEST_HOLD_MEMBER`` names a folder (:data:`HOLD_ENV`): a member whose
+``<key>.hold`` is in it (the key made file-safe, :func:`member_file_name`) holds at its first
+report after its first checkpoint, writes ``<key>.held`` there, and goes on once the ``.hold``
+file is removed. A test then interrupts a sweep while a member is certain to be running, with a
+checkpoint to resume from, however fast the machine or the learner.
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import os
 import re
 import sys
 import time
@@ -65,6 +72,9 @@ MEMBER_BACKENDS = ("local", "ray")
 MEMBER_DRIVER_CPUS = 0.25
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 REPORT_EVERY_S = 10.0
+#: Tests: the folder of the hold files of members (the module's docstring). A member's trial
+#: reads it from its Ray worker, which a Ray started by the sweep gives the sweep's environment.
+HOLD_ENV = "QDRAY_TEST_HOLD_MEMBER"
 
 
 @dataclass
@@ -97,6 +107,12 @@ def _member_key(config_path: Path | None, assignment: dict[str, Any]) -> str:
     # keys end alike is refused as giving two members the same key.
     parts += [f"{k.rsplit('.', 1)[-1]}={v}" for k, v in assignment.items()]
     return ",".join(parts) or "default"
+
+
+def member_file_name(key: str) -> str:
+    """A member's key as a file or folder name (its Tune trial's folder, its hold files):
+    ``smoke,seed=0`` is ``smoke_seed_0``."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", key)
 
 
 def load_sweep(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Sweep:
@@ -278,6 +294,10 @@ def _run_member(trial_config: dict, members: dict, tracking: str, checkpoint_roo
     last = [0.0]
 
     def report(r) -> None:
+        # run_experiment checkpoints after the report of iteration `every`: past it, the member
+        # has a checkpoint to resume from.
+        if cfg.checkpoint.every and r.iteration > cfg.checkpoint.every:
+            _hold_if_asked(trial_config["member"])
         now = time.monotonic()
         if now - last[0] >= REPORT_EVERY_S:
             last[0] = now
@@ -304,6 +324,20 @@ def _run_member(trial_config: dict, members: dict, tracking: str, checkpoint_roo
             "done_member": True,
         }
     )
+
+
+def _hold_if_asked(key: str) -> None:
+    """Tests: waits while the member's ``.hold`` file is in the :data:`HOLD_ENV` folder, having
+    written its ``.held`` file there to say so (the module's docstring)."""
+    folder = os.environ.get(HOLD_ENV)
+    if not folder:
+        return
+    hold = Path(folder) / f"{member_file_name(key)}.hold"
+    if not hold.exists():
+        return
+    hold.with_suffix(".held").touch()
+    while hold.exists():
+        time.sleep(0.1)
 
 
 # --- the sweep ------------------------------------------------------------------------------
@@ -569,7 +603,7 @@ def _fit(sweep, pending, todo, runs, parent, quiet, storage, uri) -> None:
             # imported once per CPU, not once per member.
             reuse_actors=True,
             trial_name_creator=lambda t: t.config["member"],
-            trial_dirname_creator=lambda t: re.sub(r"[^A-Za-z0-9_.-]", "_", t.config["member"]),
+            trial_dirname_creator=lambda t: member_file_name(t.config["member"]),
         ),
         run_config=tune.RunConfig(
             name=sweep.name,

@@ -13,7 +13,7 @@ import pytest
 from conftest import BIN, ROOT, SMOKE, mlflow_client, scrubbed_environ
 
 from qdray.config import ConfigError
-from qdray.sweep import load_sweep, member_bundles, placement_error, plan
+from qdray.sweep import load_sweep, member_bundles, member_file_name, placement_error, plan
 
 # Starts a Ray cluster or runs experiments end to end: `make test-fast` skips it.
 pytestmark = pytest.mark.slow
@@ -216,43 +216,61 @@ def test_a_larger_budget_extends_finished_members_as_if_they_had_run_on(tmp_path
 
 @pytest.mark.usefixtures("tmp_store")
 def test_an_interrupted_sweep_finishes_only_what_is_missing(tmp_path):
-    # Two members of several checkpointed iterations, one at a time, so the second waits. Long
-    # enough that the first is still running when Ctrl-C reaches it: at 12,000 steps it once
-    # finished between its first checkpoint and the interrupt.
-    steps = 30_000
-    path = sweep_file(tmp_path, grid="seed = [0, 1]", extra="max_concurrent = 1", steps=steps)
-    env = scrubbed_environ()
+    # Three members, one at a time: seed 0 finishes, seed 1 is interrupted while it holds past
+    # its first checkpoint (qdray.sweep.HOLD_ENV), seed 2 never starts. Ctrl-C is sent once
+    # seed 1 says it holds, not after a wait: seed 1 cannot finish before it takes effect (Tune
+    # lets a trial run on for seconds), however fast the machine or the learner.
+    steps = 4000  # iterations 0-4 of 800 steps: seed 1 holds in iteration 3
+    path = sweep_file(tmp_path, grid="seed = [0, 1, 2]", extra="max_concurrent = 1", steps=steps)
+    holds = tmp_path / "holds"
+    holds.mkdir()
+    hold = holds / f"{member_file_name('smoke,seed=1')}.hold"
+    hold.touch()
     first = subprocess.Popen(
         [BIN / "qdray", "sweep", path, "--quiet", "--set", "checkpoint.every=2"],
         cwd=tmp_path,
-        env=env,
+        env=scrubbed_environ(QDRAY_TEST_HOLD_MEMBER=str(holds)),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,
     )
-    deadline = time.monotonic() + 240
-    while not list((tmp_path / "checkpoints").rglob("checkpoint.pt")):
-        assert first.poll() is None, first.stderr.read()[-3000:]
-        assert time.monotonic() < deadline, "no checkpoint was written"
-        time.sleep(0.5)
-    time.sleep(1.0)
-    os.killpg(first.pid, signal.SIGINT)  # Ctrl-C
-    first.communicate(timeout=120)
-    before = {r.info.run_name: r for r in store_runs(tmp_path)}
-    interrupted = before["smoke,seed=0"]
+    try:
+        # A guard only: the loop ends when seed 1 holds.
+        deadline = time.monotonic() + 300
+        while not hold.with_suffix(".held").exists():
+            assert first.poll() is None, first.stderr.read()[-3000:]
+            assert time.monotonic() < deadline, "seed 1 never reached its hold"
+            time.sleep(0.2)
+        os.killpg(first.pid, signal.SIGINT)  # Ctrl-C
+        first.communicate(timeout=180)
+    finally:
+        hold.unlink(missing_ok=True)  # a member still held goes on, and its sweep ends
+        if first.poll() is None:
+            os.killpg(first.pid, signal.SIGKILL)
+            first.wait()
+    before = {r.info.run_name: r for r in store_runs(tmp_path) if "qdray.member" in r.data.tags}
+    assert sorted(before) == ["smoke,seed=0", "smoke,seed=1"]
+    finished, interrupted = before["smoke,seed=0"], before["smoke,seed=1"]
+    assert finished.info.status == "FINISHED"
     assert interrupted.info.status != "FINISHED"
+    assert (Path(interrupted.data.tags["checkpoint_dir"]) / "checkpoint.pt").is_file()
 
     again = qdray("sweep", path, "--quiet", "--set", "checkpoint.every=2", cwd=tmp_path)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "0 done, 1 to resume" in again.stderr
-    after = store_runs(tmp_path)
-    members = [r for r in after if r.data.tags.get("qdray.role") == "member"]
-    assert sorted(r.info.run_name for r in members) == ["smoke,seed=0", "smoke,seed=1"]
-    resumed = next(r for r in members if r.info.run_name == "smoke,seed=0")
-    assert resumed.info.run_id == interrupted.info.run_id  # resumed into the same run
-    assert all(r.info.status == "FINISHED" for r in members)
-    assert all(r.data.metrics["summary/env_steps"] >= steps for r in members)
+    assert "3 members, 1 done, 1 to resume, 1 to start" in again.stderr
+    members = {
+        r.info.run_name: r
+        for r in store_runs(tmp_path)
+        if r.data.tags.get("qdray.role") == "member"
+    }
+    assert sorted(members) == ["smoke,seed=0", "smoke,seed=1", "smoke,seed=2"]  # one run each
+    # The finished member was not run again: its run is the one it was, ended when it was.
+    assert members["smoke,seed=0"].info.run_id == finished.info.run_id
+    assert members["smoke,seed=0"].info.end_time == finished.info.end_time
+    assert members["smoke,seed=1"].info.run_id == interrupted.info.run_id  # resumed in its run
+    assert all(r.info.status == "FINISHED" for r in members.values())
+    assert all(r.data.metrics["summary/env_steps"] >= steps for r in members.values())
 
 
 @pytest.mark.usefixtures("tmp_store")
