@@ -15,7 +15,7 @@ run experiments through :func:`run_experiment`::
 from __future__ import annotations
 
 import contextlib
-import json
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from qdray.config import ConfigError, ExperimentConfig
+from qdray.summary import write_summary
 from qdray.tracking import CHECKPOINT_TAG
 
 
@@ -165,7 +166,7 @@ def log_episode(tracker, algo, table: dict) -> None:
 class RunOptions:
     """How a run is watched and recorded (the algorithm's settings are in the config)."""
 
-    summary_path: Path | None = None  # also write the summary as JSON here
+    summary_path: Path | None = None  # also write the summary as JSON here (qdray.summary)
     quiet: bool = False  # no progress lines
     output_dir: Path | None = None  # also write archive.csv and coverage.png here
     address: str | None = None  # Ray cluster to join (else RAY_ADDRESS, else embedded)
@@ -324,9 +325,11 @@ def _train_and_record(
         raise
     final = checkpoint()
     table = algo.archive_table()
+    # This machine's absolute paths in the summary returned and logged to MLflow; the summary
+    # file names them from its own folder and leaves the run's page out (qdray.summary).
     coverage_map = None
     if options.output_dir is not None:
-        coverage_map = str(options.output_dir / "coverage.png")
+        coverage_map = os.path.abspath(options.output_dir / "coverage.png")
     elif tracker:
         coverage_map = tracker.artifact_location("coverage.png")
     summary = {
@@ -351,6 +354,7 @@ def _train_and_record(
         ),
         "wall_s": round(wall_before + time.perf_counter() - t0, 3),
         "mlflow_run_id": run_id,
+        # The run's page, for the console's last lines (qdray.cli): not in the summary file.
         "mlflow_run_url": tracker.run_url() if tracker else None,
         "coverage_map": coverage_map,
         "iterations": algo.iteration,
@@ -371,7 +375,7 @@ def _train_and_record(
             ),
             **({"stop_at_goal": True} if cfg.qdrl.stop_at_goal else {}),
         },
-        "checkpoint": str(final),
+        "checkpoint": os.path.abspath(final),
     }
     if options.output_dir is not None or tracker:
         import tempfile
@@ -388,8 +392,7 @@ def _train_and_record(
     if tracker:
         tracker.finish(summary)
     if options.summary_path is not None:
-        options.summary_path.parent.mkdir(parents=True, exist_ok=True)
-        options.summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+        write_summary(summary, options.summary_path)
     return summary
 
 

@@ -9,6 +9,7 @@ from conftest import SMOKE, assert_same_run, mlflow_client, with_store
 
 from qdray.checkpoint import load_checkpoint, save_checkpoint
 from qdray.cli import main
+from qdray.summary import read_summary
 
 LOCAL = ["--local", "--set", "checkpoint.every=2"]
 # A test here whose run hangs fails after 10 minutes instead of holding up the ones after it.
@@ -49,7 +50,7 @@ def test_resumed_run_matches_the_uninterrupted_one(workdir_with_store):
         == 0
     )
     part = json.loads((workdir / "part.json").read_text())
-    full = json.loads((workdir / "full.json").read_text())
+    full = read_summary(workdir / "full.json")  # its checkpoint as this machine's path
     # Resume by MLflow run id: the checkpoint folder is found through the run's tag.
     assert (
         main(
@@ -65,7 +66,7 @@ def test_resumed_run_matches_the_uninterrupted_one(workdir_with_store):
         )
         == 0
     )
-    resumed = json.loads((workdir / "resumed.json").read_text())
+    resumed = read_summary(workdir / "resumed.json")
     assert resumed["mlflow_run_id"] == part["mlflow_run_id"]  # logged into the same run
     for key in (
         "env_steps",
@@ -248,7 +249,7 @@ def test_make_point_maze_seeds_continues_a_killed_run_from_its_checkpoint(tmp_st
     resumed = json.loads((out / "qd-td3-seed0.json").read_text())
     assert resumed["mlflow_run_id"] == stopped.info.run_id  # the killed run, continued
     assert resumed["env_steps"] >= 6400 and (out / "qd-td3-seed0" / "archive.csv").is_file()
-    fresh = json.loads((out / "qd-td3-seed1.json").read_text())
+    fresh = read_summary(out / "qd-td3-seed1.json")  # its checkpoint from out/
     assert fresh["mlflow_run_id"] != stopped.info.run_id and 800 <= fresh["env_steps"] < 6400
     # The fresh run keeps its checkpoints where a second call of the target looks for them.
     checkpoints = (out / "qd-td3-seed1" / "checkpoints").resolve()

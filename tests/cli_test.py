@@ -9,6 +9,7 @@ from conftest import SMOKE, mlflow_client, no_offscreen_gl
 
 from qdray.cli import closing_lines, main, preset_line
 from qdray.config import ES_VARIANTS, PRESETS, load_config
+from qdray.summary import read_summary
 
 
 @pytest.mark.slow  # an embedded Ray
@@ -283,11 +284,15 @@ def test_a_run_starts_with_its_preset_and_ends_with_where_its_results_are(
     client = mlflow_client(workdir)
     exp_id = client.get_run(run_id).info.experiment_id
     url = f"http://127.0.0.1:5000/#/experiments/{exp_id}/runs/{run_id}"
-    assert summary["mlflow_run_url"] == url
+    # The console names the run's page; the summary file, which travels without the store, not.
     assert f"qdray: MLflow run: {url} (`make mlflow-ui` serves it)" in out
-    # The coverage map is the run's artifact, a file in the folder's store.
-    assert Path(summary["coverage_map"]).is_file()
-    assert f"qdray: coverage map: {summary['coverage_map']}" in out
+    assert "mlflow_run_url" not in summary
+    # The coverage map is the run's artifact, a file in the folder's store: the file names it
+    # from its own folder, the console and read_summary as this machine's path.
+    assert summary["coverage_map"].startswith("mlruns/")
+    where = read_summary(workdir / "s.json")["coverage_map"]
+    assert Path(where).is_absolute() and Path(where).is_file()
+    assert f"qdray: coverage map: {where}" in out
     assert any(line.startswith("qdray: best return ") for line in out)
     # --quiet: the summary line only.
     assert main([*args, "--quiet"]) == 0

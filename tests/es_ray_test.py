@@ -14,6 +14,7 @@ from conftest import BIN, ROOT, mlflow_client, scrubbed_environ
 
 from qdray.config import load_config
 from qdray.es.algorithms import ESRun, train_es
+from qdray.summary import read_summary
 
 pytestmark = [pytest.mark.slow, pytest.mark.time_limit(600)]
 
@@ -124,7 +125,8 @@ def test_an_es_run_from_the_command_line_records_like_qd_td3(workdir_with_store,
     artifacts = {a.path for a in client.list_artifacts(s["mlflow_run_id"])}
     assert {"archive.csv", "coverage.png"} <= artifacts
     resumed = subprocess.run(
-        [str(BIN / "qdray"), "resume", str(os.path.dirname(s["checkpoint"])), "--quiet"],
+        [str(BIN / "qdray"), "resume", os.path.dirname(read_summary(summary)["checkpoint"])]
+        + ["--quiet"],
         cwd=workdir_with_store,
         env=scrubbed_environ(),
         capture_output=True,

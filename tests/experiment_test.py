@@ -1,13 +1,19 @@
-"""Running an experiment from Python, as the README shows it, and resuming by run id."""
+"""Running an experiment from Python, as the README shows it, and resuming by run id; the
+summary file it writes names the run's files from its own folder."""
 
 import io
+import json
+import shutil
+from pathlib import Path
 
 import pytest
 from conftest import SMOKE, mlflow_client
 
+from qdray.analysis import archive_table, load_summaries
 from qdray.config import ConfigError, load_config
 from qdray.experiment import Progress, RunOptions, load_resume, run_experiment
 from qdray.loop import IterationReport
+from qdray.summary import read_summary
 from qdray.tracking import TrackingError
 
 
@@ -102,3 +108,42 @@ def test_stop_at_goal_is_a_setting_that_a_resume_keeps(workdir_with_store, monke
 
     runs = qa.with_budget_labels(qa.load_runs(cfg.tracking.experiment))
     assert runs["setting"].str.endswith("stopped at the goal").all()
+
+
+def test_the_summary_file_names_the_runs_files_from_its_own_folder(
+    workdir, tmp_path_factory, monkeypatch
+):
+    # As the Makefile runs: the summary, --out and the checkpoints given relative to the folder
+    # the run starts in, the run's folder beside its summary.
+    cfg = load_config(
+        SMOKE,
+        ["runtime.backend=local", "qdrl.max_env_steps=800", "tracking.enabled=false"]
+        + ["checkpoint.dir=results/run/checkpoints"],
+    )
+    file = Path("results/run.json")
+    options = RunOptions(quiet=True, summary_path=file, output_dir=Path("results/run"))
+    summary = run_experiment(cfg, options)
+    # In process: this machine's paths.
+    assert Path(summary["checkpoint"]).is_absolute() and Path(summary["checkpoint"]).is_file()
+    assert summary["coverage_map"] == str(workdir / "results" / "run" / "coverage.png")
+
+    written = json.loads(file.read_text())
+    assert written["coverage_map"] == "run/coverage.png"
+    saved = Path(written["checkpoint"])
+    assert not saved.is_absolute() and saved.parts[:2] == ("run", "checkpoints")
+    assert saved.name == "checkpoint.pt"
+    assert "mlflow_run_url" not in written and "mlflow_run_id" in written
+
+    # Read from another working folder, and after the results moved: the paths follow the file.
+    elsewhere = tmp_path_factory.mktemp("elsewhere")
+    monkeypatch.chdir(elsewhere)
+    read = read_summary(workdir / file)
+    assert read["checkpoint"] == summary["checkpoint"]
+    assert read["coverage_map"] == summary["coverage_map"]
+    moved = Path(shutil.move(workdir / "results", elsewhere / "moved"))
+    read = read_summary(moved / "run.json")
+    assert Path(read["checkpoint"]).is_file()
+    assert read["coverage_map"] == str(moved / "run" / "coverage.png")
+    runs = load_summaries(moved)  # the analysis: the run's archive beside its coverage map
+    assert runs.loc[0, "out_dir"] == str(moved / "run")
+    assert len(archive_table(runs.iloc[0])) == summary["archive_size"]

@@ -23,6 +23,7 @@ CORE = (
     "rollout",
     "selection",
     "step",
+    "summary",  # a summary file's paths: json and pathlib alone
     "td3",
 )
 ABOVE_CORE = (

@@ -261,7 +261,8 @@ def load_summaries(paths: str | Path | Sequence[str | Path]) -> pd.DataFrame:
     were). A row has no store (``tracking_uri`` is None), so no metric history (curves leave it
     out) unless :func:`with_store` attaches the store that holds its run; its artifacts
     (:func:`run_artifact`, ``archive.csv``) are the files of its ``out_dir``, the folder of its
-    ``coverage_map`` (the run's ``--out``), where that is on this machine. ``experiment`` is the
+    ``coverage_map`` (the run's ``--out``; a relative path is from the summary's folder,
+    :func:`qdray.summary.read_summary`), where that is on this machine. ``experiment`` is the
     folder's name; ``start_time`` the file's modification time, which orders the runs
     :func:`latest_per_seed` keeps.
 
@@ -269,6 +270,8 @@ def load_summaries(paths: str | Path | Sequence[str | Path]) -> pd.DataFrame:
         AnalysisError: a path that does not exist, or no summary in any of them.
     """
     import json
+
+    from qdray.summary import from_file
 
     given = _path_list(paths)
     files = []
@@ -287,6 +290,7 @@ def load_summaries(paths: str | Path | Sequence[str | Path]) -> pd.DataFrame:
             raise AnalysisError(f"load_summaries: {f} is not a summary ({err})") from err
         if not isinstance(summary, dict) or "variant" not in summary or "seed" not in summary:
             continue
+        summary = from_file(summary, f.parent)  # its paths from its folder
         settings = summary.get("settings") or {}
         coverage_map = summary.get("coverage_map")
         row = {
