@@ -31,7 +31,9 @@ The measures (docs/results.md, "The ant walks"):
     .venv/bin/python analysis/ant_probes.py --table-only         # the table from committed data
 
 The export reads the MLflow store of the runs (MLFLOW_TRACKING_URI, else ./mlflow.db); a run
-already exported at its summary's env steps is not read again.
+already exported at its summary's env steps is not read again. A summary an older qdray wrote
+(this machine's paths, the run's page in the MLflow UI) is first rewritten as qdray writes one
+now, its paths from its own folder (:func:`normalise`).
 """
 
 from __future__ import annotations
@@ -43,6 +45,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from qdray.summary import from_file, is_older, read_summary, write_summary
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBES = ROOT / "results" / "ant_maze" / "probes"
@@ -73,7 +77,8 @@ def export(summary_path: Path, tracking_uri: str | None = None) -> bool:
 
     curves_path = summary_path.with_suffix(".curves.csv")
     probe_path = summary_path.with_suffix(".probe.json")
-    summary = json.loads(summary_path.read_text())
+    normalise(summary_path)
+    summary = read_summary(summary_path)  # its checkpoint as this machine's path
     if curves_path.exists() and probe_path.exists():
         exported = json.loads(probe_path.read_text())["checkpoint_env_steps"]
         if exported == summary["env_steps"]:  # else the run went on since
@@ -93,16 +98,21 @@ def export(summary_path: Path, tracking_uri: str | None = None) -> bool:
     curves.index.name = "env_steps"
     curves.to_csv(curves_path)
     probe_path.write_text(json.dumps(slope_of(summary), indent=2) + "\n")
-    # The committed summary names its checkpoint from the repository's root, not this machine's.
-    summary["checkpoint"] = str(_from_root(summary["checkpoint"]))
-    summary_path.write_text(json.dumps(summary, indent=2) + "\n")
     return True
 
 
-def _from_root(path: str) -> Path:
-    """``path`` relative to the repository's root where it lies under it."""
-    absolute = (ROOT / path).resolve()
-    return absolute.relative_to(ROOT) if absolute.is_relative_to(ROOT) else absolute
+def normalise(summary_path: Path) -> bool:
+    """Rewrites a probe's summary that an older qdray wrote as qdray writes one now
+    (:mod:`qdray.summary`): its paths from its own folder, not this machine's root (the older
+    summaries' checkpoint) or the repository's (their coverage map, under the Makefile's relative
+    ``--out``; and the checkpoint of those this script rewrote before), without the run's page
+    in an MLflow store that is not committed. Returns whether it rewrote the file."""
+    summary = json.loads(summary_path.read_text())
+    if not is_older(summary):
+        return False
+    # An older summary's relative paths are from the root, where the Makefile runs the probes.
+    write_summary(from_file(summary, summary_path.parent, older_from=ROOT), summary_path)
+    return True
 
 
 def slope_of(summary: dict) -> dict:
@@ -111,7 +121,7 @@ def slope_of(summary: dict) -> dict:
     bound, its final distance)."""
     from qdray.policies import SLOPE_STATES, report
 
-    rep = report(ROOT / summary["checkpoint"])  # a relative path is from the root
+    rep = report(summary["checkpoint"])  # read_summary's: this machine's path
     members = [e for e in rep["episodes"] if e["who"].startswith("generation member")]
     return {
         "slope_agreement": rep["slope_agreement"],
@@ -253,6 +263,8 @@ def main() -> None:
     args = parser.parse_args()
     if not args.table_only:
         for path in sorted(args.dir.glob("*.json")):
+            if NAME.match(path.stem) and normalise(path):
+                print(f"normalised {path.stem}: its paths from its folder")
             if NAME.match(path.stem) and export(path):
                 print(f"exported {path.stem}")
     text = table(args.dir)

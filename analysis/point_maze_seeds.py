@@ -16,7 +16,6 @@ Usage: python analysis/point_maze_seeds.py outputs/point_maze > results.md
 
 from __future__ import annotations
 
-import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,6 +24,7 @@ import numpy as np
 
 from qdray.config import VARIANTS
 from qdray.paper import PAPER_TABLE1
+from qdray.summary import read_summary  # a summary names its files from its folder
 
 
 def paper(variant: str) -> str:
@@ -36,7 +36,7 @@ def paper(variant: str) -> str:
 def load(directory: Path) -> dict[str, list[dict]]:
     runs: dict[str, list[dict]] = {}
     for path in sorted(directory.glob("*.json")):
-        summary = json.loads(path.read_text())
+        summary = read_summary(path)
         runs.setdefault(summary["variant"], []).append(summary)
     return runs
 
@@ -102,7 +102,7 @@ def regions(directory: Path) -> str:
         "|---|---|---|" + "---|" * len(names),
     ]
     for path in sorted(directory.glob("*.json")):
-        summary = json.loads(path.read_text())
+        summary = read_summary(path)
         archive = pd.read_csv(path.with_suffix("") / "archive.csv")
         sources = [("archive", archive[["outcome_0", "outcome_1"]].to_numpy())]
         checkpoint = summary.get("checkpoint")
@@ -196,7 +196,7 @@ def critic_fit(directory: Path, samples: int = 20_000) -> str:
         "|---|---|---|---|---|---|---|",
     ]
     for path in sorted(directory.glob("*.json")):
-        summary = json.loads(path.read_text())
+        summary = read_summary(path)
         checkpoint = summary.get("checkpoint")
         if summary.get("variant") != "qd-td3" or not checkpoint or not Path(checkpoint).is_file():
             continue
@@ -248,7 +248,7 @@ def curves(directories: Sequence[Path], keys=CURVE_KEYS, tracking_uri: str | Non
     uri = tracking_uri or default_tracking_uri()
     frames = []
     for path in [p for d in directories for p in sorted(Path(d).glob("*.json"))]:
-        summary = json.loads(path.read_text())
+        summary = read_summary(path)
         run_id = summary.get("mlflow_run_id")
         if not run_id:
             raise SystemExit(f"{path}: the summary names no MLflow run")

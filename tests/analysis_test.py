@@ -967,3 +967,64 @@ def test_the_ant_probe_table_reads_each_runs_committed_files(tmp_path):
     assert cells[4] == "15% (10%, 20%)"  # played without noise
     assert cells[5] == "30.0 (30.0, 30.0)" and cells[8] == "0.20 (0.10, 0.30)"
     assert cells[9] == "-26.0 (-25.0, -27.0)" and cells[10] == "1/2: 0.18e6, never"
+
+
+def test_the_ant_probes_rewrite_an_older_summary_from_its_folder(tmp_path, monkeypatch):
+    import qdray.analysis.runs
+    import qdray.policies
+
+    script = _script("ant_probes")
+    monkeypatch.setattr(script, "ROOT", tmp_path)  # the repository's root, the Makefile's cwd
+    probes = tmp_path / "results" / "ant_maze" / "probes"
+    probes.mkdir(parents=True)
+    saved = probes / "shape-q-td3-seed0" / "checkpoints" / "abc" / "checkpoint.pt"
+    base = {"env_steps": 1_000, "mlflow_run_id": "abc", "best_score": -25.0}
+    older = {
+        # As an older qdray wrote it: its checkpoint absolute, its coverage map from the root
+        # (the Makefile's --out), the run's page; and as this script rewrote one before.
+        "shape-q-td3-seed0": {
+            **base,
+            "mlflow_run_url": "http://127.0.0.1:5000/#/experiments/1/runs/abc",
+            "coverage_map": "results/ant_maze/probes/shape-q-td3-seed0/coverage.png",
+            "checkpoint": str(saved),
+        },
+        "shape-q-td3-seed1": {
+            **base,
+            "mlflow_run_url": None,
+            "checkpoint": "results/ant_maze/probes/shape-q-td3-seed1/checkpoints/abc/checkpoint.pt",
+        },
+    }
+    for name, summary in older.items():
+        (probes / f"{name}.json").write_text(json.dumps(summary))
+    now = {**base, "checkpoint": "shape-q-td3-seed2/checkpoints/abc/checkpoint.pt"}
+    (probes / "shape-q-td3-seed2.json").write_text(json.dumps(now))
+
+    monkeypatch.chdir(tmp_path.parent)  # not the root: the root is the script's
+    assert script.normalise(probes / "shape-q-td3-seed0.json")
+    assert json.loads((probes / "shape-q-td3-seed0.json").read_text()) == {
+        **base,
+        "coverage_map": "shape-q-td3-seed0/coverage.png",
+        "checkpoint": "shape-q-td3-seed0/checkpoints/abc/checkpoint.pt",
+    }
+    assert script.normalise(probes / "shape-q-td3-seed1.json")
+    rewritten = json.loads((probes / "shape-q-td3-seed1.json").read_text())
+    assert rewritten["checkpoint"] == "shape-q-td3-seed1/checkpoints/abc/checkpoint.pt"
+    assert "mlflow_run_url" not in rewritten
+    # Written as qdray writes summaries now: left as it is.
+    assert not script.normalise(probes / "shape-q-td3-seed0.json")
+    assert not script.normalise(probes / "shape-q-td3-seed2.json")
+    assert json.loads((probes / "shape-q-td3-seed2.json").read_text()) == now
+
+    # The export reads the checkpoint the summary names, from its folder.
+    read = []
+
+    def report(path):
+        read.append(Path(path))
+        return {"slope_agreement": [0.1], "episodes": [], "env_steps": 1_000, "gradient_steps": 9}
+
+    history = pd.DataFrame({"step": [500, 1_000], "value": [-30.0, -25.0]})
+    monkeypatch.setattr(qdray.policies, "report", report)
+    monkeypatch.setattr(qdray.analysis.runs, "metric_history", lambda run, key: history)
+    assert script.export(probes / "shape-q-td3-seed0.json", tracking_uri="sqlite:///x.db")
+    assert read == [saved]
+    assert json.loads((probes / "shape-q-td3-seed0.probe.json").read_text())["slope_agreement"]
