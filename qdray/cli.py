@@ -27,7 +27,7 @@ from qdray.envs import ANT_MAZE_ID, ENVS, POINT_MAZE_ID
 from qdray.experiment import RunOptions, format_duration, load_resume, run_experiment
 from qdray.loop import PartDied, score_mark_key
 from qdray.paper import LABELS, PAPER_TABLE1, PAPER_TABLE2
-from qdray.tracking import TrackingError, tracking_uri
+from qdray.tracking import TrackingError, runs_table_url, tracking_uri
 
 #: What each preset is, in the line a run starts with.
 PRESET_WORDS = {
@@ -62,7 +62,8 @@ def preset_line(cfg: ExperimentConfig) -> str:
 def closing_lines(summary: dict[str, Any], cfg: ExperimentConfig) -> list[str]:
     """The lines a run ends with: whether and when a policy reached the goal (ANT-MAZE, whose
     episodes never end at the goal: Table 2's score threshold), the best return or score against
-    the paper's, where the coverage map is, the MLflow run's page."""
+    the paper's, where the coverage map is, the MLflow run's page and its experiment's runs
+    table (the page the MLflow 3 UI, in its GenAI view, does not open an experiment on)."""
     lines = []
     env = ENVS[cfg.env.id]
     label = LABELS.get(cfg.qdrl.variant, cfg.qdrl.variant)
@@ -128,6 +129,7 @@ def closing_lines(summary: dict[str, Any], cfg: ExperimentConfig) -> list[str]:
         elif uri.startswith("sqlite:///"):
             serves = f" (`mlflow ui --backend-store-uri {uri}` serves it)"
         lines.append(f"qdray: MLflow run: {url}{serves}")
+        lines.append(f"qdray: MLflow runs table: {runs_table_url(url)}")
     elif summary.get("mlflow_run_id"):
         lines.append(f"qdray: MLflow run {summary['mlflow_run_id']} in {tracking_uri()}")
     return lines

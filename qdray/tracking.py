@@ -33,10 +33,20 @@ COMMIT_TAG = "git_commit"
 SWEEP_TAG = "sweep_id"
 ROLE_TAG = "qdray.role"
 MEMBER_TAG = "qdray.member"
-#: An experiment tag of the MLflow 3 UI: with this value it opens the experiment on its runs
-#: table (its default for a new experiment is the GenAI view).
+#: MLflow's kind of an experiment, set on every experiment qdray makes or reuses: a classic
+#: ("machine learning") one, not a GenAI one. The 3.18 UI does not go by it when it opens an
+#: experiment (its GenAI / Model training switch decides, see :data:`ML_VIEW`); its code reads
+#: this tag only where that switch is turned off, which 3.18's build never is. It keeps the kind
+#: on record for a UI that reads it.
 EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
 EXPERIMENT_KIND = "custom_model_development"
+#: The query that opens a page of the MLflow 3.18 UI in its "Model training" view. Without it the
+#: UI takes the view the browser last chose with the switch at the top left (kept in the
+#: browser's localStorage), at first "GenAI", whatever the experiment's tags say: an experiment
+#: opened from the list in the GenAI view lands on its GenAI overview, not on its runs table. The
+#: experiments list keeps the query in its own address but not in its links, so a link to the
+#: list does not help; a link to the runs table does.
+ML_VIEW = "workflowType=machine_learning"
 
 
 class TrackingError(RuntimeError):
@@ -125,6 +135,14 @@ def experiment_id(client, uri: str, name: str) -> str:
             if exp is None:
                 raise
             return exp.experiment_id
+
+
+def runs_table_url(run_url: str) -> str:
+    """The runs table, in the UI's Model training view (:data:`ML_VIEW`), of the experiment of the
+    run whose page is ``run_url`` (:meth:`Tracker.run_url`). The table is the page's parent: the
+    command line has only the run's page (the summary's ``mlflow_run_url``) to go by."""
+    page = run_url.split("?", 1)[0].rstrip("/")
+    return f"{page.rsplit('/', 1)[0]}?{ML_VIEW}"
 
 
 def provenance_tags() -> dict[str, str]:
@@ -227,6 +245,11 @@ class Tracker:
         if self.uri.startswith("sqlite:///"):
             return f"http://127.0.0.1:5000/{page}"
         return None
+
+    def runs_table_url(self) -> str | None:
+        """The runs table of the run's experiment in the UI (:func:`runs_table_url`)."""
+        url = self.run_url()
+        return runs_table_url(url) if url else None
 
     def artifact_location(self, name: str) -> str:
         """Where the run's artifact ``name`` is kept: a path on this machine for a local artifact
