@@ -519,13 +519,45 @@ PRESETS["qdray-ant"] = {
     ),
 }
 
+# qdray-ant with the two knobs that make TD3 learn to walk on the ant (docs/results.md, "The ant
+# walks"): chosen on the tuning seeds 0-2 by the probes of 1,020,000 env steps (100,800 gradient
+# steps), Q-TD3 under each; a preset of qdray's own, beside qdray-ant, which stays the paper's
+# algorithm sized for one machine.
+PRESETS["qdray-ant-walk"] = {
+    **PRESETS["qdray-ant"],
+    "td3.reward_shaping": (
+        "potential",
+        "the quality critic learns the progress toward the goal, r + gamma Phi(s') - Phi(s) with "
+        "Phi = -distance / (1 - gamma), not minus the distance itself: the same greedy policy "
+        "(Ng et al. 1999), but the critic no longer fits a -6,000 offset whose error slope "
+        "pins every torque at its bound; the archive and every reported number keep the "
+        "paper's reward. Q-TD3 at 1,020,000 env steps: with the noise below, best -25.7, -25.7, "
+        "-25.8 on tuning seeds 0-2 (the trap by wall C); alone, -26.0 on seeds 0 and 1; "
+        "qdray-ant without it, -57.7 on seed 0 with its torques pinned",
+    ),
+    "rollout.noise_exponent": (
+        1.0,
+        "pink exploration noise (Eberhard et al. 2023): the ant's joints filter white noise "
+        "away, so the critic never sees a moving ant; with the shaping, Q-TD3 passes -30 at "
+        "1.8e5, 4.2e5 and 2.9e5 env steps on tuning seeds 0-2, against 5.2e5 and 5.9e5 on "
+        "seeds 0 and 1 with the shaping alone; alone, without the shaping, it does not unpin "
+        "Q-TD3 (seed 0: -55.1)",
+    ),
+    "rollout.action_noise": (
+        0.5,
+        "the pink noise's std: at TD3's 0.1 coloured noise moves the untrained ant 0.2-0.3 in "
+        "an episode, at 0.5 about 1 (results/ant_maze/probes/noise.md)",
+    ),
+}
+
 
 @dataclass
 class ExperimentConfig:
     preset: str = _help(
         "'paper' (the defaults: everything as the paper defines it), 'qdray' (qdray's own "
         "choices where the paper is silent), 'qdray-fast' (qdray's with half the gradient "
-        "steps) or 'qdray-ant' (ANT-MAZE sized for one machine); `qdray presets` lists them; "
+        "steps), 'qdray-ant' (ANT-MAZE sized for one machine) or 'qdray-ant-walk' (qdray-ant "
+        "with the shaped quality reward and pink noise); `qdray presets` lists them; "
         "the file's own keys and --set win over it",
         default="paper",
     )

@@ -125,8 +125,27 @@ def test_point_maze_files_leave_every_preset_key_to_the_preset():
     for variant in VARIANTS:
         own = flatten(tomllib.loads((EXPERIMENTS / f"{variant}.toml").read_text()))
         # qdray-ant is ANT-MAZE's, whose sizes POINT-MAZE's files set themselves.
-        point = {k for name, keys in PRESETS.items() if name != "qdray-ant" for k in keys}
+        point = {
+            k for name, keys in PRESETS.items() if not name.startswith("qdray-ant") for k in keys
+        }
         assert not own.keys() & point, variant
+
+
+def test_qdray_ant_walk_is_qdray_ant_with_the_shaped_reward_and_pink_noise():
+    walk, ant = PRESETS["qdray-ant-walk"], PRESETS["qdray-ant"]
+    assert {k: v for k, v in walk.items() if k in ant} == ant
+    assert {k: value for k, (value, _) in walk.items() if k not in ant} == {
+        "td3.reward_shaping": "potential",
+        "rollout.noise_exponent": 1.0,
+        "rollout.action_noise": 0.5,
+    }
+    cfg = load_config(ANT / "qdray-ant-qd-td3.toml", ["preset=qdray-ant-walk"])
+    assert (cfg.td3.reward_shaping, cfg.rollout.noise_exponent, cfg.qdrl.n_actors) == (
+        "potential",
+        1.0,
+        4,
+    )
+    assert cfg.rollout.noise_correlation == 0.0  # coloured noise refuses a correlation
 
 
 def test_qdray_fast_is_the_qdray_preset_with_half_the_gradient_steps():
