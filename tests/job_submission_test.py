@@ -127,12 +127,14 @@ def test_make_submit_runs_on_a_cluster_without_qdray_and_logs_to_its_server(head
         "SUBMIT_ARGS=--max-env-steps 2400 --quiet",
     ]
     # A head just started may not have its job agent up yet ("No available agent to submit
-    # job"); nothing was submitted then, so asking again is safe.
-    for _ in range(12):
+    # job"); nothing was submitted then, so asking again is safe. The test goes on when the
+    # agent takes the job, however long it takes to come up; the deadline is a guard only.
+    deadline = time.monotonic() + 600
+    while True:
         out = subprocess.run(
             make, capture_output=True, text=True, env=scrubbed_environ(), timeout=900, cwd=ROOT
         )
-        if "No available agent" not in out.stderr + out.stdout:
+        if "No available agent" not in out.stderr + out.stdout or time.monotonic() > deadline:
             break
         time.sleep(5)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
