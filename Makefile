@@ -16,7 +16,7 @@ SEED ?= 0
 PRESET ?= qdray-fast
 
 .PHONY: help install run smoke test test-fast lint format bench point-maze-seeds point-maze-es ant-maze-seeds ant-maze-probe \
-  ant-maze-floor ray-start ray-stop submit \
+  ant-maze-floor check-docs results-table ray-start ray-stop submit \
   submit-sweep reproduce-point-maze reproduce-point-maze-quick reproduce-ant-maze \
   reproduce-ant-maze-quick tables mlflow-ui mlflow-server gpu-check gpu-wheels clean
 
@@ -231,12 +231,12 @@ MLFLOW_WORKERS ?= 1
 MLFLOW_HOST ?= 127.0.0.1
 MLFLOW_STORE = --backend-store-uri sqlite:///$(CURDIR)/mlflow.db --artifacts-destination $(CURDIR)/mlruns
 mlflow-ui: install  ## the MLflow UI on this folder's store (mlflow.db, mlruns/) at 127.0.0.1:MLFLOW_PORT
-	@echo "qdray's runs: http://127.0.0.1:$(MLFLOW_PORT)/#/experiments?workflowType=machine_learning"
+	@echo "qdray's runs: http://127.0.0.1:$(MLFLOW_PORT) (press \"Model training\" at the top left once, or follow the runs-table link a run ends with)"
 	$(BIN)/mlflow ui $(MLFLOW_STORE) --default-artifact-root $(CURDIR)/mlruns \
 	  --host 127.0.0.1 --port $(MLFLOW_PORT) --workers $(MLFLOW_WORKERS)
 
 mlflow-server: install  ## a tracking server for a cluster's runs (this folder's store; MLFLOW_HOST=127.0.0.1: on a head, its jobs reach it; 0.0.0.0 only on a network you trust)
-	@echo "runs log to http://$(MLFLOW_HOST):$(MLFLOW_PORT) (TRACKING_URI for make submit); the UI: http://$(MLFLOW_HOST):$(MLFLOW_PORT)/#/experiments?workflowType=machine_learning"
+	@echo "runs log to http://$(MLFLOW_HOST):$(MLFLOW_PORT) (TRACKING_URI for make submit); the UI: http://$(MLFLOW_HOST):$(MLFLOW_PORT) (press \"Model training\" at the top left once, or follow the runs-table link a run ends with)"
 	$(BIN)/mlflow server $(MLFLOW_STORE) --serve-artifacts \
 	  --host $(MLFLOW_HOST) --port $(MLFLOW_PORT) --workers $(MLFLOW_WORKERS)
 
@@ -349,6 +349,14 @@ point-maze-es: install  ## Table 2 on POINT-MAZE: QD-TD3 (preset qdray) against 
 	  OUT=$(ES_OUT) RUN_ARGS="$(if $(ES_PAIRS),--set es.pairs=$(ES_PAIRS)) \
 	  --set es.batch_pairs=$(ES_BATCH_PAIRS) $(ES_RUN_ARGS) $(RUN_ARGS)"
 	$(ANALYSIS) table2_point_maze --experiment qdray-point-maze-es --out $(ES_OUT)/analysis
+
+# The results table of README.md and docs/results.md, from the summaries committed under results/
+# (analysis/results_table.py): results-table writes it, check-docs fails where a doc differs.
+results-table: install  ## rewrite the results table in README.md and docs/results.md from results/
+	$(BIN)/python analysis/results_table.py --write
+
+check-docs: install  ## fail where the docs' results table differs from the committed summaries
+	$(BIN)/python analysis/results_table.py --check
 
 # The floor that "learned" is measured against: the qdray-ant preset's QD-TD3 with no gradient
 # step (untrained policies, the archive's selection alone) for FLOOR_STEPS env steps (20
