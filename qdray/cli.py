@@ -25,8 +25,8 @@ from qdray.config import (
 )
 from qdray.envs import ANT_MAZE_ID, ENVS, POINT_MAZE_ID
 from qdray.experiment import RunOptions, format_duration, load_resume, run_experiment
-from qdray.loop import PartDied, score_mark_key
 from qdray.paper import LABELS, PAPER_TABLE1, PAPER_TABLE2
+from qdray.report import PartDied, score_mark_key
 from qdray.tracking import TrackingError, runs_table_url, tracking_uri
 
 #: What each preset is, in the line a run starts with.

@@ -246,7 +246,8 @@ def _train_and_record(
     """Trains, with progress lines, MLflow metrics, checkpoints, outputs and the summary."""
     from qdray.checkpoint import save_checkpoint
     from qdray.config import to_toml
-    from qdray.loop import QDRL, PartDied, coverage, train
+    from qdray.loop import QDRL, train
+    from qdray.report import PartDied, coverage
 
     run_id = tracker.run_id if tracker else None
     t0 = time.perf_counter()

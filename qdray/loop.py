@@ -24,6 +24,7 @@ from qdray.config import ConfigError, ExperimentConfig, QDRLConfig
 from qdray.envs import ENVS, make_vec
 from qdray.memory import keep_freed_memory
 from qdray.replay import ReplayBuffer
+from qdray.report import IterationReport, ScoreMarks, coverage, score_mark_key
 from qdray.rollout import Episodes, RandomActions, rollout
 from qdray.selection import deal_roles, nondominated_fronts, select_generation, selection_scores
 from qdray.td3 import (
@@ -43,16 +44,6 @@ class Generation:
     params: np.ndarray
     roles: np.ndarray  # (n,) QUALITY or DIVERSITY
     parents: np.ndarray  # (n,) archive ids of the members they were selected from; -1: none
-
-
-@dataclass
-class IterationReport:
-    """What one iteration did, for progress, MLflow and tests."""
-
-    iteration: int
-    env_steps: int
-    gradient_steps: int
-    metrics: dict[str, float] = field(default_factory=dict)
 
 
 def _policy_metrics(stats: EpisodeStats) -> dict[str, float]:
@@ -530,33 +521,11 @@ class ArchiveKeeper:
         return out
 
 
-def score_mark_key(mark: float) -> str:
-    """The summary key of the first env step at which the best score reached ``mark``:
-    ``steps_to_score_-30`` for -30."""
-    return f"steps_to_score_{mark:g}"
-
-
-def coverage(outcomes: np.ndarray, bounds, bins: int = 10) -> float:
-    """Share of the cells of a ``bins × bins`` grid over the outcome space (first two dimensions)
-    that hold an outcome."""
-    if len(outcomes) == 0:
-        return 0.0
-    (x0, x1), (y0, y1) = bounds[:2]
-    ix = np.clip(((outcomes[:, 0] - x0) / (x1 - x0) * bins).astype(int), 0, bins - 1)
-    iy = np.clip(((outcomes[:, 1] - y0) / (y1 - y0) * bins).astype(int), 0, bins - 1)
-    return len(np.unique(ix * bins + iy)) / bins**2
-
-
 def slice_bounds(n_actors: int, n_evaluators: int) -> np.ndarray:
     """Evaluator ``w`` plays actors ``bounds[w]:bounds[w + 1]``."""
     if not 1 <= n_evaluators <= n_actors:
         raise ValueError(f"{n_evaluators} evaluators for {n_actors} actors: need 1..{n_actors}")
     return np.linspace(0, n_actors, n_evaluators + 1).astype(int)
-
-
-class PartDied(RuntimeError):
-    """A part of the run died for good (a policy worker past its restarts, the parameter server
-    or the archive actor on Ray); the message is one line that names it."""
 
 
 class Parts(Protocol):
@@ -670,29 +639,6 @@ class LocalParts:
 
     def get(self, value):
         return value
-
-
-class ScoreMarks:
-    """The paper's score of a run's episodes and the env steps at which it first reached the
-    env's score marks: what QD-TD3's driver (:class:`QDRL`) and the ES family's
-    (``qdray.es.algorithms.ESRun``) share. Needs ``env_info`` and ``score_reached_at``."""
-
-    def scores(self, final_outcomes: np.ndarray) -> np.ndarray | None:
-        """The paper's score of each episode: minus the distance from its final outcome to the
-        goal (Table 2 reports the population's best). None for an environment without a goal."""
-        return self.env_info.scores(final_outcomes)
-
-    def _score_marks(self) -> tuple[float, ...]:
-        """The env's score marks, and its score threshold where that is not one of them."""
-        marks, threshold = self.env_info.score_marks, self.env_info.score_threshold
-        return marks if threshold is None or threshold in marks else (*marks, threshold)
-
-    @property
-    def threshold_reached_at(self) -> int | None:
-        """The env step at which the best score first reached the env's score threshold (Table
-        2's "steps to -10"); None before, and for an env without one."""
-        threshold = self.env_info.score_threshold
-        return None if threshold is None else self.score_reached_at.get(score_mark_key(threshold))
 
 
 class QDRL(ScoreMarks):

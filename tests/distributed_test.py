@@ -195,7 +195,7 @@ def test_a_policy_worker_killed_in_the_middle_of_its_phase_changes_no_result(
 
 
 def test_a_worker_past_its_restarts_ends_the_run_naming_it():
-    from qdray.loop import PartDied
+    from qdray.report import PartDied
 
     cfg = load_config(
         SMOKE, ["qdrl.max_env_steps=4000", "runtime.workers=2", "runtime.max_worker_restarts=0"]

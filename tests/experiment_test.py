@@ -12,7 +12,7 @@ from conftest import SMOKE, mlflow_client
 from qdray.analysis import archive_table, load_summaries
 from qdray.config import ConfigError, load_config
 from qdray.experiment import Progress, RunOptions, load_resume, run_experiment
-from qdray.loop import IterationReport
+from qdray.report import IterationReport
 from qdray.summary import read_summary
 from qdray.tracking import TrackingError
 

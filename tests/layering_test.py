@@ -1,7 +1,7 @@
 """qdray's modules depend on each other one way: the core (environments, TD3, replay buffer,
-archive, selection, rollouts, config) -> loop -> distributed -> experiment -> sweep -> cli, with
-tracking used by experiment and sweep only, and analysis and bench beside them. Imports inside
-functions count too."""
+archive, selection, rollouts, config, the drivers' report) -> loop -> distributed -> experiment ->
+sweep -> cli, with the ES family (es) beside the loop, tracking used by experiment and sweep
+only, and analysis and bench beside them. Imports inside functions count too."""
 
 import ast
 from pathlib import Path
@@ -20,6 +20,7 @@ CORE = (
     "policies",  # plays a checkpoint's actors: core parts only, like render
     "render",
     "replay",
+    "report",  # what both drivers report: below the loop and es, so neither imports the other
     "rollout",
     "selection",
     "step",
@@ -41,9 +42,10 @@ ABOVE_CORE = (
 FORBIDDEN = {
     **{name: ABOVE_CORE for name in CORE},
     "loop": ("es", "distributed", "experiment", "sweep", "cli", "tracking", "analysis", "bench"),
-    # The ES family sits beside the loop (it reuses its report and counters); its Ray workers
-    # are its own (qdray.es.distributed), so it needs none of QD-TD3's actors.
-    "es": ("distributed", "experiment", "sweep", "cli", "tracking", "analysis", "bench"),
+    # The ES family sits beside the loop, its sibling: what both drivers share is in the core
+    # (qdray.report), and its Ray workers are its own (qdray.es.distributed), so it needs
+    # neither QD-TD3's driver and parts nor its actors.
+    "es": ("loop", "distributed", "experiment", "sweep", "cli", "tracking", "analysis", "bench"),
     "distributed": ("es", "experiment", "sweep", "cli", "tracking", "analysis", "bench"),
     "tracking": ("loop", "es", "distributed", "experiment", "sweep", "cli", "analysis", "bench"),
     "experiment": ("sweep", "cli", "analysis", "bench"),

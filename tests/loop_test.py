@@ -15,11 +15,11 @@ from qdray.loop import (
     _unique_rows,
     drawn_rows,
     potential_shaping,
-    score_mark_key,
     shaped_rewards,
     train,
 )
 from qdray.replay import Batch
+from qdray.report import score_mark_key
 from qdray.selection import deal_roles
 from qdray.td3 import DIVERSITY, QUALITY, BatchedActors, PopulationLearner
 

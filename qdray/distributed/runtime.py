@@ -12,7 +12,8 @@ import torch
 
 from qdray.config import ConfigError, ExperimentConfig
 from qdray.distributed.head import ray_address_file
-from qdray.loop import ArchiveKeeper, Evaluator, Learner, PartDied, RunSeeds, slice_bounds
+from qdray.loop import ArchiveKeeper, Evaluator, Learner, RunSeeds, slice_bounds
+from qdray.report import PartDied
 
 
 def _node_id(self) -> str:

@@ -53,7 +53,7 @@ from qdray.es.core import (
     novelty,
 )
 from qdray.es.evaluate import ESEvaluator, Played, chunk_count, pairs_of
-from qdray.loop import IterationReport, ScoreMarks, score_mark_key
+from qdray.report import IterationReport, ScoreMarks, coverage, score_mark_key
 from qdray.td3 import actor_param_dim, init_actor_params
 
 
@@ -401,10 +401,9 @@ class ESRun(ScoreMarks):
         return metrics
 
     def coverage(self) -> float:
-        from qdray.loop import coverage
-
         table = self.archive_table()
         outcomes = np.stack([table["outcome_0"], table["outcome_1"]], axis=1)
+        # qdray.report's coverage (a method's body sees the module's names, not its class's)
         return coverage(outcomes, self.env_info.outcome_bounds)
 
     # --- what a run's record reads ---------------------------------------------------------

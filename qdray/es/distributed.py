@@ -16,7 +16,7 @@ import ray
 
 from qdray.config import ExperimentConfig
 from qdray.es.evaluate import ESEvaluator, Played
-from qdray.loop import PartDied
+from qdray.report import PartDied
 
 
 def _first_to_create(path: str) -> bool:
