@@ -277,6 +277,8 @@ ANT_SEEDS ?= 0 1 2 100 101 102
 ANT_VARIANTS ?= q-td3 qd-td3
 ANT_OUT ?= outputs/ant_maze
 ANT_RUN_ARGS ?=
+# The MLflow experiment the runs log to and the notebook reads (another preset's rows: their own).
+ANT_EXPERIMENT ?= qdray-ant-maze-one-machine
 ant-maze-seeds: install  ## ANT-MAZE Table 2 on one machine: the qdray-ant preset, ANT_VARIANTS x ANT_SEEDS, resumable; then the notebook
 	@mkdir -p $(ANT_OUT)
 	@for s in $(ANT_SEEDS); do for v in $(ANT_VARIANTS); do \
@@ -288,9 +290,10 @@ ant-maze-seeds: install  ## ANT-MAZE Table 2 on one machine: the qdray-ant prese
 	  else \
 	    echo "$$v seed $$s"; \
 	    $(BIN)/qdray run experiments/ant_maze/qdray-ant-$$v.toml --seed $$s --quiet $(ANT_RUN_ARGS) \
+	      --set tracking.experiment=$(ANT_EXPERIMENT) \
 	      --set checkpoint.dir=$$run/checkpoints --summary $$run.json --out $$run || exit 1; \
 	  fi; done; done
-	$(ANALYSIS) table2_ant_maze --experiment qdray-ant-maze-one-machine --out $(ANT_OUT)/analysis
+	$(ANALYSIS) table2_ant_maze --experiment $(ANT_EXPERIMENT) --out $(ANT_OUT)/analysis
 
 # A probe of a learning change on ANT-MAZE (docs/results.md, "The ant walks"): the qdray-ant
 # preset's PROBE_VARIANTS on PROBE_SEEDS (the tuning seeds 0-2) for PROBE_STEPS env steps
