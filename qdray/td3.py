@@ -762,7 +762,7 @@ class PopulationLearner:
             )
             noise = None
             if cfg.target_noise > 0:
-                noise = torch.randn(noise_shape, generator=self._generator, device=self.device)
+                noise = self._target_noise(noise_shape)
             stats.append(
                 self.runner(
                     step.Flags(
@@ -799,6 +799,13 @@ class PopulationLearner:
             for key, values in per_kind.items()
             for s, k in enumerate(self.kinds)
         }
+
+    def _target_noise(self, shape: tuple[int, int, int]) -> Tensor:
+        """One step's standard normal draws for the target smoothing, ``(n, B, a)``, row ``j``
+        for the stacks' row ``j`` (input actor ``_order[j]``), from the learner's generator.
+        The one place the learner draws them, so that a test can put in draws of its own and
+        share them with a reference TD3 written apart (tests/td3_reference_test.py)."""
+        return torch.randn(shape, generator=self._generator, device=self.device)
 
     # --- checkpoints --------------------------------------------------------------------------
 
