@@ -23,22 +23,6 @@ MACHINE = re.compile(
 UI_PAGE = re.compile(r"https?://\S*#/experiments/")
 #: The summary key that held such a page until summaries left it out.
 STORE_KEY = "mlflow_run_url"
-#: Committed probe summaries that still hold the run's page, from before: their folder is the
-#: running probes' (results/ant_maze/probes/), whose files analysis/ant_probes.py writes and
-#: rewrites as qdray writes summaries now (its normalise) on its next run. Their paths are from
-#: the repository's root, none absolute; the path check holds them to it already.
-PENDING = frozenset(
-    f"results/ant_maze/probes/{name}.json"
-    for name in (
-        "baseline-q-td3-seed0",
-        "pink05-q-td3-seed0",
-        "shape-pink05-q-td3-seed0",
-        "shape-pink05-q-td3-seed1",
-        "shape-pink05-q-td3-seed2",
-        "shape-q-td3-seed0",
-        "shape-q-td3-seed1",
-    )
-)
 
 
 def tracked_results() -> list[str]:
@@ -103,14 +87,8 @@ def test_the_committed_results_name_no_path_of_this_machine():
 
 def test_the_committed_results_link_no_mlflow_store():
     found = {f: store_links(f, (ROOT / f).read_text()) for f in tracked_results()}
-    wrong = [link for f, links in found.items() if f not in PENDING for link in links]
+    wrong = [link for links in found.values() for link in links]
     assert not wrong, f"{len(wrong)} links into an MLflow store:\n" + "\n".join(wrong[:40])
-    pending = sorted(f for f in PENDING if found.get(f))
-    if pending:
-        pytest.xfail(
-            f"{len(pending)} probe summaries still hold {STORE_KEY} until "
-            f"analysis/ant_probes.py rewrites them: {', '.join(pending)}"
-        )
 
 
 @pytest.mark.parametrize(
