@@ -330,18 +330,54 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from qdray.bench.cluster import bench_nodes
 
         result = bench_nodes(workers=args.workers, **steps)
-    else:
-        from qdray.bench.cluster import bench_iteration, project_budget
+    elif args.what == "projection":
+        from qdray.bench.cluster import PROJECTION_TOLERANCE, bench_projection
 
+        result = bench_projection(
+            workers=args.workers,
+            iterations=args.iterations,
+            n_actors=args.actors,
+            overrides=args.set,
+            ray_overhead_s=args.ray_overhead_s,
+            tolerance=PROJECTION_TOLERANCE if args.tolerance is None else args.tolerance,
+        )
+        print(json.dumps(result, indent=2))
+        p, m = result["projected"], result["measured"]
+        print(
+            f"bench projection: {result['workers']} workers, an iteration projected "
+            f"{p['iteration_s']:.2f} s (rollouts {p['rollout_s']:.2f} s), measured on Ray "
+            f"{m['iteration_s']:.2f} s (rollouts {m['rollout_s']:.2f} s): ratio "
+            f"{result['ratio']} (rollouts {result['phase_ratios']['rollout_s']}), "
+            + ("within" if result["within_tolerance"] else "NOT within")
+            + f" {result['tolerance']:.0%}",
+            file=sys.stderr,
+        )
+        return 0 if result["within_tolerance"] else 1
+    else:
+        from qdray.bench.cluster import (
+            bench_iteration,
+            largest_slice,
+            project_budget,
+            projection_workers,
+        )
+
+        # The busiest worker's slice for each machine size, timed on one core for the
+        # projections (the rollout phase lasts as long as that worker's episodes).
+        slices = [
+            largest_slice(args.actors, projection_workers(args.actors, c)) for c in args.cores
+        ]
         result = bench_iteration(
             workers=args.workers,
             iterations=args.iterations,
             n_actors=args.actors,
             overrides=args.set,
+            slices=slices,
         )
         gpus = [None] if args.gpu_ms_per_step is None else [None, args.gpu_ms_per_step]
         result["projections"] = [
-            project_budget(result, cores, gpu) for cores in args.cores for gpu in gpus
+            project_budget(result, cores, gpu, ray_overhead_s=args.ray_overhead_s)
+            for cores in args.cores
+            for gpu in gpus
         ]
     print(json.dumps(result, indent=2))
     return 0
@@ -438,12 +474,23 @@ def build_parser() -> argparse.ArgumentParser:
         help="benchmarks: learner (compiled, eager, an earlier commit's and SB3's TD3), threads "
         "(the learner's step on one torch thread against two), ray (overhead), rollout "
         "(ANT-MAZE against raw MuJoCo), workers (rollout scaling), iteration (ANT-MAZE cost "
-        "split and budget projection), nodes (a run on two "
+        "split and budget projection), projection (that projection on this machine against "
+        "a measured Ray iteration), nodes (a run on two "
         "Ray nodes against one), es (the ES family's rollouts on both mazes, Ray's overhead)",
     )
     bench.add_argument(
         "what",
-        choices=["learner", "threads", "ray", "rollout", "workers", "iteration", "nodes", "es"],
+        choices=[
+            "learner",
+            "threads",
+            "ray",
+            "rollout",
+            "workers",
+            "iteration",
+            "projection",
+            "nodes",
+            "es",
+        ],
     )
     bench.add_argument("--steps", type=int, default=200, help="gradient steps measured")
     bench.add_argument("--no-baseline", action="store_true", help="skip Stable-Baselines3")
@@ -494,9 +541,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="timed repeats: of rollout and workers (best reported, default 2)",
     )
     bench.add_argument(
-        "--workers", type=int, default=2, help="policy workers of `iteration` and `nodes`"
+        "--workers",
+        type=int,
+        default=2,
+        help="policy workers of `iteration`, `projection` (its Ray iteration) and `nodes`",
     )
-    bench.add_argument("--iterations", type=int, default=2, help="iterations of `iteration`")
+    bench.add_argument(
+        "--iterations",
+        type=int,
+        default=2,
+        help="iterations of `iteration` and `projection` measured after the initial one",
+    )
     bench.add_argument(
         "--cores",
         type=int,
@@ -511,11 +566,25 @@ def build_parser() -> argparse.ArgumentParser:
         help="a GPU's time per population gradient step, for the projection with a GPU",
     )
     bench.add_argument(
+        "--ray-overhead-s",
+        type=float,
+        default=None,
+        help="`iteration`, `projection`: Ray's cost of an iteration, for a projection from "
+        "iterations run in process (default qdray.bench.cluster.RAY_OVERHEAD_S, measured)",
+    )
+    bench.add_argument(
+        "--tolerance",
+        type=float,
+        default=None,
+        help="`projection`: how far the projected iteration and rollout phase may be from the "
+        "measured ones (default 0.25); the exit status is 1 beyond it",
+    )
+    bench.add_argument(
         "--set",
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="`iteration`: override a config key, e.g. --set td3.batch_mode=shared",
+        help="`iteration`, `projection`: override a config key, e.g. --set td3.batch_mode=shared",
     )
     bench.set_defaults(func=_cmd_bench)
     return parser

@@ -148,8 +148,9 @@ def test_the_projection_comes_from_the_measurements(tmp_path, capsys):
     assert "600,000,000 env steps (10,000 iterations)" in printed
     rows = json.loads((tmp_path / "projection.json").read_text())["rows"]
     assert [r["ms_per_gradient_step"] for r in rows] == [4.0, 2.0, 1.0]
-    # 60,000 steps at 3,000 a core-second over 15 workers, then 300 steps of 4 ms.
-    assert rows[0]["rollout_s"] == pytest.approx(20 / 15, abs=1e-3)
+    # The busiest of 15 workers plays two episodes of 3,000 steps at 3,000 a core-second, then
+    # 300 steps of 4 ms.
+    assert rows[0]["rollout_s"] == pytest.approx(2.0)
     assert rows[0]["update_s"] == pytest.approx(1.2)
     assert rows[2]["update_s"] == pytest.approx(0.3)
 

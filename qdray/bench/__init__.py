@@ -8,8 +8,11 @@
 - :mod:`~qdray.bench.es`: the ES family's rollout throughput on both mazes and Ray's overhead of
   an ES run (``es``);
 - :mod:`~qdray.bench.cluster`: rollout scaling over policy workers (``workers``), an ANT-MAZE
-  iteration's cost split and the projection of the paper's budget (``iteration``), and a run on
-  two Ray nodes against one (``nodes``).
+  iteration's cost split and the projection of the paper's budget (``iteration``), that
+  projection against a measured Ray iteration (``projection``), and a run on two Ray nodes
+  against one (``nodes``);
+- :mod:`~qdray.bench.gpu_check`: ``make gpu-check``, the GPU learner checked and measured in one
+  bounded call.
 
 Each returns a dict of numbers that the CLI prints as JSON; none asserts a time.
 
@@ -30,10 +33,12 @@ _WHERE = {
     "bench_es": "es",
     "bench_iteration": "cluster",
     "bench_nodes": "cluster",
+    "bench_projection": "cluster",
     "bench_learner": "learner",
     "bench_ray": "overhead",
     "bench_rollout": "rollout",
     "bench_threads": "learner",
+    "bench_worker_rollout": "cluster",
     "bench_workers": "cluster",
     "project_budget": "cluster",
 }

@@ -4,7 +4,10 @@
 and with 2 policy workers on the same Ray. ``bench_iteration`` runs a few whole iterations of
 ANT-MAZE QD-TD3 on Ray (or in process, rollouts on one core: a machine without Ray) and splits
 each one into update, rollouts, archive and the rest (transfers and the driver), the split that
-``project_budget`` scales up to the paper's 6e8 env steps. Ray is imported only where it is used.
+``project_budget`` scales up to the paper's 6e8 env steps; ``bench_worker_rollout`` times one
+policy worker's slice of a generation on one core, the rollout speed the projection spreads over
+a machine's workers. ``bench_projection`` checks the projection on this machine against a
+measured Ray iteration. Ray is imported only where it is used.
 """
 
 from __future__ import annotations
@@ -20,6 +23,16 @@ from qdray.paper import PAPER_TABLE2
 #: The paper's budget of a QD-TD3 run on ANT-MAZE: Table 2's sampled steps.
 PAPER_ENV_STEPS = int(next(row[4] for row in PAPER_TABLE2 if row[1] == QD_TD3))
 ANT_CONFIG = "experiments/ant_maze/qd-td3.toml"
+#: What Ray adds to an ANT-MAZE iteration, for a projection from iterations that ran in process
+#: (a GPU machine without Ray): the "transfers and the driver" of a two-worker Ray iteration
+#: (the weights out, 60,000 transitions back as object refs, the driver's calls), the larger of
+#: the two batch modes' on this project's 2-core machine (docs/benchmarks.md: 0.063 and 0.046 s,
+#: 0.034 and 0.031 s in an earlier session). Each worker adds one task and one reply, so it
+#: stays near this on 15 workers. ``qdray bench projection`` measures it again
+#: (``ray.overhead_s``); ``--ray-overhead-s`` puts another figure in.
+RAY_OVERHEAD_S = 0.063
+#: How far the projection of ``bench_projection`` may be from the measured Ray iteration.
+PROJECTION_TOLERANCE = 0.25
 
 
 def _bench_config(overrides: list[str], config: str = ANT_CONFIG):
@@ -108,6 +121,7 @@ def bench_iteration(
     n_actors: int = 20,
     seed: int = 0,
     overrides: Sequence[str] = (),
+    slices: Sequence[int] = (),
 ) -> dict[str, Any]:
     """A few iterations of ANT-MAZE QD-TD3 (Table 3's settings, full episodes), each split into
     the phases the run itself reports (``time/*``).
@@ -128,7 +142,10 @@ def bench_iteration(
         times the evaluators: the CPU time an env step costs); ``backend`` and ``workers`` say
         where they ran. ``overrides`` are ``key=value`` config overrides (e.g.
         ``td3.batch_mode=shared``, or ``env.max_episode_steps=20`` for a toy run), applied after
-        the benchmark's own.
+        the benchmark's own. With ``slices``, ``worker_rollouts`` holds
+        :func:`bench_worker_rollout` of each slice size, timed after the iterations, when nothing
+        else runs: the per-core speed that :func:`project_budget` spreads over the workers of
+        a machine whose split gives its busiest worker that many actors.
     """
     import sys
 
@@ -175,6 +192,7 @@ def bench_iteration(
         finally:
             if connected:
                 ray.shutdown()
+    worker_rollouts = [bench_worker_rollout(cfg, m, seed) for m in sorted(set(slices))]
     measured = reports[1:]
     # The learner's compile time (cumulative, paid at its first update) is no iteration's cost.
     compiled = [r.metrics.get("time/compile_s", 0.0) for r in reports]
@@ -205,6 +223,132 @@ def bench_iteration(
         "rollout_core_s_per_env_step": mean["rollout_s"]
         * min(evaluators, n_actors)
         / steps_per_iteration,
+        **({"worker_rollouts": worker_rollouts} if worker_rollouts else {}),
+    }
+
+
+def bench_worker_rollout(cfg, n_envs: int, seed: int = 0) -> dict[str, Any]:
+    """One policy worker's phase on one core: ``n_envs`` fresh actors of ``cfg`` play their
+    episodes in one :class:`qdray.loop.Evaluator` of ``n_envs`` environments (a worker's slice,
+    its batched inference of ``n_envs`` actors a step included), torch on one thread as a
+    ``PolicyWorker`` has it, exploration noise and the archive episode as ``cfg`` says.
+
+    A slice of a few actors costs more per env step than a whole generation in one process (the
+    inference of each env step is shared by fewer of them), so the projection times the slice
+    it has. Fresh actors cost what trained ones do: ANT-MAZE's episodes never end early, and a
+    forward pass costs the same whatever the weights.
+
+    Returns:
+        ``actors``, ``env_steps``, ``rollout_s`` (wall, as the worker reports it), ``cpu_s``
+        (this process's CPU time over it) and ``core_s_per_env_step`` (wall per env step).
+    """
+    import numpy as np
+    import torch
+
+    from qdray.envs import ENVS
+    from qdray.loop import Evaluator
+    from qdray.td3 import init_actor_params
+
+    info = ENVS[cfg.env.id]
+    gen = torch.Generator().manual_seed(seed)
+    hidden = tuple(cfg.td3.actor_hidden)
+    params = init_actor_params(n_envs, info.obs_dim, info.action_dim, hidden, gen)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        evaluator = Evaluator(cfg, n_envs, np.random.SeedSequence(seed))
+        cpu = time.process_time()
+        _, _, stats = evaluator.evaluate(params)
+        cpu = time.process_time() - cpu
+    finally:
+        torch.set_num_threads(threads)
+    return {
+        "actors": n_envs,
+        "env_steps": int(stats.env_steps),
+        "rollout_s": round(stats.rollout_s, 3),
+        "cpu_s": round(cpu, 3),
+        "core_s_per_env_step": stats.rollout_s / stats.env_steps,
+    }
+
+
+def largest_slice(n_actors: int, workers: int) -> int:
+    """The most actors one of ``workers`` policy workers plays in a generation of ``n_actors``,
+    by the runtime's own split (:func:`qdray.loop.slice_bounds`). The rollout phase lasts as
+    long as that worker's slice: 20 actors over 15 workers give five workers two actors each,
+    so the phase is two episodes long, not 20 / 15."""
+    import numpy as np
+
+    from qdray.loop import slice_bounds
+
+    return int(np.diff(slice_bounds(n_actors, workers)).max())
+
+
+def projection_workers(n_actors: int, cores: int) -> int:
+    """The policy workers of a machine of ``cores`` cores: one a core but the one left to the
+    parameter server, the archive and the driver, and no more than the actors."""
+    return max(1, min(cores - 1, n_actors))
+
+
+def project_iteration(
+    iteration: dict[str, Any],
+    workers: int,
+    gpu_ms_per_gradient_step: float | None = None,
+    ray_overhead_s: float | None = None,
+) -> dict[str, Any]:
+    """One iteration's phases on ``workers`` policy workers, from the measured costs of an
+    iteration (``bench_iteration``'s output).
+
+    The model: the phases run one after the other (Algorithm 2).
+
+    - Rollouts: the busiest worker's slice, ``m = largest_slice(N, workers)`` actors, plays
+      ``env_steps_per_iteration / N`` env steps an actor at the per-core speed of a worker of
+      ``m`` actors on one thread (``worker_rollouts``' row of ``m`` actors; where the iteration
+      has none, the speed of its whole generation in one process, ``rollout_core_s_per_env_step``,
+      which ``rollout_speed`` then names).
+    - The update on the learner as measured (``update_ms_per_gradient_step``), or on the GPU at
+      ``gpu_ms_per_gradient_step``, times the iteration's gradient steps.
+    - The archive as measured.
+    - Ray's overhead: the iteration's own ``overhead_s`` where it ran on Ray, else
+      ``ray_overhead_s`` (default :data:`RAY_OVERHEAD_S`, measured on Ray) in place of the
+      in-process driver's (``overhead_in_process_s``), which a Ray run also pays inside it.
+    """
+    n = iteration["n_actors"]
+    env_per_it = iteration["env_steps_per_iteration"]
+    busiest = largest_slice(n, workers)
+    rows = {r["actors"]: r for r in iteration.get("worker_rollouts") or ()}
+    if busiest in rows:
+        core_s = rows[busiest]["core_s_per_env_step"]
+        speed = f"one worker of {busiest} actors on one thread"
+    else:
+        core_s = iteration["rollout_core_s_per_env_step"]
+        speed = f"the whole generation ({n} actors) in one process: no worker of {busiest} timed"
+    rollout_s = busiest * env_per_it / n * core_s
+    update_ms = (
+        gpu_ms_per_gradient_step
+        if gpu_ms_per_gradient_step is not None
+        else iteration["update_ms_per_gradient_step"]
+    )
+    update_s = update_ms * iteration["gradient_steps_per_iteration"] / 1e3
+    if iteration.get("backend") == "ray":
+        overhead_s, overhead = iteration["overhead_s"], "this iteration's own, on Ray"
+    else:
+        overhead_s = RAY_OVERHEAD_S if ray_overhead_s is None else ray_overhead_s
+        overhead = "measured on Ray apart: the iterations ran in process"
+    iteration_s = rollout_s + update_s + iteration["archive_s"] + overhead_s
+    return {
+        "workers": workers,
+        "busiest_worker_actors": busiest,
+        "rollout_speed": speed,
+        "rollout_core_s_per_env_step": core_s,
+        "overhead": overhead,
+        "iteration_s": round(iteration_s, 3),
+        "rollout_s": round(rollout_s, 3),
+        "update_s": round(update_s, 3),
+        "archive_s": iteration["archive_s"],
+        "overhead_s": overhead_s,
+        "overhead_in_process_s": None
+        if iteration.get("backend") == "ray"
+        else iteration["overhead_s"],
     }
 
 
@@ -213,39 +357,79 @@ def project_budget(
     cores: int,
     gpu_ms_per_gradient_step: float | None = None,
     env_steps: int = PAPER_ENV_STEPS,
+    ray_overhead_s: float | None = None,
 ) -> dict[str, Any]:
     """What ``env_steps`` would take on a machine of ``cores`` cores (and optionally a GPU for the
-    learner), from the measured costs of an iteration (``bench_iteration``'s output).
-
-    The model: the phases run one after the other (Algorithm 2); rollouts spread over
-    ``min(cores - 1, N)`` workers (one core is left to the parameter server, the archive and the
-    driver), each running at the measured per-core speed; the update runs on one CPU thread at
-    the measured speed, or on the GPU at ``gpu_ms_per_gradient_step``; archive and overhead as
-    measured.
-    """
-    n = iteration["n_actors"]
-    workers = max(1, min(cores - 1, n))
-    env_per_it = iteration["env_steps_per_iteration"]
-    rollout_s = iteration["rollout_core_s_per_env_step"] * env_per_it / workers
-    update_ms = (
-        gpu_ms_per_gradient_step
-        if gpu_ms_per_gradient_step is not None
-        else iteration["update_ms_per_gradient_step"]
-    )
-    update_s = update_ms * iteration["gradient_steps_per_iteration"] / 1e3
-    iteration_s = rollout_s + update_s + iteration["archive_s"] + iteration["overhead_s"]
-    n_iterations = math.ceil(env_steps / env_per_it)
-    total_s = n_iterations * iteration_s
+    learner), from the measured costs of an iteration (``bench_iteration``'s output): the
+    iteration of :func:`project_iteration` on :func:`projection_workers` workers, as many times
+    as ``env_steps`` takes iterations."""
+    workers = projection_workers(iteration["n_actors"], cores)
+    it = project_iteration(iteration, workers, gpu_ms_per_gradient_step, ray_overhead_s)
+    n_iterations = math.ceil(env_steps / iteration["env_steps_per_iteration"])
+    total_s = n_iterations * it["iteration_s"]
     return {
         "cores": cores,
         "gpu_ms_per_gradient_step": gpu_ms_per_gradient_step,
-        "workers": workers,
         "iterations": n_iterations,
-        "iteration_s": round(iteration_s, 3),
-        "rollout_s": round(rollout_s, 3),
-        "update_s": round(update_s, 3),
+        **it,
         "total_hours": round(total_s / 3600, 1),
         "total_days": round(total_s / 86400, 2),
+    }
+
+
+def bench_projection(
+    workers: int = 2,
+    iterations: int = 1,
+    n_actors: int = 20,
+    seed: int = 0,
+    overrides: Sequence[str] = (),
+    ray_overhead_s: float | None = None,
+    tolerance: float = PROJECTION_TOLERANCE,
+) -> dict[str, Any]:
+    """The projection checked on this machine: the iterations measured in process, as a GPU
+    machine without Ray measures them (``runtime.backend=local``, plus the busiest worker's
+    slice on one core), projected onto ``workers`` policy workers by :func:`project_iteration`,
+    against the same iterations measured on this machine's Ray with ``workers`` workers.
+
+    Returns:
+        ``projected`` and ``measured``: each phase and the iteration, s (the means over the
+        iterations after the first); ``ratio`` (measured over projected iteration time) and
+        ``phase_ratios`` (each phase's); ``within_tolerance``: whether the iteration and the
+        rollout phase, the part the model spreads over workers, are both within
+        ``tolerance`` of the measured ones; the two benchmarks' outputs as ``in_process`` and
+        ``ray``. Timings: run it on a machine that nothing else loads.
+    """
+    busiest = largest_slice(n_actors, workers)
+    common = dict(iterations=iterations, n_actors=n_actors, seed=seed)
+    local = bench_iteration(
+        workers=1, overrides=[*overrides, "runtime.backend=local"], slices=[busiest], **common
+    )
+    on_ray = bench_iteration(
+        workers=workers, overrides=[*overrides, "runtime.backend=ray"], **common
+    )
+    projected = project_iteration(local, workers, ray_overhead_s=ray_overhead_s)
+    phases = ("rollout_s", "update_s", "archive_s", "overhead_s", "iteration_s")
+    measured = {key: on_ray[key] for key in phases}
+    ratios = {
+        key: round(measured[key] / projected[key], 3) if projected[key] else None for key in phases
+    }
+    within = all(
+        ratios[key] is not None and abs(ratios[key] - 1) <= tolerance
+        for key in ("iteration_s", "rollout_s")
+    )
+    return {
+        "workers": workers,
+        "n_actors": n_actors,
+        "iterations": iterations,
+        "projected": {key: projected[key] for key in phases},
+        "measured": measured,
+        "ratio": ratios["iteration_s"],
+        "phase_ratios": ratios,
+        "tolerance": tolerance,
+        "within_tolerance": within,
+        "projection": projected,
+        "in_process": local,
+        "ray": on_ray,
     }
 
 

@@ -2,7 +2,7 @@
 
 import pytest
 
-from qdray.bench.cluster import project_budget
+from qdray.bench.cluster import RAY_OVERHEAD_S, project_budget
 
 ITERATION = {
     "n_actors": 20,
@@ -15,14 +15,19 @@ ITERATION = {
 }
 
 
-def test_rollouts_spread_over_all_cores_but_one_up_to_n():
+def test_rollouts_last_as_long_as_the_busiest_workers_slice():
     p = project_budget(ITERATION, cores=16)
-    assert p["workers"] == 15
-    assert p["rollout_s"] == pytest.approx(20.0 / 15, abs=1e-3)  # 60,000 steps = 20 core-seconds
+    # 15 workers for 20 actors: five play two, so the phase is two episodes of 3,000 steps (at
+    # the generation's speed: no worker's was timed), not 60,000 steps spread over 15.
+    assert p["workers"] == 15 and p["busiest_worker_actors"] == 2
+    assert p["rollout_s"] == pytest.approx(2.0)
     assert p["update_s"] == pytest.approx(15.0)
-    assert p["iteration_s"] == pytest.approx(20 / 15 + 15 + 2, abs=1e-3)
+    # Measured in process: Ray's overhead in place of the driver's own.
+    assert p["overhead_s"] == RAY_OVERHEAD_S
+    iteration_s = 2.0 + 15 + 0.5 + RAY_OVERHEAD_S
+    assert p["iteration_s"] == pytest.approx(iteration_s, abs=1e-3)
     assert p["iterations"] == 10_000  # 6e8 / 60,000
-    assert p["total_hours"] == pytest.approx(10_000 * (20 / 15 + 17) / 3600, abs=0.1)
+    assert p["total_hours"] == pytest.approx(10_000 * iteration_s / 3600, abs=0.1)
     assert project_budget(ITERATION, cores=64)["workers"] == 20  # no more workers than actors
     assert project_budget(ITERATION, cores=1)["workers"] == 1
 
