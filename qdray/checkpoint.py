@@ -2,6 +2,8 @@
 
 A checkpoint holds the config (as TOML), the MLflow run id, and ``QDRL.state_dict()``: counters,
 the generation, the archive, the replay buffer, the critics with their optimiser, every RNG state.
+It also holds the run's metric history so far (``curves``, :class:`qdray.summary.Curves`), so a
+resumed run writes its whole history beside its summary; one from before that has none.
 """
 
 from __future__ import annotations

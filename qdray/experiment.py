@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from qdray.config import ConfigError, ExperimentConfig
-from qdray.summary import write_summary
+from qdray.summary import Curves, curves_path, earlier_curves, write_summary
 from qdray.tracking import CHECKPOINT_TAG
 
 
@@ -258,8 +258,32 @@ def _train_and_record(
         algo, train = ESRun(cfg, parts), train_es
     else:
         algo = QDRL(cfg, parts)
+    # The run's metric history for the curves file beside its summary: kept here, where every
+    # iteration's report passes, rather than read back from MLflow, so that a run with tracking
+    # off has it too; a checkpoint carries it on to the resumed run.
+    curves = Curves()
     if resume:
         algo.load_state_dict(resume["state"])
+        if "curves" in resume:
+            curves.load_state_dict(resume["curves"])
+        elif options.summary_path is not None:
+            # A checkpoint of a qdray from before curves files: the history up to it is the
+            # curves file the run left beside its summary, where there is one.
+            path = curves_path(options.summary_path)
+            earlier = earlier_curves(path, algo.env_steps, algo.iteration)
+            print(
+                "qdray: this checkpoint holds no metric history (a qdray from before curves "
+                + (
+                    f"files wrote it): {path} keeps its rows up to the checkpoint's "
+                    f"{algo.env_steps:,} env steps"
+                    if earlier is not None
+                    else f"files wrote it): {path} starts at iteration {algo.iteration + 1}; "
+                    "the earlier ones are in its MLflow run alone, if any"
+                ),
+                file=sys.stderr,
+            )
+            if earlier is not None:
+                curves = earlier
     # Speed and time left from this process's own steps: a resumed run's earlier steps are not.
     progress = (
         None if options.quiet else Progress(cfg.qdrl.max_env_steps, start_steps=algo.env_steps)
@@ -273,6 +297,7 @@ def _train_and_record(
                 "mlflow_run_id": run_id,
                 "wall_s": wall_before + time.perf_counter() - t0,
                 "state": algo.state_dict(),
+                "curves": curves.state_dict(),
             },
         )
 
@@ -292,6 +317,7 @@ def _train_and_record(
                     flush=True,
                 )
             report.metrics["runtime/worker_restarts"] = float(parts.worker_restarts)
+        curves.add(report.iteration, report.env_steps, report.metrics)
         if tracker:
             tracker.log_iteration(report.env_steps, report.metrics, report.iteration)
         if progress:
@@ -393,7 +419,7 @@ def _train_and_record(
     if tracker:
         tracker.finish(summary)
     if options.summary_path is not None:
-        write_summary(summary, options.summary_path)
+        write_summary(summary, options.summary_path, curves)
     return summary
 
 

@@ -9,7 +9,7 @@ from conftest import SMOKE, assert_same_run, mlflow_client, with_store
 
 from qdray.checkpoint import load_checkpoint, save_checkpoint
 from qdray.cli import main
-from qdray.summary import read_summary
+from qdray.summary import curves_path, read_curves, read_summary
 
 LOCAL = ["--local", "--set", "checkpoint.every=2"]
 # A test here whose run hangs fails after 10 minutes instead of holding up the ones after it.
@@ -89,6 +89,84 @@ def test_resumed_run_matches_the_uninterrupted_one(workdir_with_store):
     steps = [m.step for m in client.get_metric_history(part["mlflow_run_id"], "archive/size")]
     assert max(steps) == resumed["env_steps"] and min(steps) < part["env_steps"]
     assert client.get_run(part["mlflow_run_id"]).info.status == "FINISHED"
+
+
+def assert_same_curves(straight: Path, other: Path) -> None:
+    """The curves file beside the summary ``other`` (a run stopped and resumed) holds the rows
+    of the one beside ``straight`` (the same run without a stop): the same iterations, each
+    once, the same metrics, the same values but the clock's (``time/*``)."""
+    a, b = read_curves(straight), read_curves(other)
+    assert list(b) == list(a)  # the same columns, in the same order
+    assert b["iteration"] == list(range(len(b["iteration"])))  # from 0, each once
+    for key in a:
+        if not key.startswith("time/"):
+            assert b[key] == pytest.approx(a[key], nan_ok=True), key
+
+
+class _Stop(Exception):
+    """Ends a run in process after an iteration it reported, as a kill would."""
+
+
+def test_a_run_stopped_between_checkpoints_resumes_to_the_straight_runs_curves(workdir, capsys):
+    """Its curves file has the whole history: the iterations up to the checkpoint from the
+    checkpoint, the one played after it and before the stop once, played again. A checkpoint
+    from before curves files gives the iterations from the resume on, and says so."""
+    from qdray.config import load_config
+    from qdray.experiment import RunOptions, run_experiment
+
+    run = ["--local", "--quiet", "--set", "tracking.enabled=false", "--set", "checkpoint.every=2"]
+    assert main(["run", str(SMOKE), *run, "--summary", "straight.json"]) == 0
+    straight = read_curves(workdir / "straight.json")
+    assert straight["iteration"] == [0, 1, 2, 3, 4]  # 4,000 steps of 800
+
+    cfg = load_config(
+        SMOKE, ["runtime.backend=local", "tracking.enabled=false", "checkpoint.every=2"]
+    )
+    cfg.checkpoint.dir = "stopped"
+
+    def stop_after_3(report):
+        if report.iteration == 3:  # reported, and its checkpoint (at 4) not yet written
+            raise _Stop
+
+    with pytest.raises(_Stop):
+        run_experiment(cfg, RunOptions(quiet=True, on_report=stop_after_3))
+    (folder,) = (workdir / "stopped").iterdir()
+    assert load_checkpoint(folder)["state"]["counters"]["iteration"] == 2
+    assert main(["resume", str(folder), "--quiet", "--summary", "resumed.json"]) == 0
+    assert_same_curves(workdir / "straight.json", workdir / "resumed.json")
+    assert curves_path(workdir / "resumed.json").read_text().count("\n") == 6  # header, 5 rows
+
+    # A checkpoint that an older qdray wrote (at iteration 4), with no history in it, resumed
+    # for one more iteration: a copy for each resume, which writes its checkpoints there.
+    saved = load_checkpoint(folder)
+    saved.pop("curves")
+    for name in ("alone", "beside", "exported"):
+        save_checkpoint(workdir / "older" / name, saved)
+
+    def resume_older(name: str, summary: str) -> str:
+        capsys.readouterr()
+        older = ["resume", str(workdir / "older" / name), "--quiet", "--max-env-steps", "4800"]
+        assert main([*older, "--summary", summary]) == 0
+        return capsys.readouterr().err
+
+    # No curves file beside its summary: the iterations from the resume on, and a line.
+    assert "starts at iteration 5" in resume_older("alone", "alone.json")
+    alone = read_curves(workdir / "alone.json")
+    assert alone["iteration"] == [5]
+    # The run's own curves file beside it: its rows up to the checkpoint, then the new ones.
+    assert "keeps its rows up to" in resume_older("beside", "resumed.json")
+    beside = read_curves(workdir / "resumed.json")
+    assert beside["iteration"] == [0, 1, 2, 3, 4, 5]
+    assert beside["score/best"] == straight["score/best"] + alone["score/best"]
+    # One exported from MLflow (analysis/ant_probes.py): env steps first, no iteration column,
+    # and rows past the checkpoint (a later run's), which are left out.
+    import pandas as pd
+
+    exported = pd.read_csv(curves_path(workdir / "straight.json")).drop(columns="iteration")
+    extra = exported.tail(1).assign(env_steps=4800, **{"score/best": 99.0})
+    pd.concat([exported, extra]).to_csv(workdir / "exported.curves.csv", index=False)
+    assert "keeps its rows up to" in resume_older("exported", "exported.json")
+    assert_same_curves(workdir / "resumed.json", workdir / "exported.json")
 
 
 def test_a_checkpoint_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
@@ -180,6 +258,7 @@ def test_a_driver_killed_between_checkpoints_resumes_to_the_straight_run(tmp_pat
     b = json.loads((killed_dir / "r.json").read_text())
     assert b["mlflow_run_id"] == stopped.info.run_id
     assert_same_run((straight_dir, a), (killed_dir, b))
+    assert_same_curves(straight_dir / "s.json", killed_dir / "r.json")  # with tracking on
 
 
 _TERMINATE_AFTER_LOGGING = _DIE_AFTER_LOGGING.replace("signal.SIGKILL", "signal.SIGTERM")

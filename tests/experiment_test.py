@@ -1,5 +1,5 @@
 """Running an experiment from Python, as the README shows it, and resuming by run id; the
-summary file it writes names the run's files from its own folder."""
+summary file it writes names the run's files from its own folder, its curves file beside it."""
 
 import io
 import json
@@ -13,7 +13,7 @@ from qdray.analysis import archive_table, load_summaries
 from qdray.config import ConfigError, load_config
 from qdray.experiment import Progress, RunOptions, load_resume, run_experiment
 from qdray.report import IterationReport
-from qdray.summary import read_summary
+from qdray.summary import read_curves, read_summary
 from qdray.tracking import TrackingError
 
 
@@ -133,6 +133,14 @@ def test_the_summary_file_names_the_runs_files_from_its_own_folder(
     assert not saved.is_absolute() and saved.parts[:2] == ("run", "checkpoints")
     assert saved.name == "checkpoint.pt"
     assert "mlflow_run_url" not in written and "mlflow_run_id" in written
+    # Beside it, with tracking off too, its metric history: numbers and metric names alone,
+    # nothing the committed results' check refuses.
+    from results_test import machine_paths
+
+    curves = Path("results/run.curves.csv")
+    assert read_curves(file)["env_steps"] == [800]
+    assert str(workdir) not in curves.read_text()
+    assert not machine_paths("results/run.curves.csv", curves.read_text())
 
     # Read from another working folder, and after the results moved: the paths follow the file.
     elsewhere = tmp_path_factory.mktemp("elsewhere")
@@ -144,6 +152,7 @@ def test_the_summary_file_names_the_runs_files_from_its_own_folder(
     read = read_summary(moved / "run.json")
     assert Path(read["checkpoint"]).is_file()
     assert read["coverage_map"] == str(moved / "run" / "coverage.png")
+    assert read_curves(moved / "run.json")["env_steps"] == [800]  # it travels with its summary
     runs = load_summaries(moved)  # the analysis: the run's archive beside its coverage map
     assert runs.loc[0, "out_dir"] == str(moved / "run")
     assert len(archive_table(runs.iloc[0])) == summary["archive_size"]
