@@ -106,45 +106,38 @@ submit-sweep: install  ## a sweep through `ray job submit` to RAY_JOBS, logged t
 # manylinux x86_64, numpy left out (the machine has its own), into GPU_WHEELS (ignored by git,
 # about 25 MiB); carry that folder with the working tree (the device tool carries an ignored path
 # that its call names: carry ["gpu-wheels"]), and gpu-check installs the wheels with pip
-# --no-index into GPU_WHEELS/site and puts that on PYTHONPATH. The check, designed for under 8
-# minutes of that machine: torch must see a CUDA GPU and every module must import (else it stops
-# with one "gpu-check: ..." line a reason and exit status 1), then the CPU-against-CUDA learner
-# equality test (QDRAY_REQUIRE_GPU=1: it fails instead of skipping), the learner benchmark on
-# CUDA (both network shapes, both batch modes), GPU_ITERATIONS ANT-MAZE QD-TD3 iterations (N=20)
-# in process with the learner on the GPU (runtime.backend=local: the rollouts on one core), and
-# the paper's Table 2 budget projected from those onto GPU_CORES cores. The JSON, the test's
-# output and the projection go to GPU_OUT.
+# --no-index into GPU_WHEELS/site and puts that on PYTHONPATH. The check is one command,
+# `python3 -m qdray.bench.gpu_check run` (its steps: qdray/bench/gpu_check.py), for one call of
+# at most GPU_BUDGET_S seconds, cold: each step a subprocess with its own limit, the whole within
+# the budget, and `timeout` around it should the check itself hang. Its steps: torch must see a
+# CUDA GPU, the wheels must fit GPU_WHEELS_MAX_MIB and install, every module must import (else
+# it stops with a "gpu-check: ..." line a reason and exit status 1); then the GPU tests
+# (QDRAY_REQUIRE_GPU=1: they fail instead of skipping), GPU_ITERATIONS ANT-MAZE QD-TD3
+# iterations (N=20) in process with the learner on the GPU (runtime.backend=local: the
+# rollouts on one core, and the busiest worker's slice of GPU_CORES cores timed on one thread),
+# the learner benchmark on CUDA (both network shapes, both batch modes), and the paper's Table 2
+# budget projected from those onto GPU_CORES cores. A step that fails or runs out of time is
+# recorded and the next runs. GPU_OUT gets each step's output, progress.json and report.md,
+# written after every step, so a cut run keeps what it measured. GPU_DRY_RUN=1: the whole
+# script on a machine without a GPU, the GPU steps skipped or at toy sizes on the CPU.
 GPU_PYTHON ?= python3
 GPU_OUT ?= outputs/gpu-check
+GPU_BUDGET_S ?= 480
 GPU_ITERATIONS ?= 2
 GPU_CORES ?= 16
+GPU_DRY_RUN ?=
 # More flags of the two benchmarks (e.g. GPU_LEARNER_ARGS="--steps 100").
 GPU_LEARNER_ARGS ?=
 GPU_ITERATION_ARGS ?=
 GPU_WHEELS ?= gpu-wheels
-GPU_SITE = $(GPU_WHEELS)/site
-GPU_ENV = PYTHONPATH=$(CURDIR):$(abspath $(GPU_SITE))$${PYTHONPATH:+:$$PYTHONPATH}
-GPU_RUN = $(GPU_ENV) $(GPU_PYTHON)
-# A step's output into a file, shown after it; a step that fails stops the check, named.
-GPU_STEP = > $(GPU_OUT)/$(1) $(3); rc=$$?; cat $(GPU_OUT)/$(1); \
-  if [ $$rc -ne 0 ]; then echo "gpu-check: $(2) failed (exit status $$rc)" >&2; exit 1; fi
-gpu-check:  ## on the CUDA machine, in its own python3 (no install): learner equality, learner speed, ANT-MAZE iterations, the Table 2 projection (GPU_OUT=)
-	@mkdir -p $(GPU_OUT) && date +%s > $(GPU_OUT)/started
-	@PYTHONPATH=$(CURDIR) $(GPU_PYTHON) -m qdray.bench.gpu_check cuda
-	@if ls $(GPU_WHEELS)/*.whl >/dev/null 2>&1; then \
-	  echo "gpu-check: installing $(GPU_WHEELS)/*.whl into $(GPU_SITE)"; \
-	  $(GPU_PYTHON) -m pip install -q --no-index --no-deps --no-cache-dir --upgrade \
-	    --target $(GPU_SITE) $(GPU_WHEELS)/*.whl || exit 1; \
-	else echo "gpu-check: no wheels in $(GPU_WHEELS)/ (make gpu-wheels): MuJoCo and gymnasium must be $(GPU_PYTHON)'s own"; fi
-	@$(GPU_RUN) -m qdray.bench.gpu_check modules $(GPU_OUT)
-	QDRAY_REQUIRE_GPU=1 $(GPU_RUN) -m pytest -q -p no:cacheprovider tests/td3_test.py tests/step_test.py -k gpu \
-	  $(call GPU_STEP,equality.txt,the CPU-against-CUDA learner test,2>&1)
-	$(GPU_RUN) -m qdray.cli bench learner --device cuda --no-baseline $(GPU_LEARNER_ARGS) \
-	  $(call GPU_STEP,learner.json,bench learner)
-	$(GPU_RUN) -m qdray.cli bench iteration --iterations $(GPU_ITERATIONS) --cores $(GPU_CORES) \
-	  --set runtime.backend=local --set runtime.device=cuda $(GPU_ITERATION_ARGS) \
-	  $(call GPU_STEP,iteration.json,bench iteration)
-	@$(GPU_RUN) -m qdray.bench.gpu_check table $(GPU_OUT) --cores $(GPU_CORES)
+GPU_WHEELS_MAX_MIB ?= 60
+gpu-check:  ## on the CUDA machine, in its own python3 (no install), within GPU_BUDGET_S: GPU tests, ANT-MAZE iterations, learner speed, the Table 2 projection (GPU_OUT=, GPU_DRY_RUN=1)
+	@mkdir -p $(GPU_OUT)
+	timeout -k 10 $$(($(GPU_BUDGET_S) + 30)) env PYTHONPATH=$(CURDIR)$${PYTHONPATH:+:$$PYTHONPATH} \
+	  $(GPU_PYTHON) -m qdray.bench.gpu_check run $(GPU_OUT) --budget-s $(GPU_BUDGET_S) \
+	  --wheels $(GPU_WHEELS) --max-mib $(GPU_WHEELS_MAX_MIB) --iterations $(GPU_ITERATIONS) \
+	  --cores $(GPU_CORES) --learner-args '$(GPU_LEARNER_ARGS)' \
+	  --iteration-args '$(GPU_ITERATION_ARGS)'$(if $(GPU_DRY_RUN), --dry-run)
 
 # The wheels that gpu-check carries (above): MuJoCo and gymnasium with their dependencies, for
 # the GPU machine's CPython (GPU_WHEEL_PYTHON) on manylinux x86_64, at the versions this venv
@@ -154,7 +147,6 @@ GPU_WHEEL_PLATFORMS ?= manylinux_2_28_x86_64 manylinux_2_27_x86_64 manylinux_2_1
   manylinux2014_x86_64 manylinux1_x86_64
 GPU_WHEELS_SPEC ?= $(or $(shell $(BIN)/pip freeze 2>/dev/null | grep -i -E '^(mujoco|gymnasium)=='),mujoco gymnasium)
 GPU_WHEELS_EXCLUDE ?= numpy
-GPU_WHEELS_MAX_MIB ?= 60
 gpu-wheels:  ## download the MuJoCo and gymnasium wheels that gpu-check carries to the GPU machine (GPU_WHEELS=)
 	@mkdir -p $(GPU_WHEELS) && rm -rf $(GPU_SITE) && rm -f $(GPU_WHEELS)/*.whl
 	$(PYTHON) -m pip download -q --only-binary=:all: --python-version $(GPU_WHEEL_PYTHON) \
