@@ -5,7 +5,8 @@ Q-TD3 (or QD-TD3) on the tuning seeds 0-2 for 1,020,000 env steps (100,800 gradi
 with the change on top. This script turns each probe run into committed data beside its
 summary, then the table:
 
-- ``<run>.curves.csv``: the run's metric history, an iteration a row (read from its MLflow run);
+- ``<run>.curves.csv``: the run's metric history, an iteration a row (the one the run wrote
+  beside its summary; for a run from before qdray wrote it, read from its MLflow run);
 - ``<run>.probe.json``: the critic's slope at the final generation's actions, read from the
   run's last checkpoint (which is not committed: its replay buffer is 140 MB);
 - ``probes.md``: one row per probe, each measure as the mean over seeds and each seed's value;
@@ -83,6 +84,11 @@ def export(summary_path: Path, tracking_uri: str | None = None) -> bool:
         exported = json.loads(probe_path.read_text())["checkpoint_env_steps"]
         if exported == summary["env_steps"]:  # else the run went on since
             return False
+    if _written_by_the_run(curves_path, summary["env_steps"]):
+        # qdray wrote the run's whole history beside its summary (every metric, an iteration a
+        # row): it stays, and only the checkpoint's measures are added.
+        probe_path.write_text(json.dumps(slope_of(summary), indent=2) + "\n")
+        return True
     from qdray.tracking import tracking_uri as current_uri
 
     run = {"tracking_uri": tracking_uri or current_uri(), "run_id": summary["mlflow_run_id"]}
@@ -99,6 +105,15 @@ def export(summary_path: Path, tracking_uri: str | None = None) -> bool:
     curves.to_csv(curves_path)
     probe_path.write_text(json.dumps(slope_of(summary), indent=2) + "\n")
     return True
+
+
+def _written_by_the_run(curves_path: Path, env_steps: int) -> bool:
+    """Whether ``curves_path`` is the history qdray writes beside a summary (it has an
+    ``iteration`` column, which this script's MLflow export does not) up to ``env_steps``."""
+    if not curves_path.exists():
+        return False
+    curves = pd.read_csv(curves_path)
+    return "iteration" in curves and len(curves) and int(curves["env_steps"].iloc[-1]) == env_steps
 
 
 def normalise(summary_path: Path) -> bool:

@@ -1028,3 +1028,33 @@ def test_the_ant_probes_rewrite_an_older_summary_from_its_folder(tmp_path, monke
     assert script.export(probes / "shape-q-td3-seed0.json", tracking_uri="sqlite:///x.db")
     assert read == [saved]
     assert json.loads((probes / "shape-q-td3-seed0.probe.json").read_text())["slope_agreement"]
+
+
+def test_the_ant_probes_keep_the_history_a_run_wrote_beside_its_summary(tmp_path, monkeypatch):
+    import qdray.analysis.runs
+    import qdray.policies
+
+    script = _script("ant_probes")
+    run = tmp_path / "shape-q-td3-seed0"
+    summary = {"env_steps": 24_000, "mlflow_run_id": "abc", "checkpoint": "c/checkpoint.pt"}
+    run.with_suffix(".json").write_text(json.dumps(summary))
+    # qdray's own file: an iteration column and every metric, up to the summary's env steps.
+    mine = pd.DataFrame(
+        {"iteration": [0, 1], "env_steps": [12_000, 24_000], "score/best": [-50.0, -40.0]}
+    )
+    mine.to_csv(run.with_suffix(".curves.csv"), index=False)
+    report = {"slope_agreement": [0.2], "episodes": [], "env_steps": 24_000, "gradient_steps": 9}
+    monkeypatch.setattr(qdray.policies, "report", lambda path: report)
+
+    def no_store(run, key):
+        raise AssertionError("the MLflow store was read")
+
+    monkeypatch.setattr(qdray.analysis.runs, "metric_history", no_store)
+    assert script.export(run.with_suffix(".json"))
+    assert pd.read_csv(run.with_suffix(".curves.csv")).equals(mine)
+    assert json.loads(run.with_suffix(".probe.json").read_text())["slope_agreement"] == [0.2]
+    # One that stops short of the summary (the run went on) is the store's to replace.
+    mine.iloc[:1].to_csv(run.with_suffix(".curves.csv"), index=False)
+    run.with_suffix(".probe.json").unlink()
+    with pytest.raises(AssertionError, match="store was read"):
+        script.export(run.with_suffix(".json"))
