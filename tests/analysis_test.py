@@ -1058,3 +1058,33 @@ def test_the_ant_probes_keep_the_history_a_run_wrote_beside_its_summary(tmp_path
     run.with_suffix(".probe.json").unlink()
     with pytest.raises(AssertionError, match="store was read"):
         script.export(run.with_suffix(".json"))
+
+
+def test_export_curves_writes_a_runs_history_from_its_mlflow_run(tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    script = _script("export_curves")
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    run_id = client.create_run(client.create_experiment("x")).info.run_id
+    for i, (steps, best) in enumerate([(1_000, -50.0), (2_000, -40.5)]):
+        client.log_metric(run_id, "iteration", i, step=steps)
+        client.log_metric(run_id, "env_steps", steps, step=steps)
+        client.log_metric(run_id, "score/best", best, step=steps)
+        if i:  # a metric the first iteration does not log
+            client.log_metric(run_id, "critic_loss/quality", 0.25, step=steps)
+    client.log_metric(run_id, "summary/best_score", -40.5, step=2_000)  # once, at the end
+    summary = tmp_path / "qd-td3-seed0.json"
+    summary.write_text(json.dumps({"env_steps": 2_000, "mlflow_run_id": run_id}))
+
+    written = script.export(summary, uri)
+    curves = pd.read_csv(written)
+    assert list(curves.columns) == ["iteration", "env_steps", "critic_loss/quality", "score/best"]
+    assert curves["env_steps"].tolist() == [1_000, 2_000]
+    assert curves["score/best"].tolist() == [-50.0, -40.5]
+    assert np.isnan(curves["critic_loss/quality"].iloc[0])
+    assert script.export(summary, uri) is None  # there already: left alone
+    # A summary of another run (its env steps) is refused, the file left as it was.
+    summary.write_text(json.dumps({"env_steps": 3_000, "mlflow_run_id": run_id}))
+    with pytest.raises(SystemExit, match="not the run summarised"):
+        script.export(summary, uri, force=True)
