@@ -69,10 +69,33 @@ def test_adam_is_the_es_codes_formula():
     np.testing.assert_allclose(s2, -a * m / (np.sqrt(v) + 1e-8))
 
 
-def test_weight_decay_pulls_toward_zero_without_a_gradient():
-    theta = np.array([1.0, -1.0])
-    after = ascent_update(theta, np.zeros(2), Adam(2, stepsize=0.01), l2coeff=0.005)
-    assert np.all(np.abs(after) < np.abs(theta))
+def test_weight_decay_by_hand_at_a_step_where_its_coefficient_shows():
+    """The optimiser descends ``d = -g + l2coeff theta`` (the ES code). Adam's first step is
+    about ``stepsize sign(d)`` whatever d's size, so one step shows the decay's sign only; the
+    second step's size depends on the ratio of its d to the first's, so on the coefficient.
+    Two steps worked by hand, the second with no gradient (the decay alone, which pulls theta
+    toward zero)."""
+    lr, l2, b1, b2, eps = 0.1, 0.5, 0.9, 0.999, 1e-8
+    theta0 = np.array([1.0, -0.5])
+    g1, g2 = np.array([0.3, 0.4]), np.zeros(2)
+    opt = Adam(2, stepsize=lr)
+    theta1 = ascent_update(theta0, g1, opt, l2coeff=l2)
+    theta2 = ascent_update(theta1, g2, opt, l2coeff=l2)
+
+    d1 = -g1 + l2 * theta0  # (0.2, -0.65)
+    m, v = (1 - b1) * d1, (1 - b2) * d1**2
+    want1 = theta0 - lr * np.sqrt(1 - b2) / (1 - b1) * m / (np.sqrt(v) + eps)
+    d2 = -g2 + l2 * want1  # the decay of the moved theta
+    m, v = b1 * m + (1 - b1) * d2, b2 * v + (1 - b2) * d2**2
+    want2 = want1 - lr * np.sqrt(1 - b2**2) / (1 - b1**2) * m / (np.sqrt(v) + eps)
+    np.testing.assert_allclose(theta1, want1, rtol=1e-12)
+    np.testing.assert_allclose(theta2, want2, rtol=1e-12)
+    assert np.all(np.abs(theta2) < np.abs(theta1))  # the decay alone: toward zero
+    # The coefficient shows: twice it gives the same first step but another second one.
+    doubled = Adam(2, stepsize=lr)
+    first = ascent_update(theta0, g1, doubled, l2coeff=2 * l2)
+    np.testing.assert_allclose(first, theta1, atol=1e-6)
+    assert np.abs(ascent_update(first, g2, doubled, l2coeff=2 * l2) - theta2).min() > 1e-3
 
 
 def test_es_climbs_a_quadratic():
