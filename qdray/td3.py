@@ -526,8 +526,8 @@ class PopulationLearner:
             saturation_penalty=config.saturation_penalty,
             saturation_bound=config.saturation_bound,
         )
-        #: how the step runs (:func:`qdray.step.make_runner`): its ``backend`` ("eager",
-        #: "compile" or "cuda_graph"), ``compile_seconds`` and ``graphs`` once it ran
+        #: how the step runs (:func:`qdray.step.make_runner`): its ``backend`` and why it fell
+        #: back (``fallback_reason``), ``compile_seconds`` and ``graphs`` once it ran
         per_actor = config.batch_mode == "per_actor"
         flag_sets = [
             step.Flags(per_actor, with_actor, target)
@@ -538,7 +538,7 @@ class PopulationLearner:
 
     @property
     def backend(self) -> str:
-        """How the step runs: ``"eager"``, ``"compile"`` or ``"cuda_graph"``."""
+        """What runs the step: "eager", "compile", "cuda_graph" or "cuda_graph(eager)"."""
         return self.runner.backend
 
     # --- generation ---------------------------------------------------------------------------
@@ -811,8 +811,9 @@ class PopulationLearner:
 
     def state_dict(self) -> dict[str, Any]:
         """The learner's lasting state (torch.save-able copies): critics, critic targets, critic
-        Adam, generator state and step counter. The generation (actors, actor targets, actor
-        Adam) is not included: it comes from the archive, and set_generation must follow a load.
+        Adam, generator state (loadable on a CPU or a GPU: :func:`restore_generator`) and step
+        counter. The generation (actors, actor targets, actor Adam) is not included: it comes
+        from the archive, and set_generation must follow a load.
         """
         return {
             "kinds": self.kinds,
@@ -820,7 +821,7 @@ class PopulationLearner:
             "critic": [t.detach().cpu().clone() for t in self._critic],
             "critic_target": [t.cpu().clone() for t in self._critic_target],
             "critic_optimizer": self._critic_net.optimizer_state(self.config.lr),
-            "generator": self._generator.get_state(),
+            "generator": generator_state(self._generator),
             "total_steps": self._total_steps,
             "obs_mean": self._obs_mean.cpu().clone(),
             "obs_std": self._obs_std.cpu().clone(),
@@ -844,10 +845,63 @@ class PopulationLearner:
                 self._critic_target, [t.to(self.device) for t in state["critic_target"]]
             )
         self._critic_net.load_optimizer_state(state["critic_optimizer"])
-        self._generator.set_state(state["generator"])
+        restore_generator(self._generator, state["generator"])
         self._total_steps = int(state["total_steps"])
         if "obs_mean" in state:  # checkpoints from before td3.obs_normalization: the identity
             self._obs_mean.copy_(state["obs_mean"].to(self.device))
             self._obs_std.copy_(state["obs_std"].to(self.device))
         self._actors = None  # the buffers stay, for the next generation
         self._generation_steps = 0
+
+
+# --- the generator in a checkpoint: portable between a CPU and a GPU ---------------------------
+#
+# The smoothing noise comes from a generator on the learner's device (no host-to-device copy a
+# step): a CPU's Mersenne Twister (a 5,056-byte state) or a GPU's Philox (16 bytes: its seed and
+# its offset). They draw other normals from the same seed, and neither state converts into the
+# other, so a checkpoint keeps the generator's own state with the kind of device it is for:
+#
+# - on the same kind of device the state is set as it was, and the resumed run draws what the
+#   uninterrupted one would have, bit for bit (on the same machine, as a run is reproducible);
+# - on the other kind (a GPU run resumed on a CPU, or the reverse) the generator is seeded afresh
+#   from a hash of the saved state. The run goes on from the checkpoint's critics, targets, Adam
+#   state, counters, buffer and archive; only its smoothing noise from then on is another draw
+#   of the same distribution: the same for every resume of that checkpoint on that kind of
+#   device, but not the draws the other device would have made. Nothing could give those (the
+#   CPU does not run Philox's kernel), and the devices' float sums differ in their last bits
+#   anyway, so across devices "the same run" is the same state carried on, not the same bits.
+#
+# Checkpoints from before this record hold the bare state; its size tells its kind.
+
+#: the size of a CUDA generator's state (Philox: a 64-bit seed and a 64-bit offset), in bytes
+PHILOX_STATE_BYTES = 16
+
+
+def generator_state(generator: torch.Generator) -> dict[str, Any]:
+    """What a checkpoint keeps of a generator: ``{"device": "cpu" or "cuda", "state": its
+    get_state()}``, which :func:`restore_generator` loads on either kind of device."""
+    return {"device": generator.device.type, "state": generator.get_state()}
+
+
+def restore_generator(generator: torch.Generator, saved: dict[str, Any] | Tensor) -> None:
+    """Sets ``generator`` from :func:`generator_state`'s record, or from a bare state (older
+    checkpoints): as it was if it belongs to ``generator``'s kind of device, else seeded afresh
+    from the saved state (:func:`reseed_from`; see the comment above)."""
+    if isinstance(saved, dict):
+        kind, state = saved["device"], saved["state"]
+    else:  # the bare state of an older checkpoint: a CUDA generator's is 16 bytes
+        state = saved
+        kind = "cuda" if state.numel() == PHILOX_STATE_BYTES else "cpu"
+    if kind == generator.device.type:
+        generator.set_state(state)
+    else:
+        generator.manual_seed(reseed_from(state))
+
+
+def reseed_from(state: Tensor) -> int:
+    """A 64-bit seed hashed from a generator's state (numpy's SeedSequence over its bytes): the
+    same for the same state, another for another checkpoint of the run."""
+    raw = state.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes()
+    raw += b"\0" * (-len(raw) % 4)
+    words = np.frombuffer(raw, dtype=np.uint32)
+    return int(np.random.SeedSequence(words.tolist()).generate_state(1, np.uint64)[0])

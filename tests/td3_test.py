@@ -23,6 +23,8 @@ from qdray.td3 import (
     critic_targets,
     flatten_layers,
     init_actor_params,
+    reseed_from,
+    restore_generator,
     sign_agreement,
     unflatten_layers,
 )
@@ -442,6 +444,87 @@ def test_a_checkpoint_with_adam_state_per_tensor_loads_and_continues_identically
     fresh = _learner(seed=99)
     fresh.load_state_dict(saved)
     assert _go_on(fresh)[0] != losses
+
+
+# --- checkpoints across devices: a CUDA generator's state on a CPU, and the reverse -----------
+
+
+def _cuda_generator_state(seed: int, offset: int) -> torch.Tensor:
+    """What a CUDA generator's get_state() gives: its Philox seed and offset, 16 bytes."""
+    return torch.from_numpy(np.array([seed, offset], np.uint64).view(np.uint8).copy())
+
+
+@pytest.mark.parametrize("written_by", ["this qdray", "an older qdray"])
+def test_a_gpu_learners_checkpoint_resumes_on_a_cpu(written_by):
+    """A GPU learner's checkpoint holds its CUDA generator's state, which a CPU generator cannot
+    take (its set_state wants 5,056 bytes): the CPU learner seeds its generator from it and goes
+    on, target noise on, the same way each time. Shown on the CPU with the state a CUDA
+    generator gives, in the record this qdray writes and bare as an older one wrote it."""
+    saved = _trained_learner().state_dict()
+
+    def on_a_gpu(seed: int, offset: int) -> dict:
+        cuda = _cuda_generator_state(seed, offset)
+        record = {"device": "cuda", "state": cuda} if written_by == "this qdray" else cuda
+        return {**saved, "generator": record}
+
+    resumed = []
+    for state in (on_a_gpu(1, 48), on_a_gpu(1, 48), on_a_gpu(1, 52), saved):
+        learner = _learner(seed=99)
+        learner.load_state_dict(state)
+        loaded = learner.state_dict()
+        assert all(map(torch.equal, loaded["critic_target"], saved["critic_target"]))
+        assert loaded["generator"]["device"] == "cpu"  # a CPU record from now on
+        resumed.append(_go_on(learner))
+    (loss_a, actors_a), (loss_b, actors_b), (loss_c, _), (loss_cpu, _) = resumed
+    assert loss_a == loss_b and np.array_equal(actors_a, actors_b)  # a checkpoint, one way on
+    assert loss_a != loss_c  # another state (a later offset), other noise
+    assert loss_a != loss_cpu  # reseeded: not the CPU generator's own draws
+
+
+def test_a_cpu_checkpoint_from_before_the_device_record_resumes_bit_for_bit():
+    """Older checkpoints hold the CPU generator's bare state: it is set as it was."""
+    original = _trained_learner()
+    state = original.state_dict()
+    state["generator"] = state["generator"]["state"]
+    restored = _learner(seed=99)
+    restored.load_state_dict(state)
+    _assert_go_on_alike(original, restored)
+
+
+class _CudaGenerator:
+    """What restore_generator sees of a CUDA generator, on a CPU: its device, a set_state that
+    takes a state of its own size only (as torch's raises otherwise), and manual_seed."""
+
+    device = torch.device("cuda")
+
+    def __init__(self) -> None:
+        self.state, self.seed = _cuda_generator_state(0, 0), None
+
+    def set_state(self, state: torch.Tensor) -> None:
+        if state.numel() != 16:
+            raise RuntimeError(f"Expected a CUDAGeneratorImplState of size 16 but found {state}")
+        self.state = state
+
+    def manual_seed(self, seed: int):
+        self.seed = seed
+        return self
+
+
+def test_a_cpu_learners_checkpoint_seeds_a_gpu_learners_generator():
+    saved = _trained_learner().state_dict()["generator"]
+    for record in (saved, saved["state"]):  # this qdray's record, an older bare state
+        gpu = _CudaGenerator()
+        restore_generator(gpu, record)
+        assert gpu.seed == reseed_from(saved["state"])
+        assert torch.equal(gpu.state, _cuda_generator_state(0, 0))  # not set: seeded
+    # A GPU's own state is set as it was (a same-device resume), in either form.
+    own = _cuda_generator_state(5, 32)
+    for record in ({"device": "cuda", "state": own}, own):
+        gpu = _CudaGenerator()
+        restore_generator(gpu, record)
+        assert torch.equal(gpu.state, own) and gpu.seed is None
+    # The seed is the state's: another state, another seed.
+    assert reseed_from(own) != reseed_from(_cuda_generator_state(5, 36))
 
 
 def test_without_target_actor_equals_a_target_actor_that_tracks_fully():
