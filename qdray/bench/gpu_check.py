@@ -61,7 +61,7 @@ LIMITS = {
     "equality": 150,  # the GPU tests: a dozen small steps compiled by inductor and triton
     "iteration": 180,  # 180,000 ANT-MAZE env steps on one core (a minute), the ANT compile
     "learner": 150,  # both shapes and batch modes compiled (ANT's per-actor one cached), timed
-    "table": 30,  # the projection: imports and arithmetic
+    "table": 60,  # the projection: imports (qdray.loop's actor split: torch) and arithmetic
 }
 #: A step given less time than this (the budget nearly spent) is skipped, not started.
 MIN_STEP_S = 10
@@ -620,7 +620,7 @@ def run_steps(
                 if step.needed:  # nothing after it could run, the table included
                     stopped = f"{step.name} did not pass"
             if step.always and ok:  # the table: in full, here and at the report's end
-                closing = _tail(out / step.output, 200)
+                closing = (out / step.output).read_text(errors="replace").splitlines()[:200]
                 print("\n".join(closing), flush=True)
     except (Cut, KeyboardInterrupt) as err:
         failed = True
