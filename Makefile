@@ -106,7 +106,8 @@ submit-sweep: install  ## a sweep through `ray job submit` to RAY_JOBS, logged t
 # manylinux x86_64, numpy left out (the machine has its own), into GPU_WHEELS (ignored by git,
 # about 25 MiB); carry that folder with the working tree (the device tool carries an ignored path
 # that its call names: carry ["gpu-wheels"]), and gpu-check installs the wheels with pip
-# --no-index into GPU_WHEELS/site and puts that on PYTHONPATH. The check is one command,
+# --no-index into GPU_WHEELS/site (or unpacks them there as pip would, where that Python has no
+# pip) and puts that on PYTHONPATH. The check is one command,
 # `python3 -m qdray.bench.gpu_check run` (its steps: qdray/bench/gpu_check.py), for one call of
 # at most GPU_BUDGET_S seconds, cold: each step a subprocess with its own limit, the whole within
 # the budget, and `timeout` around it should the check itself hang. Its steps: torch must see a

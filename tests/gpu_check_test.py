@@ -195,6 +195,28 @@ def test_the_wheels_install_without_an_index_where_the_steps_look(tmp_path, caps
     assert "a dry run installs nothing" in capsys.readouterr().out and not other.exists()
 
 
+def test_without_pip_the_wheels_are_unpacked_as_pip_would(tmp_path, monkeypatch, capsys):
+    folder, site = tmp_path / "wheels", tmp_path / "site"
+    folder.mkdir()
+    wheel = _wheel(folder)
+    with zipfile.ZipFile(wheel, "a") as z:  # a platlib file in .data, a script left out
+        z.writestr("qdray_probe-0.1.data/platlib/qdray_probe_lib.py", "LIB = 7\n")
+        z.writestr("qdray_probe-0.1.data/scripts/probe", "#!/bin/sh\n")
+    monkeypatch.setattr(gpu_check, "_has_pip", lambda: False)
+    assert gpu_check.main(["wheels", str(folder), str(site)]) == 0
+    assert "this Python has no pip" in capsys.readouterr().out
+    code = "import qdray_probe, qdray_probe_lib; print(qdray_probe.VALUE + qdray_probe_lib.LIB)"
+    done = subprocess.run(
+        [sys.executable, "-c", code],
+        env=scrubbed_environ(PYTHONPATH=str(site)),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.stdout.strip() == "49", done.stderr
+    assert not (site / "probe").exists() and (site / "qdray_probe-0.1.dist-info").is_dir()
+
+
 def test_wheels_over_what_may_be_carried_stop_the_check(tmp_path, capsys):
     for i, mib in enumerate((40, 25)):  # sparse files of those sizes
         with open(tmp_path / f"w{i}-1-py3-none-any.whl", "wb") as f:

@@ -320,6 +320,39 @@ def install_command(found: list[Path], site: Path) -> list[str]:
     ]
 
 
+def _has_pip() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("pip") is not None
+
+
+def unpack_wheels(found: list[Path], site: Path) -> None:
+    """What pip's install does for these wheels, for a Python without pip: a wheel is a zip of
+    what goes into site-packages, and of ``NAME.data/purelib`` and ``platlib``, which go there
+    too (its scripts and headers, which nothing here runs, are left out). Their dependencies
+    are wheels of the folder as well, so nothing is resolved."""
+    import shutil
+    import zipfile
+
+    site.mkdir(parents=True, exist_ok=True)
+    for wheel in found:
+        with zipfile.ZipFile(wheel) as z:
+            for member in z.infolist():
+                parts = Path(member.filename).parts
+                if not parts or ".." in parts or member.is_dir():
+                    continue
+                if parts[0].endswith(".data"):
+                    if len(parts) < 3 or parts[1] not in ("purelib", "platlib"):
+                        continue
+                    parts = parts[2:]
+                target = site.joinpath(*parts)
+                target.parent.mkdir(parents=True, exist_ok=True)
+                with z.open(member) as src, open(target, "wb") as dst:
+                    shutil.copyfileobj(src, dst)
+                if (member.external_attr >> 16) & 0o111:  # a shared library's mode kept
+                    target.chmod((member.external_attr >> 16) & 0o777)
+
+
 def _cmd_cuda(args: argparse.Namespace) -> None:
     problems = cuda_problems()
     if problems and args.dry_run:
@@ -345,6 +378,9 @@ def _cmd_wheels(args: argparse.Namespace) -> None:
     command = install_command(found, Path(args.site))
     if args.dry_run:  # built for the GPU machine's CPython, not necessarily this one
         print(f"gpu-check: a dry run installs nothing; it would run: {shlex.join(command)}")
+    elif not _has_pip():
+        print(f"gpu-check: this Python has no pip: the wheels unpacked into {args.site}/")
+        unpack_wheels(found, Path(args.site))
     else:
         done = subprocess.run(command)
         if done.returncode != 0:
