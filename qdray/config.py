@@ -407,8 +407,9 @@ class RuntimeConfig:
     )
     learner_backend: str = _help(
         "how the learner's population gradient step runs: 'auto' (the default: 'compile' on a "
-        "CPU, 'cuda_graph' on a GPU, where torch.compile works, else 'eager' with one line "
-        "saying why), 'eager' (the step's formulas called as they are), 'compile' (the same "
+        "CPU, 'cuda_graph' on a GPU, where torch.compile works, else 'eager', captured as a "
+        "CUDA graph on a GPU, with one line saying why), 'eager' (the step's formulas called "
+        "as they are), 'compile' (the same "
         "formulas compiled whole by torch.compile, once per process: its time is the metric "
         "time/compile_s), 'cuda_graph' (compiled and replayed as one CUDA graph a step). "
         "QDRAY_LEARNER_BACKEND sets this default (the test suite runs eagerly unless a test "

@@ -187,8 +187,15 @@ class Learner:
         # The step's compile time (paid once, in the first phase; 0 eagerly) and how it runs.
         runner = self.learner.runner
         losses["time/compile_s"] = float(runner.compile_seconds)
-        losses["learner/compiled"] = float(runner.backend != "eager")
+        losses["learner/compiled"] = float(runner.compiled)  # not a captured eager step
         return self.learner.actor_params(), losses
+
+    def step_backend(self) -> dict[str, str | None]:
+        """What runs the population step (``backend``: "eager", "compile", "cuda_graph" or
+        "cuda_graph(eager)") and why it fell back (``fallback_reason``, None if it did not), as
+        the benchmarks record it: a run's metrics are numbers (``learner/compiled``)."""
+        runner = self.learner.runner
+        return {"backend": runner.backend, "fallback_reason": runner.fallback_reason}
 
     def _novelty_reference(self, archive_outcomes: np.ndarray) -> np.ndarray:
         """What this phase's novelty rewards are measured against (``qdrl.novelty_reference``)."""

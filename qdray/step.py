@@ -617,7 +617,8 @@ def actor_update(
 # --- how the step runs: eager, compiled, captured -------------------------------------------
 
 #: ``runtime.learner_backend``'s values: "auto" picks "compile" on a CPU and "cuda_graph" on a
-#: GPU where they work, else "eager" with one line saying why.
+#: GPU where they work, else "eager" with one line saying why. A runner's ``backend`` is what
+#: runs: one of these but "auto", or "cuda_graph(eager)" (the eager step captured).
 BACKENDS = ("auto", "eager", "compile", "cuda_graph")
 
 
@@ -625,6 +626,7 @@ class EagerRunner:
     """:func:`population_step` called as it is (torch's fused Adam kernel for Adam)."""
 
     backend = "eager"
+    compiled = False  # whether compiled code runs the step (the metric learner/compiled)
 
     def __init__(self, spec: StepSpec, reason: str | None = None) -> None:
         self.spec = spec
@@ -677,6 +679,11 @@ class CompiledRunner:
         self._warm = False
         self._compiled: dict[tuple, object] | None = {}
         _raise_recompile_limit()
+
+    @property
+    def compiled(self) -> bool:
+        """Whether compiled code runs the step: until a failed compile sends "auto" to eager."""
+        return self._compiled is not None
 
     def _compile(self, gm, example_inputs):
         from torch._inductor.compile_fx import compile_fx
@@ -771,19 +778,44 @@ class CudaGraphRunner:
     launch. The state the graph reads and writes must keep its addresses: the learner keeps
     its buffers for life and copies each generation into them. A graph is captured again if
     the state's buffers change (``data_ptr``).
+
+    What runs inside the graph is reported as it is: ``backend`` is ``"cuda_graph"`` for the
+    captured compiled step and ``"cuda_graph(eager)"`` for a captured eager one, whether it was
+    asked for (``compiled=False``, with the ``reason`` why) or the compile failed under "auto"
+    (the inner runner's fallback); ``fallback_reason`` says why, as the other runners' do.
     """
 
-    backend = "cuda_graph"
-
     def __init__(
-        self, spec: StepSpec, compiled: bool = True, flag_sets=None, fall_back: bool = False
+        self,
+        spec: StepSpec,
+        compiled: bool = True,
+        flag_sets=None,
+        fall_back: bool = False,
+        reason: str | None = None,
     ) -> None:
+        # Adam by its formulas, compiled or not, so that a compile that falls back captures the
+        # same eager step as compiled=False does.
         self.spec = replace(spec, fused_adam=False)
-        self._inner = CompiledRunner(spec, flag_sets, fall_back) if compiled else None
+        self._inner = CompiledRunner(self.spec, flag_sets, fall_back) if compiled else None
+        self._reason = reason
         self.graphs = 0
         self._capture_seconds = 0.0
-        self.fallback_reason = None
         self._captured: dict[Flags, tuple] = {}
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the captured step is the compiled one (until its compile fails, if it does)."""
+        return self._inner is not None and self._inner.compiled
+
+    @property
+    def backend(self) -> str:
+        """``"cuda_graph"`` (the compiled step captured) or ``"cuda_graph(eager)"``."""
+        return "cuda_graph" if self.compiled else "cuda_graph(eager)"
+
+    @property
+    def fallback_reason(self) -> str | None:
+        """Why the captured step is the eager one ("auto"), or None."""
+        return self._reason if self._inner is None else self._inner.fallback_reason
 
     @property
     def compile_seconds(self) -> float:
@@ -834,8 +866,12 @@ def _pointers(state: tuple) -> tuple[int, ...]:
     return tuple(0 if t is None else t.data_ptr() for t in flat)
 
 
-def compile_unavailable() -> str | None:
-    """Why ``torch.compile`` cannot run the step on this machine's CPU, or None if it can."""
+def compile_unavailable(device: torch.device | str = "cpu") -> str | None:
+    """Why ``torch.compile`` cannot run the step on ``device`` here, or None if it can.
+
+    Inductor writes a CPU's kernels in C++ (a C++ compiler, vector instructions) and a GPU's in
+    triton (:func:`_triton_unavailable`), so each device has its own check.
+    """
     try:
         import torch._dynamo
         import torch._inductor.cpp_builder as cpp_builder
@@ -843,6 +879,8 @@ def compile_unavailable() -> str | None:
         return f"this torch ({torch.__version__}) has no torch.compile: {err}"
     if not torch._dynamo.is_dynamo_supported():
         return f"torch.compile does not support this Python with torch {torch.__version__}"
+    if torch.device(device).type == "cuda":
+        return _triton_unavailable(torch.device(device))
     try:
         cpp_builder.get_cpp_compiler()
     except Exception:  # inductor's InvalidCxxCompiler, or its search failing another way
@@ -859,13 +897,49 @@ def compile_unavailable() -> str | None:
     return None
 
 
+def _triton_unavailable(device: torch.device) -> str | None:
+    """Why inductor's triton kernels cannot run on the GPU ``device``, or None if they can: the
+    triton package (inductor raises TritonMissing without it), a GPU of compute capability 7.0
+    or above (GPUTooOldForTriton), and what triton builds its kernel launchers with at the first
+    kernel, a C compiler (``$CC``, else gcc or clang on the PATH, as triton looks) and Python's
+    headers. A machine without the compiler but with triton's launchers already in its cache
+    would run; it is told to set CC all the same, since a cold cache needs it."""
+    import os
+    import shutil
+    import sysconfig
+    from pathlib import Path
+
+    from torch.utils import _triton
+
+    if not _triton.has_triton_package():
+        return f"triton is not installed (torch.compile's GPU kernels; torch {torch.__version__})"
+    if not torch.cuda.is_available():
+        return f"no CUDA device here for triton's kernels (torch {torch.__version__})"
+    major, minor = torch.cuda.get_device_capability(device)
+    if major < 7:
+        return f"this GPU (compute capability {major}.{minor}) is too old for triton (7.0 and up)"
+    cc = os.environ.get("CC")
+    if (shutil.which(cc) if cc else shutil.which("gcc") or shutil.which("clang")) is None:
+        looked = f"CC={cc!r}" if cc else "gcc, clang"
+        return f"no C compiler for triton's kernel launchers (looked for {looked}; set CC)"
+    scheme = sysconfig.get_default_scheme()
+    include = sysconfig.get_paths(scheme="posix_prefix" if scheme == "posix_local" else scheme)
+    if not (Path(include["include"]) / "Python.h").is_file():
+        return (
+            f"no Python.h in {include['include']} for triton's kernel launchers (the Python "
+            "development headers)"
+        )
+    return None
+
+
 def make_runner(
     backend: str, spec: StepSpec, device: torch.device, flag_sets: list[Flags] | None = None
 ):
     """The runner of ``runtime.learner_backend`` for a learner on ``device``.
 
-    "auto" takes "compile" on a CPU and "cuda_graph" on a GPU where ``torch.compile`` works,
-    else "eager", and says why in one line on stderr (also kept as the runner's
+    "auto" takes "compile" on a CPU and "cuda_graph" on a GPU where ``torch.compile`` works
+    (:func:`compile_unavailable` for that device), else "eager" ("cuda_graph(eager)" on a GPU:
+    the eager step captured), and says why in one line on stderr (also kept as the runner's
     ``fallback_reason``). "compile" or "cuda_graph" named outright raise where they cannot run.
     ``flag_sets``: the flag combinations the learner will use, compiled together at its first
     step.
@@ -877,14 +951,14 @@ def make_runner(
     on_gpu = device.type == "cuda"
     if backend == "cuda_graph" and not on_gpu:
         raise ValueError(f"learner backend 'cuda_graph' needs a CUDA device, got {device}")
-    reason = compile_unavailable()
+    reason = compile_unavailable(device)
     if backend == "auto" and reason is not None:
         print(f"qdray: the learner runs eagerly: {reason}", file=sys.stderr, flush=True)
         if on_gpu:  # a captured eager step still saves the launches
-            return CudaGraphRunner(spec, compiled=False, flag_sets=flag_sets)
+            return CudaGraphRunner(spec, compiled=False, flag_sets=flag_sets, reason=reason)
         return EagerRunner(spec, reason)
-    if reason is not None and backend == "compile":
-        raise RuntimeError(f"learner backend 'compile': {reason}")
+    if reason is not None:  # "compile" or "cuda_graph" named: the compiled step, or nothing
+        raise RuntimeError(f"learner backend {backend!r}: {reason}")
     if on_gpu and backend in ("auto", "cuda_graph"):
-        return CudaGraphRunner(spec, reason is None, flag_sets, fall_back=backend == "auto")
+        return CudaGraphRunner(spec, True, flag_sets, fall_back=backend == "auto")
     return CompiledRunner(spec, flag_sets, fall_back=backend == "auto")

@@ -6,6 +6,7 @@ and its compile count."""
 import os
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -329,3 +330,222 @@ def test_the_step_on_a_gpu_matches_the_eager_cpu_step(backend):
     back = PopulationLearner(config, OBS, ACT, 4, (QUALITY, DIVERSITY), 3, backend="eager")
     back.load_state_dict(gpu.state_dict())
     _assert_alike(cpu, back, _train(cpu, (2,), True, 9), _train(back, (2,), True, 9))
+
+
+# --- the CUDA graph runner's host logic, on the CPU with a stub graph ----------------------------
+
+
+class _StubGraph:
+    """A CUDA graph as :class:`qdray.step.CudaGraphRunner` sees it, on the CPU. Capturing records
+    the step's call instead of running it (a capture only records kernels); each replay runs it
+    on the recorded tensors (the learner's own buffers, the static batch) and writes the result
+    into the output the capture gave back, as the graph's kernels would write its memory."""
+
+    def __init__(self) -> None:
+        self.call = None
+        self.replays = 0
+
+    def replay(self) -> None:
+        run, out = self.call
+        out.copy_(run())
+        self.replays += 1
+
+
+class _Stubs:
+    """What the stubs saw: every graph made, the step's calls on the side stream (warm-ups)."""
+
+    def __init__(self) -> None:
+        self.graphs: list[_StubGraph] = []
+        self.side_calls = 0
+        self.on_side = False
+
+
+@pytest.fixture
+def stub_cuda(monkeypatch) -> _Stubs:
+    """torch.cuda's streams, graphs and synchronisation as the graph runner uses them, stubbed
+    so that its bookkeeping (warm-up, capture, static buffers, replay, recapture, reporting)
+    runs on CPU tensors."""
+    import contextlib
+
+    seen = _Stubs()
+    real_step = step.CudaGraphRunner._step
+
+    class Stream:
+        def wait_stream(self, other) -> None:
+            pass
+
+    @contextlib.contextmanager
+    def on_stream(stream):
+        seen.on_side = True
+        try:
+            yield
+        finally:
+            seen.on_side = False
+
+    def counted_step(self, flags, *args):
+        seen.side_calls += seen.on_side
+        return real_step(self, flags, *args)
+
+    def new_graph() -> _StubGraph:
+        seen.graphs.append(_StubGraph())
+        return seen.graphs[-1]
+
+    @contextlib.contextmanager
+    def capture(graph: _StubGraph):
+        def record(self, flags, *args):
+            # The output's shape from a call on copies: the learner's state is not moved.
+            out = real_step(self, flags, *step._state_clones(args))
+            graph.call = (lambda: real_step(self, flags, *args), out)
+            return out
+
+        step.CudaGraphRunner._step = record
+        try:
+            yield
+        finally:
+            step.CudaGraphRunner._step = counted_step
+
+    monkeypatch.setattr(step.CudaGraphRunner, "_step", counted_step)
+    monkeypatch.setattr(torch.cuda, "Stream", Stream)
+    monkeypatch.setattr(torch.cuda, "current_stream", Stream)
+    monkeypatch.setattr(torch.cuda, "stream", on_stream)
+    monkeypatch.setattr(torch.cuda, "CUDAGraph", new_graph)
+    monkeypatch.setattr(torch.cuda, "graph", capture)
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda: None)
+    return seen
+
+
+def _graphed(learner: PopulationLearner, **options) -> step.CudaGraphRunner:
+    learner.runner = step.CudaGraphRunner(learner.spec, **options)
+    return learner.runner
+
+
+@pytest.mark.parametrize("per_actor", [True, False], ids=["per_actor", "shared"])
+def test_the_graph_runner_captures_once_per_flag_set_and_replays_the_step(stub_cuda, per_actor):
+    """Against the eager step with the same Adam formulas (what a captured step runs), bit for
+    bit, target noise on: each step's batch and noise go through the static buffers, the
+    warm-ups run on copies of the state, the learner keeps its buffers across generations."""
+    mode = "per_actor" if per_actor else "shared"
+    eager, graphed = _learner(batch_mode=mode), _learner(batch_mode=mode)
+    assert eager.config.target_noise > 0 and eager.config.policy_delay == 2
+    eager.runner = step.EagerRunner(replace(eager.spec, fused_adam=False))
+    runner = _graphed(graphed, compiled=False)
+    assert (runner.backend, runner.compiled, runner.fallback_reason) == (
+        "cuda_graph(eager)",
+        False,
+        None,
+    )
+    phases = (3, 1, 4)
+    runs_e, runs_g = _train(eager, phases, per_actor), _train(graphed, phases, per_actor)
+    for (loss_e, actors_e), (loss_g, actors_g) in zip(runs_e, runs_g, strict=True):
+        assert np.array_equal(actors_e, actors_g) and loss_e.keys() == loss_g.keys()
+        assert all(np.array_equal(loss_e[k], loss_g[k], equal_nan=True) for k in loss_e)
+    assert all(map(torch.equal, eager.state_dict()["critic"], graphed.state_dict()["critic"]))
+    # Two flag sets (with and without the delayed actor step), each captured once, with two
+    # warm-ups on the side stream; every one of the 8 steps a replay.
+    assert runner.graphs == len(stub_cuda.graphs) == 2 and stub_cuda.side_calls == 4
+    assert sum(g.replays for g in stub_cuda.graphs) == 8 and runner.compile_seconds > 0
+    # The state's buffers changed (another learner's): captured again, not replayed on the old.
+    other = _learner(batch_mode=mode)
+    other.runner = runner
+    _train(other, (2,), per_actor, seed=5)
+    assert runner.graphs == 4
+
+
+def test_a_failed_compile_under_cuda_graph_is_reported(stub_cuda, monkeypatch, capsys):
+    """Under "auto" a compile that fails sends the captured step to eager: the runner says so
+    in its backend and its fallback reason (a graph of the eager step is no compiled step)."""
+
+    def broken(self, part, flags):
+        def compiled(*args):
+            raise RuntimeError("Cannot find a working triton installation.")
+
+        return compiled
+
+    monkeypatch.setattr(step.CompiledRunner, "_compiled_part", broken)
+    learner = _learner()
+    runner = _graphed(learner, compiled=True, fall_back=True)
+    assert (learner.backend, runner.compiled, runner.fallback_reason) == ("cuda_graph", True, None)
+    losses = _train(learner, (3,), True)[0][0]
+    assert all(np.isfinite(v) for v in losses.values())
+    assert (learner.backend, runner.compiled) == ("cuda_graph(eager)", False)
+    assert runner.fallback_reason == (
+        "torch.compile failed: RuntimeError: Cannot find a working triton installation."
+    )
+    assert runner.graphs == 2  # the eager step, captured
+    assert f"qdray: the learner runs eagerly: {runner.fallback_reason}" in capsys.readouterr().err
+    # Named outright, the compile's failure is raised, not run around.
+    named = _graphed(_learner(), compiled=True, fall_back=False)
+    with pytest.raises(RuntimeError, match="triton"):
+        named(step.Flags(True, False, True), *_step_args(learner))
+
+
+def _step_args(learner: PopulationLearner) -> tuple:
+    """One step's arguments for ``learner``'s runner (a fresh generation, per-actor batches)."""
+    learner.set_generation(init_actor_params(4, OBS, ACT, HIDDEN, _gen(0)), _roles(learner.kinds))
+    obs, actions, rewards, _, next_obs, terminated = (
+        torch.from_numpy(x[0]) for x in _phase(1, 0, per_actor=True)
+    )
+    reward = rewards.view(2, 2, BATCH)
+    return (
+        learner._critic_net.adam(),
+        learner._critic_target_flat,
+        learner._actor_net.adam(),
+        learner._actor_target_flat,
+        obs,
+        actions,
+        reward,
+        next_obs,
+        terminated,
+        None,
+    )
+
+
+def test_without_a_compiler_for_the_gpu_auto_captures_the_eager_step_and_says_why(monkeypatch):
+    reason = "triton is not installed (test)"
+    monkeypatch.setattr(step, "compile_unavailable", lambda device="cpu": reason)
+    spec, gpu = _learner().spec, torch.device("cuda")
+    runner = step.make_runner("auto", spec, gpu)
+    assert isinstance(runner, step.CudaGraphRunner)
+    assert (runner.backend, runner.compiled, runner.fallback_reason) == (
+        "cuda_graph(eager)",
+        False,
+        reason,
+    )
+    for named in ("cuda_graph", "compile"):  # named outright: no silent eager step
+        with pytest.raises(RuntimeError, match=f"learner backend '{named}': triton is not"):
+            step.make_runner(named, spec, gpu)
+
+
+def test_the_compile_check_on_a_gpu_is_triton_s(monkeypatch, tmp_path):
+    """On CUDA the check is what inductor's GPU kernels need (triton, a recent enough GPU, the C
+    compiler and headers triton builds its launchers with), not the CPU's C++ toolchain."""
+    from torch.utils import _triton
+
+    monkeypatch.setattr(_triton, "has_triton_package", lambda: False)
+    assert step.compile_unavailable("cuda").startswith("triton is not installed")
+    assert step.compile_unavailable("cpu") is None  # this machine's C++ toolchain works
+    monkeypatch.setattr(_triton, "has_triton_package", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert step.compile_unavailable("cuda").startswith("no CUDA device here")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: (6, 1))
+    assert "compute capability 6.1) is too old for triton" in step.compile_unavailable("cuda")
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: (9, 0))
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    assert step.compile_unavailable("cuda") == (
+        "no C compiler for triton's kernel launchers (looked for CC='/nonexistent/cc'; set CC)"
+    )
+    # The CPU's check does not look at CC, nor the GPU's at CXX.
+    assert step.compile_unavailable("cpu") is None
+    import sysconfig
+
+    cc, include = tmp_path / "cc", tmp_path / "include"
+    cc.write_text("#!/bin/sh\n")
+    cc.chmod(0o755)
+    include.mkdir()
+    monkeypatch.setenv("CC", str(cc))
+    monkeypatch.setenv("CXX", "/nonexistent/g++")
+    monkeypatch.setattr(sysconfig, "get_paths", lambda scheme=None: {"include": str(include)})
+    assert step.compile_unavailable("cuda:0").startswith(f"no Python.h in {include}")
+    (include / "Python.h").touch()
+    assert step.compile_unavailable("cuda:0") is None

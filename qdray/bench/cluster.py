@@ -140,8 +140,10 @@ def bench_iteration(
         ``gradient_steps_per_iteration`` and what they give per unit:
         ``update_ms_per_gradient_step`` and ``rollout_core_s_per_env_step`` (the rollout time
         times the evaluators: the CPU time an env step costs); ``backend`` and ``workers`` say
-        where they ran. ``overrides`` are ``key=value`` config overrides (e.g.
-        ``td3.batch_mode=shared``, or ``env.max_episode_steps=20`` for a toy run), applied after
+        where they ran, ``learner_backend`` and ``learner_fallback_reason`` what ran the
+        learner's step (:meth:`qdray.loop.Learner.step_backend`). ``overrides`` are
+        ``key=value`` config overrides (e.g. ``td3.batch_mode=shared``, or
+        ``env.max_episode_steps=20`` for a toy run), applied after
         the benchmark's own. With ``slices``, ``worker_rollouts`` holds
         :func:`bench_worker_rollout` of each slice size, timed after the iterations, when nothing
         else runs: the per-core speed that :func:`project_budget` spreads over the workers of
@@ -174,6 +176,7 @@ def bench_iteration(
             algo = QDRL(cfg)
             evaluators = algo.parts.n_evaluators
             train(algo, cfg.qdrl.max_env_steps, on_report)
+            step_backend = algo.parts.learner.step_backend()
         finally:
             torch.set_num_threads(threads)
     else:
@@ -187,6 +190,7 @@ def bench_iteration(
             evaluators = parts.n_evaluators
             try:
                 train(QDRL(cfg, parts), cfg.qdrl.max_env_steps, on_report)
+                step_backend = ray.get(parts.learner.step_backend.remote())
             finally:
                 parts.shutdown()
         finally:
@@ -211,6 +215,10 @@ def bench_iteration(
         "backend": cfg.runtime.backend,
         "workers": evaluators,
         "device": cfg.runtime.device,
+        # what ran the learner's step ("compile", "cuda_graph", "cuda_graph(eager)", ...) and
+        # why it fell back, if it did: the update's time is that step's
+        "learner_backend": step_backend["backend"],
+        "learner_fallback_reason": step_backend["fallback_reason"],
         "n_actors": n_actors,
         "iterations": len(measured),
         "env_steps_per_iteration": steps_per_iteration,

@@ -379,7 +379,9 @@ def bench_learner(
             ours, shared, sgemm = ms["per_actor"], ms["shared"], _sgemm_gflops(shape)
             runner = calls["per_actor"].learner.runner
             row = {
-                "backend": resolved,
+                # read after the timing: a compile that failed under "auto" ran eagerly
+                "backend": runner.backend,
+                "fallback_reason": runner.fallback_reason,
                 "ms_per_step": ours,
                 "ms_per_step_shared": shared,
                 "compile_s": runner.compile_seconds

@@ -37,3 +37,33 @@ def test_a_gpu_replaces_the_update_time():
     gpu = project_budget(ITERATION, cores=16, gpu_ms_per_gradient_step=5.0)
     assert gpu["update_s"] == pytest.approx(1.5)
     assert cpu["iteration_s"] - gpu["iteration_s"] == pytest.approx(13.5, abs=1e-3)
+
+
+#: `bench iteration` at toy sizes in process (what gpu-check's command line runs, smaller)
+TOY = [
+    "runtime.backend=local",
+    "runtime.device=cpu",
+    "env.max_episode_steps=20",
+    "qdrl.gradient_steps_ratio=0.5",
+    "td3.batch_size=8",
+    "td3.actor_hidden=[8, 8]",
+    "td3.critic_hidden=[8, 8]",
+    "replay.capacity=1000",
+    "archive.max_size=10",
+]
+
+
+def test_the_iteration_bench_records_what_ran_the_learners_step(monkeypatch, capsys):
+    """iteration.json's learner_backend is the step that ran, and its fallback reason why:
+    here "auto" without a compiler, the eager step."""
+    from qdray import step
+    from qdray.bench.cluster import bench_iteration
+
+    reason = "no C++ compiler for torch.compile (test)"
+    monkeypatch.setattr(step, "compile_unavailable", lambda device="cpu": reason)
+    overrides = [*TOY, "runtime.learner_backend=auto"]
+    result = bench_iteration(workers=1, iterations=1, n_actors=2, overrides=overrides)
+    assert (result["learner_backend"], result["learner_fallback_reason"]) == ("eager", reason)
+    assert f"qdray: the learner runs eagerly: {reason}" in capsys.readouterr().err
+    eager = bench_iteration(workers=1, iterations=1, n_actors=2, overrides=TOY)  # the tests' own
+    assert (eager["learner_backend"], eager["learner_fallback_reason"]) == ("eager", None)

@@ -60,11 +60,31 @@ def test_bench_learner_reports_both_batch_modes_and_the_work(monkeypatch):
     )["tiny"]
     assert row["ms_per_step"] > 0 and row["ms_per_step_shared"] > 0
     assert row["backend"] == "eager" and "ms_per_step_eager" not in row  # eager is the one timed
+    assert row["fallback_reason"] is None  # asked for, not fallen back to
     assert row["ms_per_step_against"] > 0 and row["against"] == "9a7dca4"
     assert row["gflop_per_step"] * 1e9 == pytest.approx(2 * _td3_multiply_adds(4, 3, 2, 5, 7, 11))
     assert row["sgemm_gflops"] > 0 and "speedup" not in row  # no baseline asked for
     # Timed under the learner's malloc settings, as a run's learner is (glibc on Linux).
     assert row["keep_freed_memory"] is sys.platform.startswith("linux")
+
+
+def test_bench_learner_reports_the_step_that_ran_not_the_one_asked_for(monkeypatch):
+    """A compile that fails at the first step under "auto" runs the eager step: learner.json's
+    row says so, read after the timing, with the reason."""
+    from qdray import step
+
+    def broken(self, part, flags):
+        def compiled(*args):
+            raise RuntimeError("no kernels (test)")
+
+        return compiled
+
+    monkeypatch.setattr(step, "compile_unavailable", lambda device="cpu": None)
+    monkeypatch.setattr(step.CompiledRunner, "_compiled_part", broken)
+    monkeypatch.setattr(learner_bench, "SHAPES", {"tiny": Shape(4, 3, 2, (5, 7), batch_size=11)})
+    row = learner_bench.bench_learner(steps=4, warmup=2, baseline=False, rounds=2)["tiny"]
+    assert row["backend"] == "eager"
+    assert row["fallback_reason"] == "torch.compile failed: RuntimeError: no kernels (test)"
 
 
 def test_the_sb3_baseline_trains_and_leaves_no_log_folder(tmp_path, monkeypatch):
