@@ -86,3 +86,8 @@ def test_a_link_to_a_section_finds_its_heading(doc):
         if not target.is_file() or match.group(2) not in _anchors(target):
             broken.append(f"{match.group(1) or doc.name}#{match.group(2)}")
     assert broken == []
+
+
+def test_the_readme_stays_a_front_page():
+    lines = (ROOT / "README.md").read_text().splitlines()
+    assert len(lines) <= 160, f"README.md has {len(lines)} lines: the details go to docs/"
