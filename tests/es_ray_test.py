@@ -124,9 +124,12 @@ def test_an_es_run_from_the_command_line_records_like_qd_td3(workdir_with_store,
     assert {"score/best_so_far", "es/grid_cells", "time/rollout_s", "archive/coverage"} <= keys
     artifacts = {a.path for a in client.list_artifacts(s["mlflow_run_id"])}
     assert {"archive.csv", "coverage.png"} <= artifacts
+    # Resumed once finished, the run plays no more and says what it said, in every number.
+    again = tmp_path / "again.json"
+    finished = read_summary(summary)
     resumed = subprocess.run(
-        [str(BIN / "qdray"), "resume", os.path.dirname(read_summary(summary)["checkpoint"])]
-        + ["--quiet"],
+        [str(BIN / "qdray"), "resume", os.path.dirname(finished["checkpoint"])]
+        + ["--quiet", "--summary", str(again)],
         cwd=workdir_with_store,
         env=scrubbed_environ(),
         capture_output=True,
@@ -134,6 +137,12 @@ def test_an_es_run_from_the_command_line_records_like_qd_td3(workdir_with_store,
         timeout=300,
     )
     assert resumed.returncode == 0, resumed.stderr[-3000:]
+    after = read_summary(again)
+    assert after["mlflow_run_id"] == finished["mlflow_run_id"]  # the same run, not a new one
+    assert after["wall_s"] >= finished["wall_s"]
+    assert {k: v for k, v in after.items() if k != "wall_s"} == {
+        k: v for k, v in finished.items() if k != "wall_s"
+    }
 
 
 def test_the_kill_hook_lets_exactly_one_of_many_callers_die(tmp_path):
