@@ -20,7 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
+from qdray.mlp import TanhPolicies
 from qdray.td3 import BatchedActors
+
+#: The hidden layers' nonlinearity of the policy played: QD-TD3's actor's, or the ME-ES code's
+#: network's (the ES family's default, qdray.mlp).
+ACTIVATIONS = {"relu": BatchedActors, "tanh": TanhPolicies}
 
 
 class RenderError(RuntimeError):
@@ -48,12 +53,15 @@ def episode_frames(
     frames: int = 60,
     size: int = 320,
     max_episode_steps: int | None = None,
+    hidden_activation: str = "relu",
 ) -> tuple[list[np.ndarray], list[int], np.ndarray]:
     """Plays one noiseless episode of the policy ``params`` and renders it from above.
 
     Args:
         params: ``(p,)`` or ``(1, p)`` flat actor parameters (an archive member's).
         hidden: the actor's hidden layer sizes.
+        hidden_activation: ``"relu"`` (QD-TD3's actor) or ``"tanh"`` (the ME-ES code's
+            network, :mod:`qdray.mlp`).
         seed: the start state's seed.
         frames: pictures taken, evenly over the episode (the last step included).
         size: width and height of a picture, in pixels.
@@ -71,7 +79,7 @@ def episode_frames(
     from qdray.envs import ant_maze
 
     env = ant_maze.AntMazeEnv(max_episode_steps or ant_maze.MAX_EPISODE_STEPS)
-    actor = BatchedActors(
+    actor = ACTIVATIONS[hidden_activation](
         np.asarray(params, np.float32).reshape(1, -1),
         ant_maze.OBS_DIM,
         ant_maze.ACTION_DIM,
@@ -113,6 +121,7 @@ def episode_gif(
     size: int = 320,
     max_episode_steps: int | None = None,
     title: str = "",
+    hidden_activation: str = "relu",
 ) -> Path:
     """Writes ``path``, an animated GIF of one episode (see :func:`episode_frames`), each
     picture with the score so far in a corner."""
@@ -120,7 +129,9 @@ def episode_gif(
 
     from qdray.envs import ant_maze
 
-    pictures, taken, trail = episode_frames(params, hidden, seed, frames, size, max_episode_steps)
+    pictures, taken, trail = episode_frames(
+        params, hidden, seed, frames, size, max_episode_steps, hidden_activation
+    )
     steps = len(trail) - 1
     images = []
     for picture, t in zip(pictures, taken, strict=True):
@@ -148,6 +159,7 @@ def render_in_subprocess(
     max_episode_steps: int | None = None,
     title: str = "",
     timeout_s: float = 600,
+    hidden_activation: str = "relu",
 ) -> Path:
     """:func:`episode_gif` in a fresh Python whose MuJoCo uses an offscreen context
     (``MUJOCO_GL``, default ``egl``).
@@ -163,7 +175,7 @@ def render_in_subprocess(
         command = [sys.executable, "-m", "qdray.render", str(npy), str(path), "--hidden"]
         command += [str(h) for h in hidden]
         command += ["--seed", str(seed), "--frames", str(frames), "--size", str(size)]
-        command += ["--title", title]
+        command += ["--title", title, "--activation", hidden_activation]
         if max_episode_steps:
             command += ["--steps", str(max_episode_steps)]
         try:
@@ -191,6 +203,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", type=int, default=320)
     parser.add_argument("--steps", type=int, default=None, help="episode length")
     parser.add_argument("--title", default="")
+    parser.add_argument(
+        "--activation", choices=sorted(ACTIVATIONS), default="relu", help="hidden layers'"
+    )
     args = parser.parse_args(argv)
     episode_gif(
         np.load(args.params),
@@ -201,6 +216,7 @@ def main(argv: list[str] | None = None) -> int:
         size=args.size,
         max_episode_steps=args.steps,
         title=args.title,
+        hidden_activation=args.activation,
     )
     return 0
 

@@ -15,6 +15,7 @@ CORE = (
     "config",
     "envs",
     "memory",
+    "mlp",  # the ME-ES code's policy network: numpy and torch, which render replays too
     "paper",
     "plots",
     "policies",  # plays a checkpoint's actors: core parts only, like render
