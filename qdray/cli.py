@@ -76,8 +76,10 @@ def closing_lines(summary: dict[str, Any], cfg: ExperimentConfig) -> list[str]:
         reached = summary["goal_reached_at"]
         explored = summary.get("exploration_goal_reached_at")
         if reached is not None:
+            at = summary.get("goal_reached_at_in_perturbation_steps")
+            counts = f", {at:,} of them the perturbations'" if at is not None else ""
             lines.append(
-                f"qdray: a policy reached the goal at {reached:,} env steps "
+                f"qdray: a policy reached the goal at {reached:,} env steps{counts} "
                 "(an archive episode ended in it)"
             )
         else:
@@ -146,8 +148,15 @@ def _print_summary(
     reached = summary["goal_reached_at"]
     goal = "no policy at the goal" if reached is None else f"a policy at the goal at {reached:,}"
     score = summary.get("best_score")
+    # An ES run's env steps: its perturbations' and its evaluations' apart (qdray.es).
+    split = ""
+    if summary.get("perturbation_env_steps") is not None:
+        split = (
+            f"({summary['perturbation_env_steps']:,} perturbations + "
+            f"{summary['evaluation_env_steps']:,} eval) "
+        )
     print(
-        f"done: {summary['env_steps']:,} env steps "
+        f"done: {summary['env_steps']:,} env steps {split}"
         f"| best episode return {summary['best_return']:.2f} "
         f"| {goal} "
         f"{'' if score is None else f'| best score {score:.2f} '}"

@@ -71,6 +71,29 @@ ME_ES_VARIANTS = (ME_ES_EXPLORE, ME_ES_EXPLOIT, ME_ES_EXPLORE_EXPLOIT)
 ES_VARIANTS = (ES, NS_ES, NSR_ES, NSRA_ES, *ME_ES_VARIANTS)
 ES_FITNESS = ("return", "final")
 NOVELTY_DISTANCES = ("auto", "euclidean", "squared")
+#: The ES family's policy: the ME-ES code's network, or QD-TD3's actor (qdray.es.evaluate).
+ES_POLICIES = ("me-es", "td3-actor")
+#: What the ES gradient's sum is divided by: the pairs n (the ME-ES code) or the episodes 2n.
+ES_GRADIENT_DIVISORS = ("pairs", "episodes")
+#: The novelty that draws the next policy to move (an NS-ES member, an ME-ES explore cell).
+ES_SELECTION_NOVELTIES = ("stored", "current")
+#: ME-ES exploit's value of a cell.
+ES_EXPLOIT_VALUES = ("best_train", "launch_max")
+#: Which env steps of an ES run qdrl.max_env_steps counts.
+ES_BUDGET_COUNTS = ("perturbations", "total")
+#: The values an ES run took before these knobs: a checkpoint's (or a sweep's) config written by
+#: such a qdray names none of them, and gets these back (load_config_text), so that it goes on as
+#: it began. The same as --set flags: docs/design.md, "The evolution-strategy family".
+ES_BEFORE_ME_ES_CODE = {
+    "policy": "td3-actor",
+    "obs_norm": False,
+    "action_noise": 0.0,
+    "gradient_divisor": "episodes",
+    "novelty_distance": "auto",
+    "selection_novelty": "current",
+    "exploit_value": "launch_max",
+    "budget_count": "total",
+}
 
 SELECTION_QUALITY = ("discounted", "undiscounted", "final")
 ARCHIVE_EPISODES = ("noisy", "noiseless")
@@ -241,6 +264,45 @@ class ESConfig:
         "their 2 x batch_pairs episodes (the unit of work; es.pairs must be a multiple of it)",
         default=500,
     )
+    policy: str = _help(
+        "the policy: 'me-es', the ME-ES code's (td3.actor_hidden hidden layers, tanh after "
+        "every layer, the output too; weights normc-initialised at es.init_scale, biases 0), or "
+        "'td3-actor', QD-TD3's actor (ReLU hidden layers, tanh output, PyTorch's initialisation)",
+        default="me-es",
+    )
+    init_scale: float = _help(
+        "es.policy 'me-es': each unit's incoming weights start as a Gaussian draw scaled to "
+        "this norm (the ME-ES code's normc, 0.01)",
+        default=0.01,
+    )
+    obs_norm: bool = _help(
+        "observations normalised by the run's running statistics, (s - mean) / std with std "
+        "at least 0.1 (the ME-ES code's); the statistics grow from the perturbations' "
+        "episodes after each generation and are checkpointed; each archived policy keeps the "
+        "ones it was evaluated with",
+        default=True,
+    )
+    obs_stats_prob: float = _help(
+        "es.obs_norm: the chance that a perturbation's episode adds its observations to the "
+        "statistics (0.01, the ME-ES code's)",
+        default=0.01,
+    )
+    action_noise: float = _help(
+        "std of the Gaussian noise added to every action of the perturbations' episodes (0.01, "
+        "the ME-ES code's); the mean's evaluation plays without",
+        default=0.01,
+    )
+    gradient_divisor: str = _help(
+        "the gradient is sum_i (w_i+ - w_i-) eps_i over the number of 'pairs' n (the ME-ES "
+        "code) or of 'episodes' 2n (the NS-ES code); the weight decay is added after, so this "
+        "sets their ratio",
+        default="pairs",
+    )
+    budget_count: str = _help(
+        "the env steps qdrl.max_env_steps counts: the 'perturbations' (the ME-ES code's count "
+        "of sampled steps) or the 'total', the mean's evaluations included; both are logged",
+        default="perturbations",
+    )
     sigma: float = _help("noise standard deviation (0.02 in the ES codes)", default=0.02)
     lr: float = _help("Adam step size on the mean (0.01 in the ES codes)", default=0.01)
     l2coeff: float = _help(
@@ -274,9 +336,25 @@ class ESConfig:
         "nearest neighbours of the novelty (10 in the NS-ES and ME-ES codes)", default=10
     )
     novelty_distance: str = _help(
-        "novelty: the mean 'euclidean' distance to the k nearest (the NS-ES code) or the mean "
-        "'squared' one (the ME-ES code); 'auto': each variant its own code's",
-        default="auto",
+        "novelty: the mean 'squared' distance to the k nearest (the ME-ES code, every variant) "
+        "or the mean 'euclidean' one (the NS-ES code); 'auto': NS-ES, NSR-ES and NSRA-ES "
+        "euclidean, ME-ES squared",
+        default="squared",
+    )
+    selection_novelty: str = _help(
+        "the novelty that draws the next policy to move: 'stored' (the ME-ES code's): an NS "
+        "member's is the mean novelty of its evaluation's episodes, computed when it was "
+        "evaluated (10 for the starting members), an ME-ES explore cell's that of its elite "
+        "against the archive before the last evaluated outcome joined it, its own zero distance "
+        "left out; 'current': against the whole archive now, the member's own outcome in it",
+        default="stored",
+    )
+    exploit_value: str = _help(
+        "ME-ES exploit's value of a cell: 'best_train' (the ME-ES code's): the best perturbation "
+        "fitness of the last generation that set the cell's elite or was launched from it; "
+        "'launch_max': the larger of the elite's fitness and the best perturbation of every "
+        "block launched from the cell",
+        default="best_train",
     )
     meta_population: int = _help(
         "NS-ES, NSR-ES, NSRA-ES: members of the meta-population, each with its own Adam (5 in "
@@ -295,9 +373,15 @@ class ESConfig:
         default=0.1,
     )
     grid_bins: int = _help(
-        "ME-ES: grid cells per outcome dimension over the env's outcome bounds (10, the ME-ES "
-        "code's ANT-MAZE grid)",
+        "ME-ES: grid cells per outcome dimension over es.grid_bounds (10, the ME-ES code's "
+        "ANT-MAZE grid)",
         default=10,
+    )
+    grid_bounds: tuple[tuple[float, ...], ...] = _help(
+        "ME-ES: the grid's [low, high] per outcome dimension, outcomes outside in the edge "
+        "cells; empty: the env's (ANT-MAZE [-40, 40] on both, the ME-ES code's; POINT-MAZE its "
+        "arena)",
+        default=(),
     )
     cell_generations: int = _help(
         "ME-ES: consecutive generations spent from one selected cell, with one Adam (10)",
@@ -771,6 +855,24 @@ def _validate_es(cfg: ExperimentConfig) -> None:
         )
     _check_choice("es.fitness", e.fitness, ES_FITNESS)
     _check_choice("es.novelty_distance", e.novelty_distance, NOVELTY_DISTANCES)
+    _check_choice("es.policy", e.policy, ES_POLICIES)
+    _check_choice("es.gradient_divisor", e.gradient_divisor, ES_GRADIENT_DIVISORS)
+    _check_choice("es.selection_novelty", e.selection_novelty, ES_SELECTION_NOVELTIES)
+    _check_choice("es.exploit_value", e.exploit_value, ES_EXPLOIT_VALUES)
+    _check_choice("es.budget_count", e.budget_count, ES_BUDGET_COUNTS)
+    _check_positive("es.init_scale", e.init_scale)
+    _check_positive("es.action_noise", e.action_noise, strict=False)
+    if not 0 <= e.obs_stats_prob <= 1:
+        raise ConfigError(f"es.obs_stats_prob: must be in [0, 1], got {e.obs_stats_prob}")
+    if e.grid_bounds:
+        from qdray.envs import ENVS  # local: the env registry imports gymnasium
+
+        dims = ENVS[cfg.env.id].outcome_dim
+        if len(e.grid_bounds) != dims or any(len(b) != 2 or not b[0] < b[1] for b in e.grid_bounds):
+            raise ConfigError(
+                f"es.grid_bounds: expected {dims} pairs [low, high] with low < high (or none: "
+                f"the env's), got {[list(b) for b in e.grid_bounds]}"
+            )
     _check_choice("preset", cfg.preset, PRESETS)
     _check_positive("qdrl.max_env_steps", cfg.qdrl.max_env_steps)
     _check_choice("runtime.backend", cfg.runtime.backend, BACKENDS)
@@ -843,8 +945,21 @@ def _with_preset(data: dict[str, Any]) -> dict[str, Any]:
 
 
 def load_config_text(text: str) -> ExperimentConfig:
-    """A config from TOML text (a checkpoint's copy of its run's config)."""
-    return validate(_build(ExperimentConfig, _with_preset(tomllib.loads(text))))
+    """A config from TOML text (a checkpoint's copy of its run's config, which names every key
+    of the qdray that wrote it). An ES run's that names no ``es.policy`` was written before the
+    ME-ES code's ES was the default: it gets the values that run had
+    (:data:`ES_BEFORE_ME_ES_CODE`), so that it resumes as it began."""
+    data = tomllib.loads(text)
+    es = data.get("es")
+    if data.get("qdrl", {}).get("variant") in ES_VARIANTS and isinstance(es, dict):
+        if "policy" not in es:
+            from qdray.envs import ENVS  # local: the env registry imports gymnasium
+
+            env = ENVS.get(data.get("env", {}).get("id", ""))
+            # Its grid spanned the env's outcome bounds.
+            grid = [list(b) for b in env.outcome_bounds] if env is not None else []
+            data["es"] = {**ES_BEFORE_ME_ES_CODE, "grid_bounds": grid, **es}
+    return validate(_build(ExperimentConfig, _with_preset(data)))
 
 
 def load_config(

@@ -41,6 +41,11 @@ class Progress:
 
     The speed and the time left count the steps played since the line-writer was made, from
     ``start_steps`` (a resumed run's steps before the resume were played by another process).
+    The steps, their share of ``total_steps`` and the time left are those the budget counts
+    (:attr:`qdray.report.IterationReport.counted_steps`); an ES run's line also gives its
+    perturbations' and its evaluations' steps apart, with their sum. The speed is of every env
+    step played (from ``start_env_steps``, by default ``start_steps``), the time left at the
+    budget's count's own pace.
     """
 
     def __init__(
@@ -50,30 +55,41 @@ class Progress:
         every_s: float = 1.0,
         start_steps: int = 0,
         clock=time.perf_counter,
+        start_env_steps: int | None = None,
     ):
         self.total = total_steps
         self.stream = stream
         self.every_s = every_s
         self.start_steps = start_steps
+        self.start_env_steps = start_steps if start_env_steps is None else start_env_steps
         self.clock = clock
         self.t0 = clock()
         self.last = -float("inf")
 
     def __call__(self, report, force: bool = False) -> None:
         now = self.clock()
-        if not force and now - self.last < self.every_s and report.env_steps < self.total:
+        counted = report.counted_steps
+        if not force and now - self.last < self.every_s and counted < self.total:
             return
         self.last = now
         elapsed = now - self.t0
-        played = report.env_steps - self.start_steps
-        speed = played / elapsed if elapsed > 0 else 0.0
-        left = (self.total - report.env_steps) / speed if speed > 0 else float("nan")
+        pace = (counted - self.start_steps) / elapsed if elapsed > 0 else 0.0
+        speed = (report.env_steps - self.start_env_steps) / elapsed if elapsed > 0 else 0.0
+        left = (self.total - counted) / pace if pace > 0 else float("nan")
         m = report.metrics
+        # An ES run's two counts: the budget's share above is of one of them (or their sum).
+        split = ""
+        if "es/perturbation_env_steps" in m:
+            perturbations = int(m["es/perturbation_env_steps"])
+            evaluations = int(m["es/evaluation_env_steps"])
+            split = f" ({perturbations:,} perturbations + {evaluations:,} eval)"
+            if report.budget_steps is not None and report.budget_steps != report.env_steps:
+                split = f" perturbations (+{evaluations:,} eval = {report.env_steps:,})"
         # The paper's score (minus the final distance to the goal) where the env has a goal.
         score = f"| score {m['score/best_so_far']:7.2f} " if "score/best_so_far" in m else ""
         print(
-            f"it {report.iteration:5d} | steps {report.env_steps:>9,}/{self.total:,} "
-            f"({100 * report.env_steps / self.total:5.1f}%) | best {m['return/best_so_far']:8.2f} "
+            f"it {report.iteration:5d} | steps {counted:>9,}/{self.total:,}{split} "
+            f"({100 * counted / self.total:5.1f}%) | best {m['return/best_so_far']:8.2f} "
             f"{score}| archive {int(m['archive/size']):5d} | {speed:7.0f} steps/s | "
             f"left {format_duration(left) if left == left else '?'}",
             file=self.stream or sys.stderr,
@@ -145,12 +161,15 @@ def log_episode(tracker, algo, table: dict) -> None:
     outcomes = table_outcomes(table)
     best = int(np.argmax(algo.scores(outcomes)))
     params = algo.member_params(best)
+    # The ES family's default policy is the ME-ES code's network, tanh in its hidden layers.
+    me_es = algo.cfg.is_es and algo.cfg.es.policy == "me-es"
     with tempfile.TemporaryDirectory() as tmp:
         try:
             gif = render_in_subprocess(
                 params,
                 algo.cfg.td3.actor_hidden,
                 Path(tmp) / "episode.gif",
+                hidden_activation="tanh" if me_es else "relu",
                 seed=algo.cfg.seed,
                 frames=30,
                 max_episode_steps=algo.cfg.env.max_episode_steps or None,
@@ -285,9 +304,14 @@ def _train_and_record(
             if earlier is not None:
                 curves = earlier
     # Speed and time left from this process's own steps: a resumed run's earlier steps are not.
-    progress = (
-        None if options.quiet else Progress(cfg.qdrl.max_env_steps, start_steps=algo.env_steps)
-    )
+    progress = None
+    if not options.quiet:
+        progress = Progress(
+            cfg.qdrl.max_env_steps,
+            # An ES run's budget may count its perturbations' steps alone (es.budget_count).
+            start_steps=algo.budget_steps() if cfg.is_es else algo.env_steps,
+            start_env_steps=algo.env_steps,
+        )
 
     def checkpoint() -> Path:
         return save_checkpoint(
@@ -361,6 +385,8 @@ def _train_and_record(
         coverage_map = tracker.artifact_location("coverage.png")
     summary = {
         "env_steps": algo.env_steps,
+        # ES: the perturbations' and the evaluations' apart, and events at the first's count.
+        **(algo.step_summary() if cfg.is_es else {}),
         "best_return": algo.best_return,
         # A policy's: the first env step at which an archive episode ended in the goal.
         "goal_reached_at": algo.goal_reached_at,
@@ -396,7 +422,11 @@ def _train_and_record(
         "settings": {
             "max_env_steps": cfg.qdrl.max_env_steps,
             **(
-                {"es_pairs": cfg.es.pairs}
+                {
+                    "es_pairs": cfg.es.pairs,
+                    "es_policy": cfg.es.policy,
+                    "es_budget_count": cfg.es.budget_count,
+                }
                 if cfg.is_es
                 else {"gradient_steps_ratio": cfg.qdrl.gradient_steps_ratio}
             ),

@@ -24,6 +24,14 @@ class IterationReport:
     env_steps: int
     gradient_steps: int
     metrics: dict[str, float] = field(default_factory=dict)
+    # The env steps the run's budget counts, where that is not env_steps (an ES run's
+    # perturbations' alone, es.budget_count); None: env_steps.
+    budget_steps: int | None = None
+
+    @property
+    def counted_steps(self) -> int:
+        """The env steps the budget counts."""
+        return self.env_steps if self.budget_steps is None else self.budget_steps
 
 
 def score_mark_key(mark: float) -> str:

@@ -360,7 +360,10 @@ def plan(sweep: Sweep, client, experiment_id: str) -> dict[str, str]:
         if run is None:
             out[m.key] = "start"
         elif run.info.status == "FINISHED":
-            steps = run.data.metrics.get("summary/env_steps", math.inf)
+            # The steps the budget counts: an ES run's may be its perturbations' alone.
+            metrics = run.data.metrics
+            steps = metrics.get("summary/budget_env_steps", metrics.get("summary/env_steps"))
+            steps = math.inf if steps is None else steps
             out[m.key] = "extend" if saved and steps < m.cfg.qdrl.max_env_steps else "done"
         elif saved:
             out[m.key] = "resume"

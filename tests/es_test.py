@@ -33,6 +33,8 @@ def test_centered_ranks_by_hand():
 
 
 def test_es_gradient_is_the_brute_force_sum():
+    """Over the n pairs, as the ME-ES code divides it (tests/es_reference_test.py has it by
+    hand); over the 2n episodes with es.gradient_divisor = "episodes"."""
     table = NoiseTable(seed=3, size=1000)
     rng = np.random.default_rng(0)
     dim, n = 7, 9
@@ -41,8 +43,10 @@ def test_es_gradient_is_the_brute_force_sum():
     want = np.zeros(dim)
     for i in range(n):
         want += (weights[i, 0] - weights[i, 1]) * table.noise[offsets[i] : offsets[i] + dim]
-    want /= 2 * n
-    np.testing.assert_allclose(es_gradient(weights, offsets, table, dim, chunk=4), want, rtol=1e-5)
+    got = es_gradient(weights, offsets, table, dim, chunk=4)
+    np.testing.assert_allclose(got, want / n, rtol=1e-5)
+    got = es_gradient(weights, offsets, table, dim, chunk=4, divisor="episodes")
+    np.testing.assert_allclose(got, want / (2 * n), rtol=1e-5)
 
 
 def test_noise_offsets_leave_room_and_tables_agree():
@@ -74,7 +78,9 @@ def test_weight_decay_by_hand_at_a_step_where_its_coefficient_shows():
     about ``stepsize sign(d)`` whatever d's size, so one step shows the decay's sign only; the
     second step's size depends on the ratio of its d to the first's, so on the coefficient.
     Two steps worked by hand, the second with no gradient (the decay alone, which pulls theta
-    toward zero)."""
+    toward zero). ``g`` is the gradient as es_gradient gives it, over the n pairs (the ME-ES
+    code's), so the decay weighs half as much beside it as over the 2n episodes: that
+    composition is worked by hand in tests/es_reference_test.py."""
     lr, l2, b1, b2, eps = 0.1, 0.5, 0.9, 0.999, 1e-8
     theta0 = np.array([1.0, -0.5])
     g1, g2 = np.array([0.3, 0.4]), np.zeros(2)
@@ -364,6 +370,13 @@ def test_an_ant_maze_es_run_goes_through_the_same_path(variant, tmp_path):
     )
     summary = run_experiment(cfg, RunOptions(quiet=True, output_dir=tmp_path / "out"))
     assert summary["env_steps"] >= 1000 and summary["iterations"] >= 5
+    # The budget counts the perturbations' steps; the summary gives both counts.
+    assert summary["budget_env_steps"] == summary["perturbation_env_steps"] >= 1000
+    assert (
+        summary["perturbation_env_steps"] + summary["evaluation_env_steps"]
+        == (summary["env_steps"])
+    )
+    assert summary["settings"]["es_policy"] == "me-es"
     assert np.isfinite(summary["best_score"]) and -70 < summary["best_score"] < -50
     assert summary["archive_size"] >= 1
     assert (tmp_path / "out" / "archive.csv").exists()
@@ -375,3 +388,159 @@ def test_me_es_explore_exploit_alternates_blocks_starting_with_exploit():
     train_es(algo, 10**12, lambda r: modes.append(algo.explore) or r.iteration >= 6)
     # The initial evaluation's report, then blocks of two generations: exploit, explore, exploit.
     assert modes[1:] == [False, False, True, True, False, False]
+
+
+class _LineEnv:
+    """Two episodes on a line: observation = position, a step adds the action's first
+    coordinate; episode 0 ends (terminated) at its second step, episode 1 runs the horizon."""
+
+    num_envs, max_episode_steps, outcome_dim = 2, 3, 1
+
+    def reset(self, rng):
+        self.pos, self.t = np.array([[1.0], [10.0]]), 0
+        return self.pos.copy()
+
+    def step(self, actions):
+        self.t += 1
+        self.pos = self.pos + actions[:, :1]
+        terminated = np.array([self.t >= 2, False])
+        return self.pos.copy(), np.ones(2), terminated, self.pos.copy()
+
+
+class _Ones:
+    n_actors = 2
+
+    def act(self, obs):
+        return np.ones((2, 1), np.float32)
+
+
+def test_a_recording_episode_sums_its_first_observation_and_each_one_it_steps_to():
+    """The ME-ES code's training rollout records the reset observation, then the observation
+    every step returns, the terminal one included, and nothing after the episode ends
+    (``simulate``: count = steps + 1). Episode 0: 1, 2, 3 (ends at its second step); episode 1
+    is not recording. With noise, the noise reaches the env."""
+    from qdray.es.evaluate import play
+
+    played = play(_LineEnv(), _Ones(), None, record=np.array([True, False]))
+    assert played.lengths.tolist() == [2, 3]
+    assert played.obs_count.tolist() == [3, 0]
+    assert played.obs_sum[:, 0].tolist() == [6.0, 0.0]
+    assert played.obs_sumsq[:, 0].tolist() == [14.0, 0.0]
+    noisy = play(_LineEnv(), _Ones(), None, noise=lambda: np.full((2, 1), 0.5))
+    np.testing.assert_allclose(noisy.final_outcomes[:, 0], [1 + 2 * 1.5, 10 + 3 * 1.5])
+    assert noisy.obs_sum is None  # nothing recorded, nothing kept
+
+
+def test_perturbations_are_training_rollouts_and_the_mean_plays_without_noise():
+    """es.action_noise perturbs the perturbations' actions alone; with es.obs_stats_prob = 1
+    every perturbation's episode records its observations (its steps + 1 of them), and the
+    mean's evaluation records none, played alone or in a chunk's batch."""
+    from qdray.es.evaluate import ESEvaluator
+
+    cfg = _cfg("es", "es.obs_stats_prob=1")
+    ev = ESEvaluator(cfg)
+    theta = np.full(ev.dim, 0.05, np.float32)
+    offsets = ev.table.sample_offsets(np.random.default_rng(0), ev.dim, cfg.es.pairs)
+    noisy, centre = ev.perturbed(theta, offsets, 1, [0, 1], centre=(theta, 3, 0))
+    quiet, _ = ESEvaluator(_cfg("es", "es.action_noise=0")).perturbed(theta, offsets, 1, [0, 1])
+    assert not np.array_equal(noisy[0].returns, quiet[0].returns)
+    alone = ESEvaluator(_cfg("es", "es.action_noise=0")).centre(theta, 3, 0)
+    np.testing.assert_array_equal(centre.returns, alone.returns)
+    for chunk in noisy:
+        np.testing.assert_array_equal(chunk.obs_count, chunk.lengths + 1)
+    assert not centre.obs_count.any() and alone.obs_sum is None
+    none, _ = ESEvaluator(_cfg("es", "es.obs_stats_prob=0")).perturbed(theta, offsets, 1, [0])
+    assert not none[0].obs_count.any()
+
+
+def test_the_statistics_grow_from_each_generations_recorded_observations():
+    """After each generation the run's statistics are the last ones plus what its perturbations
+    recorded (the evaluation read the old ones); an archived member, its statistics folded in,
+    plays on raw observations as its network did on normalised ones."""
+    from qdray.mlp import TanhPolicies
+
+    algo = ESRun(_cfg("es", "es.obs_stats_prob=0.5"))
+    grown = []
+    perturbed = algo.parts.perturbed
+
+    def recorded(*args):
+        chunks, centre = perturbed(*args)
+        grown.append(sum(int(c.obs_count.sum()) for c in chunks))
+        return chunks, centre
+
+    algo.parts.perturbed = recorded
+    counts = []
+    train_es(algo, 10**12, lambda r: counts.append(algo.obs_stats.count) or r.iteration >= 3)
+    # The start evaluates and records nothing; then each generation adds its own recordings
+    # (with the evaluation overlapped, the last generation's perturbations are played early).
+    np.testing.assert_allclose(np.diff(counts), grown[:3])
+    assert algo.history["obs"][0][1].tolist() == [1.0, 1.0]  # the start read mean 0, std 1
+    mean, std = algo.history["obs"][-1]
+    assert not np.allclose(std, 1.0)
+    info = algo.env_info
+    obs = np.random.default_rng(0).uniform(-1, 1, size=(1, info.obs_dim)).astype(np.float32)
+    raw = TanhPolicies(algo.member_params(len(algo.history["obs"]) - 1)[None], 2, 2, algo.hidden)
+    normed = TanhPolicies(algo.history["params"][-1][None], 2, 2, algo.hidden)
+    np.testing.assert_allclose(raw.act(obs), normed.act((obs - mean) / std), atol=1e-5)
+
+
+@pytest.mark.parametrize("count", ["perturbations", "total"])
+def test_the_budget_counts_the_perturbations_or_every_step(count):
+    """env_steps is the perturbations' steps plus the evaluations'; es.budget_count says which
+    the budget is of: the run stops at the first iteration that reaches it, and each report
+    says the count (budget_steps) beside env_steps. An iteration plays 16,000 perturbation
+    steps and 800 evaluation ones (the start 800 too): at 33,000 the perturbations' count
+    stops after 3 iterations (48,000), the total after 2 (32,000 + 2,400)."""
+    algo = ESRun(_cfg("es", f"es.budget_count={count}"))
+    reports = []
+    train_es(algo, 33_000, reports.append)
+    assert algo.iteration == (3 if count == "perturbations" else 2)
+    assert algo.env_steps == algo.perturbation_steps + algo.evaluation_steps
+    assert algo.evaluation_steps == 4 * 200 * (algo.iteration + 1)  # 4 episodes an iteration
+    counted = [r.budget_steps for r in reports]
+    assert counted[-1] >= 33_000 > counted[-2]
+    assert counted[-1] == (algo.perturbation_steps if count == "perturbations" else algo.env_steps)
+    assert reports[-1].metrics["es/perturbation_env_steps"] == algo.perturbation_steps
+    summary = algo.step_summary()
+    assert summary["budget_env_steps"] == counted[-1]
+    assert summary["perturbation_env_steps"] + summary["evaluation_env_steps"] == algo.env_steps
+
+
+def test_the_progress_line_gives_both_counts():
+    import io
+
+    from qdray.experiment import Progress
+    from qdray.report import IterationReport
+
+    out = io.StringIO()
+    now = [0.0]
+    progress = Progress(100_000, out, clock=lambda: now[0])
+    now[0] = 2.0
+    metrics = {
+        "return/best_so_far": -3.0,
+        "archive/size": 5.0,
+        "es/perturbation_env_steps": 8_000.0,
+        "es/evaluation_env_steps": 2_000.0,
+    }
+    progress(IterationReport(3, 10_000, 0, metrics, budget_steps=8_000))
+    line = out.getvalue()
+    assert "8,000/100,000 perturbations (+2,000 eval = 10,000)" in line
+    assert "5000 steps/s" in line  # every env step played, over 2 s
+    assert "left 23s" in line  # 92,000 perturbation steps at 4,000 a second
+
+
+def test_a_checkpoint_config_from_before_the_me_es_code_keeps_its_old_es():
+    """A checkpoint's config names every key of the qdray that wrote it: an ES run's without
+    es.policy was written before the ME-ES code's ES, and resumes with the values it ran."""
+    from qdray.config import ES_BEFORE_ME_ES_CODE, load_config_text, to_toml
+
+    for env in ("point_maze", "ant_maze"):
+        text = to_toml(load_config(ROOT / "experiments" / env / "nsra-es.toml"))
+        new = set(ES_BEFORE_ME_ES_CODE) | {"grid_bounds", "init_scale", "obs_stats_prob"}
+        old = "\n".join(line for line in text.splitlines() if line.split(" = ")[0] not in new)
+        cfg = load_config_text(old)
+        assert {k: getattr(cfg.es, k) for k in ES_BEFORE_ME_ES_CODE} == ES_BEFORE_ME_ES_CODE
+        from qdray.envs import ENVS
+
+        assert cfg.es.grid_bounds == ENVS[cfg.env.id].outcome_bounds
+        assert load_config_text(text).es.policy == "me-es"  # a config of now stays as it is

@@ -18,11 +18,13 @@ from conftest import ROOT
 from qdray.config import load_config
 from qdray.es.algorithms import ESRun
 
-#: The novelty archive: two outcomes, and the novelty is the distance to the nearest (k = 1).
+#: The novelty archive: two outcomes, and the novelty is the squared distance to the nearest
+#: (k = 1; the mean squared distance to the k nearest, the ME-ES code's, for every variant).
 ARCHIVE = [np.array([0.0, 0.0]), np.array([10.0, 0.0])]
 #: Three pairs' final outcomes, ``(pair, +/-, 2)``. Their distances to the nearest archive point:
-#: (1, 0): 1; (0, 6): 6; (4, 0): 4; (8, 0): 2 (to (10, 0)); (5, 0): 5; (10, 3): 3. Squared
-#: distances (ME-ES's novelty) keep the order.
+#: (1, 0): 1; (0, 6): 6; (4, 0): 4; (8, 0): 2 (to (10, 0)); (5, 0): 5; (10, 3): 3, so the
+#: squared distances are 1, 36, 16, 4, 25, 9: the same order, the same ranks. (The Euclidean
+#: distance of es.novelty_distance = "euclidean" ranks them alike.)
 OUTCOMES = np.array([[[1.0, 0.0], [0.0, 6.0]], [[4.0, 0.0], [8.0, 0.0]], [[5.0, 0.0], [10.0, 3.0]]])
 #: Novelty 1, 6, 4, 2, 5, 3: ranks 0, 5, 3, 1, 4, 2, centred r / 5 - 0.5.
 N = np.array([[-0.5, 0.5], [0.1, -0.3], [0.3, -0.1]])

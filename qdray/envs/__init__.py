@@ -63,6 +63,9 @@ class EnvInfo:
             state of each observation ``(..., obs_dim)`` (float64) under the config's `env`
             section: the potential of qdray's reward shaping (``td3.reward_shaping =
             "potential"``); None where the env has none.
+        grid_bounds: ME-ES's MAP-Elites grid, `(low, high)` per outcome dimension, where it is
+            not `outcome_bounds`: the ME-ES code's own grid for the env (`es.grid_bounds`
+            overrides it).
     """
 
     id: str
@@ -79,6 +82,7 @@ class EnvInfo:
     config_keys: dict[str, str] = field(default_factory=dict)
     episode_picture: bool = False
     state_reward: Callable[..., np.ndarray] | None = None
+    grid_bounds: tuple[tuple[float, float], ...] | None = None
 
     def scores(self, final_outcomes: Any) -> np.ndarray | None:
         """The paper's score of each episode: minus the distance from its final outcome
@@ -141,6 +145,9 @@ ENVS: dict[str, EnvInfo] = {
         outcome_dim=ant_maze.AntMazeVec.outcome_dim,
         max_episode_steps=ant_maze.MAX_EPISODE_STEPS,
         outcome_bounds=ant_maze.OUTCOME_BOUNDS,
+        # The ME-ES code's AntMaze grid (es_modular/interaction/interaction.py, min_max_bcs):
+        # 10 cells of 8 on each axis from -40 to 40, wider than the arena's [-30, 40].
+        grid_bounds=((-40.0, 40.0), (-40.0, 40.0)),
         # The inner walls A, B, C; the border walls lie on the edges of the outcome bounds.
         walls=ant_maze.WALLS,
         goal=(float(ant_maze.GOAL[0]), float(ant_maze.GOAL[1]), ant_maze.GOAL_HALF_SIZE),

@@ -1,13 +1,16 @@
 """The math of the evolution-strategy family, with no Ray and no environment in it.
 
 - :func:`centered_ranks` and :func:`es_gradient`: the gradient estimate of Salimans et al. (2017),
-  mirrored pairs and centred ranks, as their public code computes it.
+  mirrored pairs and centred ranks, as the ME-ES code computes it (uber-research/
+  Map-Elites-Evolutionary, ``es_modular/stats.py`` and ``es_modular/es.py``).
 - :class:`NoiseTable`: one block of Gaussian noise that every worker builds from the same seed, so
   that a perturbation travels as one integer (its offset in the table).
 - :class:`Adam`: the optimiser on the search distribution's mean, with the L2 term of the
   ES code added to the estimated gradient.
-- :func:`novelty`: NS-ES's novelty (Conti et al. 2018): the mean Euclidean distance of a
-  behaviour to its k nearest neighbours in the archive.
+- :func:`novelty`: NS-ES's novelty (Conti et al. 2018): the mean distance of a behaviour to its
+  k nearest neighbours in the archive, squared as the ME-ES code's ``bc_archive.py`` has it or
+  Euclidean as the NS-ES code's.
+- :class:`ObsStats`: the ME-ES code's running observation statistics (``RunningStat``).
 - :class:`NSRAWeight`: NSRA-ES's adaptive weight between reward and novelty.
 - :class:`Grid`: ME-ES's MAP-Elites grid over the outcome space (Colas et al. 2020).
 """
@@ -66,7 +69,12 @@ class NoiseTable:
 
 
 def es_gradient(
-    weights: np.ndarray, offsets: np.ndarray, table: NoiseTable, dim: int, chunk: int = 500
+    weights: np.ndarray,
+    offsets: np.ndarray,
+    table: NoiseTable,
+    dim: int,
+    chunk: int = 500,
+    divisor: str = "pairs",
 ) -> np.ndarray:
     """The ES estimate of the gradient of the expected (rank-transformed) fitness.
 
@@ -77,11 +85,18 @@ def es_gradient(
         table: the noise table.
         dim: number of parameters.
         chunk: pairs summed at a time (memory).
+        divisor: ``"pairs"``, the sum over ``n`` (the ME-ES code's ``compute_grads``:
+            ``grads /= len(fitness)``, ``fitness`` being ``(n, 2)``), or ``"episodes"``, over
+            ``2 n`` (the NS-ES code's, the number of episodes).
 
     Returns:
-        ``sum_i (w_i+ - w_i-) eps_i / (2 n)``: the ES code's normalisation, by the number of
-        episodes; sigma is left to the step size, as there.
+        ``sum_i (w_i+ - w_i-) eps_i / n`` (or ``/ (2 n)``); sigma is left to the step size, as in
+        both codes (the ME-ES code's ``divide_gradient_by_noise_std`` is False). The weight
+        decay is added to this before Adam (:func:`ascent_update`), so the divisor sets how
+        large the decay is beside the gradient: Adam's step does not cancel it.
     """
+    if divisor not in ("pairs", "episodes"):
+        raise ValueError(f"divisor: 'pairs' or 'episodes', got {divisor!r}")
     weights = np.asarray(weights, dtype=np.float64)
     if weights.ndim != 2 or weights.shape[1] != 2 or len(weights) != len(offsets):
         raise ValueError(f"weights: expected ({len(offsets)}, 2), got {weights.shape}")
@@ -89,7 +104,7 @@ def es_gradient(
     g = np.zeros(dim, dtype=np.float64)
     for a in range(0, len(offsets), chunk):
         g += diff[a : a + chunk] @ table.rows(offsets[a : a + chunk], dim)
-    return g / weights.size
+    return g / (len(weights) if divisor == "pairs" else weights.size)
 
 
 @dataclass
@@ -136,17 +151,75 @@ def ascent_update(
     return (theta + optimizer.step(-gradient + l2coeff * theta)).astype(theta.dtype)
 
 
-def novelty(points: np.ndarray, archive: np.ndarray, k: int, squared: bool = False) -> np.ndarray:
+def novelty(
+    points: np.ndarray,
+    archive: np.ndarray,
+    k: int,
+    squared: bool = False,
+    skip_own: bool = False,
+) -> np.ndarray:
     """Mean distance of each point to its ``k`` nearest archive points (``k`` clipped to the
     archive's size): Euclidean, as the NS-ES code computes it, or ``squared``, as the ME-ES code
-    does. ``(n, d)``, ``(m, d)`` -> ``(n,)``."""
+    does (``bc_archive.py``'s ``compute_novelty``: ``(distances ** 2).mean(axis=1)`` over the
+    ``min(k, size)`` nearest by Euclidean distance). ``(n, d)``, ``(m, d)`` -> ``(n,)``.
+
+    ``skip_own``: a point whose nearest archive point is at distance 0 is the archive's own
+    point, and that neighbour is left out (the mean is over the other ``min(k, size) - 1``),
+    as ``compute_novelty`` does for a single point already in the archive (an ME-ES cell's
+    elite). A point with no other neighbour left has no novelty: NaN."""
     points, archive = np.atleast_2d(points), np.atleast_2d(archive)
     if len(archive) == 0:
         return np.zeros(len(points))
     k = min(k, len(archive))
     dist, _ = cKDTree(archive).query(points, k=k)
     dist = np.asarray(dist, dtype=np.float64).reshape(len(points), k)
-    return (dist**2 if squared else dist).mean(axis=1)
+    dist = dist**2 if squared else dist
+    if not skip_own:
+        return dist.mean(axis=1)
+    own = dist[:, 0] == 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        others = dist[:, 1:].sum(axis=1) / (k - 1)
+    return np.where(own, others, dist.mean(axis=1))
+
+
+class ObsStats:
+    """Running observation statistics, as the ME-ES code keeps them (``es_modular/stats.py``,
+    ``RunningStat`` with ``eps = 1e-2``): sums of the observations and of their squares and
+    their count, starting from ``sum = 0``, ``sumsq = eps``, ``count = eps``, so that the
+    first statistics are mean 0 and std 1; ``std = sqrt(max(sumsq / count - mean^2, 1e-2))``,
+    at least 0.1. qdray sums in float64 (the code's float32 sums lose digits over millions of
+    observations)."""
+
+    def __init__(self, dim: int, eps: float = 1e-2):
+        self.sum = np.zeros(dim, dtype=np.float64)
+        self.sumsq = np.full(dim, eps, dtype=np.float64)
+        self.count = float(eps)
+
+    @property
+    def mean(self) -> np.ndarray:
+        return self.sum / self.count
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(np.maximum(self.sumsq / self.count - np.square(self.mean), 1e-2))
+
+    def increment(self, total: np.ndarray, total_sq: np.ndarray, count: float) -> None:
+        """Adds observations' sum, sum of squares and count (``RunningStat.increment``)."""
+        self.sum = self.sum + total
+        self.sumsq = self.sumsq + total_sq
+        self.count = self.count + float(count)
+
+    def copy(self) -> ObsStats:
+        out = ObsStats(len(self.sum))
+        out.sum, out.sumsq, out.count = self.sum.copy(), self.sumsq.copy(), self.count
+        return out
+
+    def state_dict(self) -> dict:
+        return {"sum": self.sum.copy(), "sumsq": self.sumsq.copy(), "count": self.count}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.sum, self.sumsq = state["sum"].copy(), state["sumsq"].copy()
+        self.count = float(state["count"])
 
 
 def meta_population_probabilities(novelties: np.ndarray) -> np.ndarray:

@@ -30,7 +30,9 @@ def _first_to_create(path: str) -> bool:
 
 
 class _ESWorker(ESEvaluator):
-    def perturbed_chunks(self, theta, offsets, iteration: int, chunks: list[int], centre=None):
+    def perturbed_chunks(
+        self, theta, offsets, iteration: int, chunks: list[int], centre=None, obs=None
+    ):
         """The chunks' episodes, the centre's (``ESEvaluator.perturbed``), and this
         incarnation's process id (restarts are counted from it)."""
         hook = os.environ.get("QDRAY_TEST_KILL_ES_WORKER")
@@ -38,7 +40,7 @@ class _ESWorker(ESEvaluator):
             # Tests: one worker dies once in the middle of a task (the marker file stops the
             # restarted worker, and the other workers, from dying too).
             os._exit(1)
-        return (*self.perturbed(theta, offsets, iteration, chunks, centre), os.getpid())
+        return (*self.perturbed(theta, offsets, iteration, chunks, centre, obs), os.getpid())
 
     def pid(self) -> int:
         return os.getpid()
@@ -76,20 +78,28 @@ class ESRayParts:
         self._ids = {w._actor_id.hex(): i for i, w in enumerate(self.workers)}
         self._restarted: list[int] = []
 
-    def perturbed(self, theta, offsets, iteration: int, n_chunks: int, centre=None) -> list:
-        """Deals the chunks; ``centre`` (a mean's evaluation) goes with chunk 0, to worker 0."""
+    def perturbed(
+        self, theta, offsets, iteration: int, n_chunks: int, centre=None, obs=None
+    ) -> list:
+        """Deals the chunks; ``centre`` (a mean's evaluation) goes with chunk 0, to worker 0;
+        ``obs``: the observation statistics the perturbations read."""
         theta_ref, offsets_ref = ray.put(np.asarray(theta)), ray.put(np.asarray(offsets))
         bounds = np.linspace(0, n_chunks, len(self.workers) + 1).astype(int)
         self._pending = [
             w.perturbed_chunks.remote(
-                theta_ref, offsets_ref, iteration, list(range(a, b)), centre if a == 0 else None
+                theta_ref,
+                offsets_ref,
+                iteration,
+                list(range(a, b)),
+                centre if a == 0 else None,
+                obs,
             )
             for w, a, b in zip(self.workers, bounds[:-1], bounds[1:], strict=True)
         ]
         return self._pending
 
-    def centre(self, theta, episodes: int, iteration: int):
-        return self.workers[0].centre.remote(theta, episodes, iteration)
+    def centre(self, theta, episodes: int, iteration: int, obs=None):
+        return self.workers[0].centre.remote(theta, episodes, iteration, obs)
 
     def get(self, value):
         try:

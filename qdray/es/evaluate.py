@@ -6,11 +6,23 @@ for each pair) step together, one batched policy inference and one vectorised en
 and its start states come from a generator seeded by (run seed, iteration, chunk). So a chunk's
 result depends on nothing but its arguments: the same on one worker or on two, and the same when a
 killed worker plays it again.
+
+The policy is ``es.policy``'s: the ME-ES code's network (:mod:`qdray.mlp`) or QD-TD3's actor. A
+perturbation's episode is a training rollout as the ME-ES code plays one
+(``es_modular/interaction/model.py``, ``simulate`` with ``train_mode``): Gaussian noise of std
+``es.action_noise`` on every action, and, with ``es.obs_norm``, a chance ``es.obs_stats_prob``
+that the episode's raw observations (its first and every one after a step, as that code records
+them) are summed for the run's statistics. The noise and those draws come from a generator of
+the chunk's own, so the chunk's result still depends on its arguments alone. The mean's
+evaluation plays without noise and records nothing. Normalised observations are folded into
+the first layer (:func:`qdray.mlp.fold_normalisation`): each batch's rows may carry statistics
+of their own (a mean's evaluation played with the next generation's perturbations uses the
+statistics before that generation's observations were added, the perturbations those after).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
@@ -18,34 +30,71 @@ import torch
 from qdray.envs import ENVS, make_vec
 from qdray.envs.starts import Starts
 from qdray.es.core import NoiseTable
+from qdray.mlp import TanhPolicies, fold_normalisation
 from qdray.td3 import BatchedActors, actor_param_dim
 
 # Keys of the start-state generators, so that the perturbations' and the mean's episodes of an
-# iteration never share starts.
-_PERTURBED, _CENTRE = 0, 1
+# iteration never share starts; _TRAINING keys a chunk's action noise and observation draws.
+_PERTURBED, _CENTRE, _TRAINING = 0, 1, 2
 
 
 @dataclass
 class Played:
-    """Episodes' results, one row per episode."""
+    """Episodes' results, one row per episode. The observation sums are those of the episodes
+    that recorded their observations for the statistics (zero elsewhere); None where no
+    episode of the batch could (the mean's evaluation, ``es.obs_norm`` off)."""
 
     returns: np.ndarray  # (n,) undiscounted
     final_outcomes: np.ndarray  # (n, outcome_dim)
     lengths: np.ndarray  # (n,) int
     reached_goal: np.ndarray  # (n,) bool
+    obs_sum: np.ndarray | None = None  # (n, obs_dim)
+    obs_sumsq: np.ndarray | None = None  # (n, obs_dim)
+    obs_count: np.ndarray | None = None  # (n,) int
+
+    def rows(self, a: int, b: int) -> Played:
+        return Played(
+            *(None if (v := getattr(self, f.name)) is None else v[a:b] for f in fields(Played))
+        )
 
     @staticmethod
     def concatenate(parts: list[Played]) -> Played:
-        return Played(
-            *(np.concatenate([getattr(p, f) for p in parts]) for f in Played.__dataclass_fields__)
-        )
+        def joined(name: str) -> np.ndarray | None:
+            values = [getattr(p, name) for p in parts]
+            return None if any(v is None for v in values) else np.concatenate(values)
+
+        return Played(*(joined(f.name) for f in fields(Played)))
+
+    def observations(self) -> tuple[np.ndarray, np.ndarray, int] | None:
+        """The recorded observations' sum, sum of squares and count, over the rows."""
+        if self.obs_sum is None:
+            return None
+        return self.obs_sum.sum(axis=0), self.obs_sumsq.sum(axis=0), int(self.obs_count.sum())
 
 
-def play(env, actors: BatchedActors, rng: Starts) -> Played:
-    """One deterministic episode per policy (``env.num_envs == actors.n_actors``); only the
-    returns, final outcomes, lengths and goal flags are kept. An episode that ended is stepped on
-    but frozen, as in :func:`qdray.rollout.rollout`. ``rng``: the starts' generator, or
-    ``(generator, count)`` segments of rows (:mod:`qdray.envs.starts`)."""
+@dataclass
+class Segment:
+    """Rows of one batch: their parameters (as they read normalised observations, when
+    ``obs`` is given), the key of their starts' generator, the observation statistics they
+    read (``(mean, std)``, None: raw observations) and, for a chunk's perturbations, the key of
+    the generator of their action noise and observation draws (None: an evaluation)."""
+
+    params: np.ndarray
+    key: tuple[int, ...]
+    obs: tuple[np.ndarray, np.ndarray] | None = None
+    training: tuple[int, ...] | None = None
+
+
+def play(env, actors, rng: Starts, noise=None, record: np.ndarray | None = None) -> Played:
+    """One episode per policy (``env.num_envs == actors.n_actors``); only the returns, final
+    outcomes, lengths and goal flags are kept. An episode that ended is stepped on but frozen,
+    as in :func:`qdray.rollout.rollout`. ``rng``: the starts' generator, or ``(generator,
+    count)`` segments of rows (:mod:`qdray.envs.starts`).
+
+    ``noise``: None (deterministic episodes), or a function of no argument giving the next
+    step's ``(n, action_dim)`` noise to add to the actions (the env clips them to its box).
+    ``record``: ``(n,)`` which episodes sum their raw observations (the first, then every one
+    a step returns while the episode runs), their squares and their count; None: none do."""
     n, horizon = env.num_envs, env.max_episode_steps
     obs = env.reset(rng)
     returns = np.zeros(n)
@@ -53,16 +102,35 @@ def play(env, actors: BatchedActors, rng: Starts) -> Played:
     running = np.ones(n, bool)
     final = np.zeros((n, env.outcome_dim))
     reached = np.zeros(n, bool)
+    sums = None
+    if record is not None:
+        obs_sum, obs_sumsq = np.zeros((n, obs.shape[1])), np.zeros((n, obs.shape[1]))
+        obs_count = np.zeros(n, np.int64)
+        sums = (obs_sum, obs_sumsq, obs_count)
+        if record.any():
+            seen = np.where(record[:, None], obs, 0.0)
+            obs_sum += seen
+            obs_sumsq += seen * seen
+            obs_count += record
     t = 0
     while t < horizon and running.any():
-        obs, reward, terminated, outcome = env.step(actors.act(obs))
+        actions = actors.act(obs)
+        if noise is not None:
+            actions = actions + noise()
+        obs, reward, terminated, outcome = env.step(actions)
         returns += np.where(running, reward, 0.0)
         final[running] = outcome[running]
         lengths += running
+        if sums is not None and record.any():
+            counted = record & running
+            seen = np.where(counted[:, None], obs, 0.0)
+            obs_sum += seen
+            obs_sumsq += seen * seen
+            obs_count += counted
         reached |= running & terminated
         running &= ~terminated
         t += 1
-    return Played(returns, final, lengths, reached)
+    return Played(returns, final, lengths, reached, *(sums or (None, None, None)))
 
 
 class ESEvaluator:
@@ -81,6 +149,7 @@ class ESEvaluator:
         self.dim = actor_param_dim(info.obs_dim, info.action_dim, self.hidden)
         self.table = NoiseTable(cfg.es.noise_seed, cfg.es.noise_table_size)
         self._envs: dict[int, object] = {}
+        self._policies = TanhPolicies if cfg.es.policy == "me-es" else BatchedActors
 
     def _env(self, n: int):
         if n not in self._envs:
@@ -90,18 +159,45 @@ class ESEvaluator:
     def _rng(self, key: tuple[int, ...]) -> np.random.Generator:
         return np.random.default_rng([self.cfg.seed, *key])
 
-    def _play(self, segments: list[tuple[np.ndarray, tuple[int, ...]]]) -> list[Played]:
-        """Plays the segments' policies (``(params, key)``: rows of parameters, the key of their
-        starts' generator) as one batch; one :class:`Played` per segment."""
-        params = np.concatenate([p for p, _ in segments])
-        actors = BatchedActors(params, self.info.obs_dim, self.info.action_dim, self.hidden)
-        starts = [(self._rng(key), len(p)) for p, key in segments]
-        played = play(self._env(len(params)), actors, starts)
-        bounds = np.cumsum([0] + [len(p) for p, _ in segments])
-        return [
-            Played(*(getattr(played, f)[a:b] for f in Played.__dataclass_fields__))
-            for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+    def _play(self, segments: list[Segment]) -> list[Played]:
+        """Plays the segments' policies as one batch; one :class:`Played` per segment."""
+        info, es = self.info, self.cfg.es
+        rows = [
+            s.params
+            if s.obs is None
+            else fold_normalisation(s.params, *s.obs, info.obs_dim, info.action_dim, self.hidden)
+            for s in segments
         ]
+        actors = self._policies(np.concatenate(rows), info.obs_dim, info.action_dim, self.hidden)
+        starts = [(self._rng(s.key), len(s.params)) for s in segments]
+        # A training segment's generator draws its episodes' recording first, then every
+        # step's action noise: the same draws whatever else shares the batch.
+        training = [None if s.training is None else self._rng(s.training) for s in segments]
+        record = None
+        if es.obs_norm and any(g is not None for g in training):
+            record = np.concatenate(
+                [
+                    np.zeros(len(s.params), bool)
+                    if g is None
+                    else g.random(len(s.params)) < es.obs_stats_prob
+                    for s, g in zip(segments, training, strict=True)
+                ]
+            )
+        noise = None
+        if es.action_noise > 0 and any(g is not None for g in training):
+            shapes = [(len(s.params), info.action_dim) for s in segments]
+
+            def noise() -> np.ndarray:
+                return np.concatenate(
+                    [
+                        np.zeros(shape) if g is None else es.action_noise * g.standard_normal(shape)
+                        for shape, g in zip(shapes, training, strict=True)
+                    ]
+                )
+
+        played = play(self._env(sum(len(r) for r in rows)), actors, starts, noise, record)
+        bounds = np.cumsum([0] + [len(s.params) for s in segments])
+        return [played.rows(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
 
     def _centre_params(self, theta: np.ndarray, episodes: int) -> np.ndarray:
         return np.repeat(np.asarray(theta, dtype=np.float32)[None], episodes, axis=0)
@@ -112,15 +208,19 @@ class ESEvaluator:
         offsets: np.ndarray,
         iteration: int,
         chunks: list[int],
-        centre: tuple[np.ndarray, int, int] | None = None,
+        centre: tuple | None = None,
+        obs: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> tuple[list[Played], Played | None]:
         """The episodes of ``chunks`` of the iteration's pairs (``offsets``: every pair's noise
-        offset). Each chunk's rows are its pairs' ``+`` episodes then their ``-`` episodes.
+        offset). Each chunk's rows are its pairs' ``+`` episodes then their ``-`` episodes,
+        training rollouts (the module's docstring) that read the observation statistics
+        ``obs``, ``(mean, std)`` (None: raw observations).
 
-        ``centre``, ``(theta, episodes, iteration)``, is a mean's evaluation (:meth:`centre`)
-        played in the same batch as chunk 0, when ``chunks`` holds it: its episodes cost almost
-        nothing there, since a step's cost hardly grows with the batch. Each episode keeps the
-        starts and the result it has when played alone.
+        ``centre``, ``(theta, episodes, iteration)`` or ``(theta, episodes, iteration, obs)``,
+        is a mean's evaluation (:meth:`centre`) played in the same batch as chunk 0, when
+        ``chunks`` holds it: its episodes cost almost nothing there, since a step's cost hardly
+        grows with the batch. Each episode keeps the starts and the result it has when played
+        alone.
 
         Returns:
             The chunks' episodes, and the centre's (None when not played here).
@@ -131,23 +231,39 @@ class ESEvaluator:
         for c in chunks:
             eps = self.table.rows(offsets[c * size : (c + 1) * size], self.dim)
             segments = [
-                (
+                Segment(
                     np.concatenate([theta + sigma * eps, theta - sigma * eps]),
                     (iteration, _PERTURBED, c),
+                    obs,
+                    (iteration, _TRAINING, c),
                 )
             ]
             if centre is not None and c == 0:
-                mean, episodes, mean_iteration = centre
-                segments.append((self._centre_params(mean, episodes), (mean_iteration, _CENTRE)))
+                mean, episodes, mean_iteration, *mean_obs = centre
+                segments.append(
+                    Segment(
+                        self._centre_params(mean, episodes),
+                        (mean_iteration, _CENTRE),
+                        mean_obs[0] if mean_obs else None,
+                    )
+                )
             played = self._play(segments)
             out.append(played[0])
             if len(played) > 1:
                 centre_played = played[1]
         return out, centre_played
 
-    def centre(self, theta: np.ndarray, episodes: int, iteration: int) -> Played:
-        """``episodes`` episodes of ``theta`` itself, from starts of their own."""
-        return self._play([(self._centre_params(theta, episodes), (iteration, _CENTRE))])[0]
+    def centre(
+        self,
+        theta: np.ndarray,
+        episodes: int,
+        iteration: int,
+        obs: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> Played:
+        """``episodes`` deterministic episodes of ``theta`` itself (reading the observation
+        statistics ``obs``), from starts of their own."""
+        segment = Segment(self._centre_params(theta, episodes), (iteration, _CENTRE), obs)
+        return self._play([segment])[0]
 
 
 def chunk_count(n_pairs: int, batch_pairs: int) -> int:
@@ -165,10 +281,10 @@ def pairs_of(chunks: list[Played], batch_pairs: int) -> dict[str, np.ndarray]:
     def pair(x: np.ndarray) -> np.ndarray:
         return np.stack([x[:batch_pairs], x[batch_pairs:]], axis=1)
 
-    fields = {"returns": [], "outcomes": [], "lengths": [], "reached": []}
+    columns = {"returns": [], "outcomes": [], "lengths": [], "reached": []}
     for p in chunks:
-        fields["returns"].append(pair(p.returns))
-        fields["outcomes"].append(pair(p.final_outcomes))
-        fields["lengths"].append(pair(p.lengths))
-        fields["reached"].append(pair(p.reached_goal))
-    return {k: np.concatenate(v) for k, v in fields.items()}
+        columns["returns"].append(pair(p.returns))
+        columns["outcomes"].append(pair(p.final_outcomes))
+        columns["lengths"].append(pair(p.lengths))
+        columns["reached"].append(pair(p.reached_goal))
+    return {k: np.concatenate(v) for k, v in columns.items()}
