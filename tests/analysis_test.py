@@ -790,11 +790,54 @@ def test_table2_point_maze_takes_its_ratios_to_the_qdray_preset():
     assert ratios.loc[(f"QD-TD3 ({qdray})", f"QD-TD3 ({paper})", "ratio to QD-TD3"), tuning] == (
         "≥ 7.5"
     )
-    assert len(ratios) == 8  # two references, two other rows each, two measures
+    assert len(ratios) == 12  # two references, two other rows each, three measures
     assert qa.table2_point_maze_ratios(pd.DataFrame(rows[4:])).display.empty
     # A QD-TD3 setting whose runs are all outside the seed sets is no reference (nor a row).
     outside = [*rows, row("qd-td3", 7, 50_000.0, 100_000.0, "preset qdray, 1e5 steps")]
-    assert len(qa.table2_point_maze_ratios(pd.DataFrame(outside)).display) == 8
+    assert len(qa.table2_point_maze_ratios(pd.DataFrame(outside)).display) == 12
+
+
+def test_table2_point_maze_gives_the_ratio_on_both_counts_by_hand():
+    """An ES run's env steps are its perturbations' and its mean's evaluations'; the ME-ES
+    code's count, Table 2's, is the first. The ratio to QD-TD3 is given on each, QD-TD3's one
+    count below both."""
+    nan = float("nan")
+
+    def es(seed, goal, steps, goal_p, steps_p):
+        return {
+            **_es_row("ns-es", seed, goal, -0.05, steps),
+            "summary/goal_reached_at_in_perturbation_steps": goal_p,
+            "summary/perturbation_env_steps": steps_p,
+        }
+
+    rows = [
+        _es_row("qd-td3", 0, 100.0, -0.05, 1000.0),
+        _es_row("qd-td3", 1, 300.0, -0.05, 1000.0),
+        # Both at the goal: totals 2,000 and 6,000 (mean 4,000, 20x QD-TD3's 200), of which
+        # the perturbations' 1,500 and 4,500 (mean 3,000, 15x).
+        es(0, 2000.0, 2000.0, 1500.0, 1500.0),
+        es(1, 6000.0, 6000.0, 4500.0, 4500.0),
+        # Confirmation: a seed that never got there counts its budget on each count: 8,000
+        # perturbation steps of 10,000 in all. QD-TD3 has none there: no ratio.
+        es(100, nan, 10_000.0, nan, 8000.0),
+    ]
+    shown = qa.table2_point_maze(pd.DataFrame(rows)).display.set_index(["Algorithm", "Measure"])
+    tuning, confirmation = "tuning seeds 0, 1, 2", "confirmation seeds 100, 101, 102"
+    assert shown.loc[("NS-ES", "ratio to QD-TD3"), tuning] == "20"
+    assert shown.loc[("NS-ES", "ratio to QD-TD3, perturbation steps"), tuning] == "15"
+    assert shown.loc[("QD-TD3", "ratio to QD-TD3, perturbation steps"), tuning] == "1"
+    assert shown.loc[("NS-ES", "sampled steps"), tuning] == "4e3"
+    assert shown.loc[("NS-ES", "sampled steps, perturbations"), tuning] == "3e3"
+    assert shown.loc[("NS-ES", "steps to the goal, perturbations"), tuning] == "2/2: 1.5e3, 4.5e3"
+    assert shown.loc[("NS-ES", "sampled steps, perturbations"), confirmation] == "8e3"
+    assert shown.loc[("NS-ES", "steps to the goal, perturbations"), confirmation] == ("0/1: never")
+    assert shown.loc[("QD-TD3", "sampled steps, perturbations"), tuning] == qa.DASH
+    # A run from before the two counts has the total alone.
+    old = qa.table2_point_maze(pd.DataFrame([*rows[:2], _es_row("ns-es", 0, 2000.0, -0.05, 2e3)]))
+    old = old.display.set_index(["Algorithm", "Measure"])
+    assert old.loc[("NS-ES", "ratio to QD-TD3"), tuning] == "10"
+    assert old.loc[("NS-ES", "ratio to QD-TD3, perturbation steps"), tuning] == qa.DASH
+    assert old.loc[("NS-ES", "steps to the goal, perturbations"), tuning] == qa.DASH
 
 
 def test_es_runs_are_labelled_with_their_population():
@@ -816,6 +859,16 @@ def test_es_runs_are_labelled_with_their_population():
                 "es_pairs": 500.0,
                 "gradient_steps_ratio": float("nan"),
             },
+            # QD-TD3's actor as the ES policy: every ES run from before the ME-ES code's network.
+            {
+                "variant": "ns-es",
+                "setting": "",
+                "preset": "paper",
+                "max_env_steps": 1e8,
+                "es_pairs": 50.0,
+                "es_policy": "td3-actor",
+                "gradient_steps_ratio": float("nan"),
+            },
             # QD-TD3's runs log es.pairs too (every config has the key); it is not theirs.
             {
                 "variant": "qd-td3",
@@ -831,9 +884,10 @@ def test_es_runs_are_labelled_with_their_population():
     assert labelled["setting"].tolist() == [
         "50 pairs, preset paper, 1e8 steps",
         "500 pairs, preset paper, 1e8 steps",
+        "50 pairs, QD-TD3's actor, preset paper, 1e8 steps",
         "preset qdray, 2e5 steps",
     ]
-    assert len(qa.groups(labelled)) == 3
+    assert len(qa.groups(labelled)) == 4
 
 
 def _summary_file(path: Path, variant, seed, goal, steps, settings=None, **more) -> Path:
@@ -886,25 +940,46 @@ def test_summaries_give_the_table_a_store_would(tmp_path):
         coverage_map=str(archive.parent / "coverage.png"),
     )
 
-    runs = qa.load_runs(summaries=[folder, other])
-    assert len(runs) == 8
+    # A run of the ME-ES code's network (its summary says so), its steps counted apart.
+    _summary_file(
+        tmp_path / "me-es" / "ns-es-seed0.json",
+        "ns-es",
+        0,
+        2_000,
+        10_000,
+        {**es, "es_policy": "me-es"},
+        perturbation_env_steps=8_000,
+        evaluation_env_steps=2_000,
+        goal_reached_at_in_perturbation_steps=1_600,
+    )
+
+    runs = qa.load_runs(summaries=[folder, other, tmp_path / "me-es"])
+    assert len(runs) == 9
     assert runs.attrs["tracking_uri"] is None
     assert set(runs["env"]) == {qa.POINT_MAZE}
     labels = set(qa.with_budget_labels(runs)["setting"])
+    # The summaries without es_policy are of QD-TD3's actor, as every ES run before it was.
     assert labels == {
         "preset paper, 1e3 steps",
         "50 pairs, preset paper, 1e4 steps",
-        "500 pairs, preset paper, 1e4 steps",
-        "50 pairs, preset paper, 3e4 steps, stopped at the goal",
+        "50 pairs, QD-TD3's actor, preset paper, 1e4 steps",
+        "500 pairs, QD-TD3's actor, preset paper, 1e4 steps",
+        "50 pairs, QD-TD3's actor, preset paper, 3e4 steps, stopped at the goal",
     }
     shown = qa.table2_point_maze(runs).display.set_index(["Algorithm", "Measure"])
     tuning = "tuning seeds 0, 1, 2"
-    p50 = "NS-ES (50 pairs, preset paper, 1e4 steps)"
+    p50 = "NS-ES (50 pairs, QD-TD3's actor, preset paper, 1e4 steps)"
     # Seed 0: 3,000 / 100; seed 1 never: its budget, 10,000, over QD-TD3's 200.
     assert shown.loc[(p50, "ratio, seed by seed"), tuning] == "30, ≥ 50"
     assert shown.loc[(p50, "steps to the goal"), tuning] == "1/2: 3e3, never"
-    p500 = "NS-ES (500 pairs, preset paper, 1e4 steps)"
+    assert shown.loc[(p50, "ratio to QD-TD3, perturbation steps"), tuning] == qa.DASH
+    p500 = "NS-ES (500 pairs, QD-TD3's actor, preset paper, 1e4 steps)"
     assert shown.loc[(p500, "ratio, seed by seed"), tuning] == "50"
+    # The ME-ES network's run: 2,000 over QD-TD3's 100 in all, 1,600 of its perturbations'.
+    mees = "NS-ES (50 pairs, preset paper, 1e4 steps)"
+    assert shown.loc[(mees, "ratio, seed by seed"), tuning] == "20"
+    assert shown.loc[(mees, "sampled steps, perturbations"), tuning] == "8e3"
+    assert shown.loc[(mees, "steps to the goal, perturbations"), tuning] == "1/1: 1.6e3"
 
     # The archive is the file beside the summary's coverage map; none where that is absent.
     seed100 = runs[(runs["variant"] == "ns-es") & (runs["seed"] == 100)].iloc[0]
@@ -919,7 +994,7 @@ def test_summaries_before_their_settings_and_bad_paths(tmp_path):
     runs = qa.load_summaries(tmp_path)
     assert np.isnan(runs.loc[0, "es_pairs"]) and np.isnan(runs.loc[0, "max_env_steps"])
     assert np.isnan(runs.loc[0, "summary/goal_reached_at"])
-    assert qa.with_budget_labels(runs)["setting"].tolist() == ["preset paper"]
+    assert qa.with_budget_labels(runs)["setting"].tolist() == ["QD-TD3's actor, preset paper"]
     with pytest.raises(qa.AnalysisError, match="no such file or folder"):
         qa.load_summaries(tmp_path / "missing")
     (tmp_path / "empty").mkdir()

@@ -43,6 +43,9 @@ SCORE_METRIC = "score/best"
 THRESHOLD = ENVS[ANT_MAZE].score_threshold
 #: Standard deviations over seeds are population ones (numpy's default).
 STD_DDOF = 0
+#: The label of an ES run whose policy was QD-TD3's actor (``es.policy = "td3-actor"``, and every
+#: ES run from before the knob), beside those of the ME-ES code's network, the default.
+ES_TD3_ACTOR = "QD-TD3's actor"
 
 DASH = "–"
 REPO = Path(__file__).resolve().parents[2]
@@ -160,7 +163,9 @@ def load_runs(
     ``shared``; ``shared`` for runs older than the knob), ``preset`` (``paper``, ``qdray``,
     ``qdray-fast``; none for runs older than presets), the params ``max_env_steps`` and
     ``gradient_steps_ratio`` (floats; NaN where absent), ``es_pairs`` (an ES run's mirrored pairs
-    an iteration, ``es.pairs``; NaN where absent), ``stop_at_goal`` (whether the run ended at the
+    an iteration, ``es.pairs``; NaN where absent), ``es_policy`` (an ES run's policy,
+    ``es.policy``: ``me-es`` or ``td3-actor``, which every ES run from before the knob played;
+    None for the others), ``stop_at_goal`` (whether the run ended at the
     goal rather than at its budget, ``qdrl.stop_at_goal``), and one column per metric holding its
     last value (``summary/best_return``, ``archive/best_return``, ``score/best``, ...).
 
@@ -222,6 +227,7 @@ def load_runs(
         # An ES run's population (mirrored pairs an iteration), for its label.
         pairs = run.data.params.get("es.pairs")
         row["es_pairs"] = float(pairs) if pairs is not None else np.nan
+        row["es_policy"] = _es_policy(tags.get("variant"), run.data.params.get("es.policy"))
         # A run that ended at the goal rather than at its budget (qdrl.stop_at_goal).
         row["stop_at_goal"] = run.data.params.get("qdrl.stop_at_goal") == "True"
         row.update(run.data.metrics)
@@ -247,6 +253,14 @@ def load_runs(
     runs.attrs["source"] = what
     runs.attrs["tracking_uri"] = uri
     return runs
+
+
+def _es_policy(variant: str | None, policy: str | None) -> str | None:
+    """An ES run's ``es.policy``: QD-TD3's actor for a run from before the knob (every ES run
+    then played it); None for a run of another family."""
+    if variant not in ES_VARIANTS:
+        return None
+    return policy or "td3-actor"
 
 
 def load_summaries(paths: str | Path | Sequence[str | Path]) -> pd.DataFrame:
@@ -313,6 +327,7 @@ def load_summaries(paths: str | Path | Sequence[str | Path]) -> pd.DataFrame:
         for key in ("max_env_steps", "gradient_steps_ratio", "es_pairs"):
             value = settings.get(key)
             row[key] = float(value) if value is not None else np.nan
+        row["es_policy"] = _es_policy(summary["variant"], settings.get("es_policy"))
         row["stop_at_goal"] = bool(settings.get("stop_at_goal", False))
         for key, value in summary.items():
             if isinstance(value, int | float) and not isinstance(value, bool):
@@ -407,7 +422,9 @@ def short_steps(x: float) -> str:
 
 def with_budget_labels(runs: pd.DataFrame) -> pd.DataFrame:
     """``runs`` with each run's preset and budget added to its ``setting`` (``preset qdray-ant,
-    6e6 steps``; an ES run's population first, ``500 pairs, preset paper, 1e8 steps``; ``stopped
+    6e6 steps``; an ES run's population first, ``500 pairs, preset paper, 1e8 steps``, and
+    ``QD-TD3's actor`` after it for an ES run that played QD-TD3's actor instead of the ME-ES
+    code's network, ``es_policy``; ``stopped
     at the goal`` after the budget of a run that ends there, ``qdrl.stop_at_goal``), and
     ``untrained`` for a run of no gradient steps (``gradient_steps_ratio`` 0: the floor of
     untrained policies): runs of one variant at different presets or budgets, which
@@ -425,6 +442,8 @@ def with_budget_labels(runs: pd.DataFrame) -> pd.DataFrame:
         pairs = getattr(r, "es_pairs", np.nan)
         if r.variant in ES_VARIANTS and isinstance(pairs, float) and not np.isnan(pairs):
             parts.append(f"{int(pairs)} pairs")
+        if r.variant in ES_VARIANTS and getattr(r, "es_policy", None) == "td3-actor":
+            parts.append(ES_TD3_ACTOR)
         preset = getattr(r, "preset", None)
         if isinstance(preset, str) and preset:
             parts.append(f"preset {preset}")

@@ -634,10 +634,16 @@ def table2_point_maze(
     - final performance: the best final distance to the goal (``summary/best_score``, minus the
       distance from the end of the best episode to the goal's centre; the goal square's edge is
       0.1 from it), mean ± std and each seed's;
-    - sampled steps: ``summary/env_steps``, mean over the set;
+    - sampled steps: ``summary/env_steps``, mean over the set: every env step (an ES run's
+      perturbations' and its mean's evaluations');
+    - sampled steps, perturbations: an ES run's perturbations' alone
+      (``summary/perturbation_env_steps``), the ME-ES code's count of sampled steps, which
+      Table 2's ES rows give; – for QD-TD3, which has one count, and for an ES run from
+      before qdray counted them apart;
     - steps to the goal: how many seeds had a policy end an episode in the goal, and the env step
       at which each first did (``summary/goal_reached_at``: for QD-TD3 an archive episode, for
-      the ES family any evaluated policy, a perturbation or the mean);
+      the ES family any evaluated policy, a perturbation or the mean); and the same at an ES
+      run's perturbations' count (``summary/goal_reached_at_in_perturbation_steps``);
     - archive coverage: the share of a 10 x 10 grid over the arena that the final archive's
       outcomes reach (``summary/archive_coverage``; ME-ES's grid elites, the other ES variants'
       evaluated means);
@@ -646,7 +652,9 @@ def table2_point_maze(
     - ratio to QD-TD3: the mean over the set of the steps to the goal, over QD-TD3's. A seed
       that never reached the goal counts its whole budget, so the ratio is a lower bound, written
       ``≥``, when one of the variant's seeds did not get there, and an upper bound (``≤``) when
-      one of QD-TD3's did not.
+      one of QD-TD3's did not. Given on both counts: ``ratio to QD-TD3`` on every env step,
+      ``ratio to QD-TD3, perturbation steps`` on an ES run's perturbations' (the ME-ES code's
+      count), each over QD-TD3's env steps.
 
     The ratios are to one QD-TD3 setting: ``reference`` (a ``setting`` label, such as
     ``"preset qdray, 2e5 steps"``); by default the first of qdray's own ``qdray`` preset, or
@@ -671,16 +679,26 @@ def table2_point_maze(
     def per_set(mine: pd.DataFrame) -> dict[str, pd.DataFrame]:
         return {k: mine[mine["seed"].isin(seeds)].sort_values("seed") for k, seeds in sets.items()}
 
-    def goal_steps(r: pd.DataFrame) -> tuple[list[float], list[float]]:
+    def goal_steps(r: pd.DataFrame, perturbations: bool = False) -> tuple[list[float], list[float]]:
+        """Each seed's env step at the goal (NaN: never) and its env steps; with
+        ``perturbations``, an ES run's at its perturbations' count (both NaN where the run did
+        not count them apart); QD-TD3's are its env steps either way."""
+        if perturbations and len(r) and r["variant"].iloc[0] in ES_VARIANTS:
+            budget = [float(x) for x in _metric(r, "summary/perturbation_env_steps")]
+            at = _metric(r, "summary/goal_reached_at_in_perturbation_steps")
+            reached = [
+                math.nan if math.isnan(b) else float(x) for x, b in zip(at, budget, strict=True)
+            ]
+            return reached, budget
         reached = [float(x) for x in _metric(r, "summary/goal_reached_at")]
         budget = [float(x) for x in _metric(r, "summary/env_steps")]
         return reached, budget
 
-    def mean_to_goal(r: pd.DataFrame) -> tuple[float, bool]:
+    def mean_to_goal(r: pd.DataFrame, perturbations: bool = False) -> tuple[float, bool]:
         """The mean over seeds of the steps to the goal (the budget for a seed that never got
-        there), and whether every seed got there."""
-        reached, budget = goal_steps(r)
-        if not reached:
+        there), and whether every seed got there; NaN where a seed's count is not known."""
+        reached, budget = goal_steps(r, perturbations)
+        if not reached or any(math.isnan(b) for b in budget):
             return math.nan, False
         vals = [b if math.isnan(x) else x for x, b in zip(reached, budget, strict=True)]
         return sum(vals) / len(vals), not any(math.isnan(x) for x in reached)
@@ -701,6 +719,7 @@ def table2_point_maze(
     qd_mean, qd_seed = {}, {}
     if qd is not None:
         mine = picked[(picked["variant"] == qd[0]) & (picked["setting"] == qd[1])]
+        # QD-TD3 has one count of env steps: both ratios are over it.
         qd_mean = {k: mean_to_goal(r) for k, r in per_set(mine).items()}
         for r in per_set(mine).values():
             reached, budget = goal_steps(r)
@@ -732,8 +751,18 @@ def table2_point_maze(
             scores = [float(x) for x in _metric(r, "summary/best_score")]
             measures["final performance"][col] = _cells_of(scores, 3)
             measures["sampled steps"][col] = _steps(float(_metric(r, "summary/env_steps").mean()))
+            is_es = variant in ES_VARIANTS
+            counted, counted_budget = goal_steps(r, perturbations=True)
+            measures["sampled steps, perturbations"][col] = (
+                _steps(sum(counted_budget) / len(counted_budget)) if is_es else DASH
+            )
             reached, budgets = goal_steps(r)
             measures["steps to the goal"][col] = _reached_cell(reached)
+            measures["steps to the goal, perturbations"][col] = (
+                DASH
+                if not is_es or any(math.isnan(b) for b in counted_budget)
+                else _reached_cell(counted)
+            )
             cover = [float(x) for x in _metric(r, "summary/archive_coverage")]
             measures["archive coverage"][col] = _cells_of(cover, 2)
             mean, complete = mean_to_goal(r)
@@ -743,6 +772,12 @@ def table2_point_maze(
             bound = "" if (variant, setting) == qd else _bound_mark(complete, qd_complete)
             measures["ratio to QD-TD3"][col] = (
                 DASH if math.isnan(ratio) else f"{bound}{_ratio(ratio)}".strip()
+            )
+            mean_p, complete_p = mean_to_goal(r, perturbations=True)
+            ratio_p = _ratio_of(mean_p, qd_steps)
+            bound_p = "" if (variant, setting) == qd else _bound_mark(complete_p, qd_complete)
+            measures["ratio to QD-TD3, perturbation steps"][col] = (
+                DASH if math.isnan(ratio_p) else f"{bound_p}{_ratio(ratio_p)}".strip()
             )
             measures["ratio, seed by seed"][col] = (
                 DASH
@@ -764,6 +799,8 @@ def table2_point_maze(
                         "goal_reached_at": at,
                         "mean_steps_to_goal": mean,
                         "ratio_to_qd_td3": ratio,
+                        "mean_perturbation_steps_to_goal": mean_p,
+                        "ratio_to_qd_td3_perturbation_steps": ratio_p,
                     }
                 )
         for measure, cells in measures.items():
@@ -779,7 +816,10 @@ def table2_point_maze(
         "end an episode in the goal, and the env step of the first. Ratio: mean steps to the goal "
         "over QD-TD3's, a seed that never got there counting its whole budget (≥: a lower bound, "
         "≤: an upper bound, ?: both bounded). Seed by seed: each seed's steps to the goal over "
-        "QD-TD3's on the same seed, with the same bounds.",
+        "QD-TD3's on the same seed, with the same bounds. An ES run's env steps are its "
+        "perturbations' and its mean's evaluations'; the rows marked perturbations count the "
+        "first alone, the ME-ES code's count of sampled steps (– for a run from before qdray "
+        "counted them apart); QD-TD3 has one count.",
     )
     if not rows:
         notes.append("no POINT-MAZE runs of QD-TD3 or the ES family with seeds in the sets.")
@@ -811,7 +851,7 @@ def table2_point_maze_ratios(
     # The QD-TD3 settings with a run in the table (its env, seed sets, latest run per seed).
     shown_runs = table2_point_maze(labelled, sets).data
     qd = shown_runs[shown_runs["variant"] == QD_TD3] if len(shown_runs) else shown_runs
-    measures = ("ratio to QD-TD3", "ratio, seed by seed")
+    measures = ("ratio to QD-TD3", "ratio to QD-TD3, perturbation steps", "ratio, seed by seed")
     parts, data, notes = [], [], []
     for setting in sorted(set(qd.get("setting", ()))):
         table = table2_point_maze(labelled, sets, reference=setting)
@@ -838,8 +878,11 @@ def table2_point_maze_ratios(
 MEASURES_POINT_MAZE_TABLE2 = (
     "final performance",
     "sampled steps",
+    "sampled steps, perturbations",
     "steps to the goal",
+    "steps to the goal, perturbations",
     "ratio to QD-TD3",
+    "ratio to QD-TD3, perturbation steps",
     "ratio, seed by seed",
     "archive coverage",
 )
