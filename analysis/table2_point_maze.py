@@ -23,8 +23,13 @@
 # runs (experiment `qdray-point-maze`) against qdray's ES family (experiment
 # `qdray-point-maze-es`, `make point-maze-es`), with Table 2's columns (final performance at the
 # budget, sampled steps, steps to the goal, the ratio of those to QD-TD3's), one column per seed
-# set: tuning seeds 0-2 and confirmation seeds 100-102. Then the best-score curves against env
-# steps, and a coverage map of each variant's archive.
+# set: tuning seeds 0-2 and confirmation seeds 100-102. An ES run's env steps are its
+# perturbations' and its mean's evaluations': the sampled steps, the steps to the goal and the
+# ratio are given on every env step and on the perturbations' alone, the ME-ES code's count (the
+# one Table 2's ES rows give; runs from before qdray kept it have the first only). ES runs of
+# QD-TD3's actor (every one before the ME-ES code's network was the default) are rows of their
+# own. Then the best-score curves against env steps, and a coverage map of each variant's
+# archive.
 #
 # Parameters, from the environment: `QDRAY_SUMMARIES` (summary files or folders, comma-separated,
 # as `make point-maze-es` leaves them: the table without the curves, no store needed), or else
