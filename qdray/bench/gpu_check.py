@@ -704,9 +704,19 @@ def _run(step: Step, out: Path, env: dict[str, str], limit_s: float) -> tuple[st
     return ("ok" if rc == 0 else f"failed (exit status {rc})"), wall
 
 
+def _from_root(path: str) -> Path:
+    """``path`` (from the working folder) as the steps see it from the repository's root, where
+    they run: relative where it lies inside the root, so that what the check writes into a
+    folder there (its report, its JSON) names no path of this machine; absolute elsewhere."""
+    resolved = Path(path).resolve()
+    return resolved.relative_to(ROOT) if resolved.is_relative_to(ROOT) else resolved
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
-    # The steps run in the repository's root: the folders given are resolved from here first.
-    out, wheels_folder = Path(args.out).resolve(), Path(args.wheels).resolve()
+    # The check and its steps run in the repository's root, so the folders given are taken
+    # from there (relative inside it: what the check writes names no path of this machine).
+    out, wheels_folder = _from_root(args.out), _from_root(args.wheels)
+    os.chdir(ROOT)
     steps = plan(
         out,
         wheels_folder,
