@@ -73,9 +73,11 @@ CHECK_PATH = textwrap.dedent(
 )
 
 
-def _run_without_services(code: str, absent: str = WITHOUT_SERVICES) -> subprocess.CompletedProcess:
+def _run_without_services(
+    code: str, absent: str = WITHOUT_SERVICES, args: tuple[str, ...] = ()
+) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-c", absent + code],
+        [sys.executable, "-c", absent + code, *args],
         cwd=ROOT,
         env=scrubbed_environ(PYTHONPATH=str(ROOT)),
         capture_output=True,
@@ -121,16 +123,7 @@ def test_the_module_check_names_the_carried_modules_a_python_lacks(tmp_path):
     """As on the GPU machine before its wheels are installed: no Ray, MLflow, MuJoCo or
     gymnasium. Ray and MLflow are not asked for; MuJoCo and gymnasium are, with the hint."""
     absent = _without("ray", "mlflow", "mujoco", "gymnasium")
-    code = absent + MODULE_CHECK
-    argv = [sys.executable, "-c", code, "modules", str(tmp_path), "--dry-run"]
-    out = subprocess.run(
-        argv,
-        cwd=ROOT,
-        env=scrubbed_environ(PYTHONPATH=str(ROOT)),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    out = _run_without_services(MODULE_CHECK, absent, ("modules", str(tmp_path), "--dry-run"))
     assert out.returncode == 1
     lines = out.stderr.strip().splitlines()
     assert [line.split(":")[1].strip() for line in lines] == [
@@ -142,16 +135,7 @@ def test_the_module_check_names_the_carried_modules_a_python_lacks(tmp_path):
 
 
 def test_the_module_check_passes_without_ray_or_mlflow(tmp_path):
-    code = WITHOUT_SERVICES + MODULE_CHECK
-    argv = [sys.executable, "-c", code, "modules", str(tmp_path), "--dry-run"]
-    out = subprocess.run(
-        argv,
-        cwd=ROOT,
-        env=scrubbed_environ(PYTHONPATH=str(ROOT)),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    out = _run_without_services(MODULE_CHECK, args=("modules", str(tmp_path), "--dry-run"))
     assert out.returncode == 0, out.stderr
     info = json.loads((tmp_path / "machine.json").read_text())
     assert info["ray_importable"] is False and info["mlflow_importable"] is False
