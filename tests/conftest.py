@@ -16,6 +16,7 @@ import tempfile
 import threading
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -246,3 +247,22 @@ def assert_same_run(straight: tuple[Path, dict], other: tuple[Path, dict]) -> No
         assert steps == [s for s, _ in ha[key]], key
         if not key.startswith(("time/", "summary/wall_s")):
             assert [v for _, v in points] == pytest.approx([v for _, v in ha[key]]), key
+
+
+def random_batches(
+    rng: np.random.Generator, lead: tuple[int, ...], obs_dim: int, act_dim: int
+) -> tuple[np.ndarray, ...]:
+    """Random learner batches of shape ``lead`` (a step's shared ``(g, batch)`` or per-actor
+    ``(g, actors, batch)``): obs, actions, rewards, novelty, next_obs, terminated, as
+    ``PopulationLearner.update`` takes them. Every batch terminates its first transition, so
+    each masks at least one bootstrap."""
+    terminated = rng.random(lead) < 0.3
+    terminated[..., 0] = True
+    return (
+        rng.normal(size=(*lead, obs_dim)).astype(np.float32),
+        rng.uniform(-1, 1, (*lead, act_dim)).astype(np.float32),
+        rng.normal(size=lead).astype(np.float32),
+        rng.random(lead).astype(np.float32),
+        rng.normal(size=(*lead, obs_dim)).astype(np.float32),
+        terminated,
+    )

@@ -22,6 +22,7 @@ import copy
 import numpy as np
 import pytest
 import torch
+from conftest import random_batches
 from torch import nn
 
 from qdray.td3 import (
@@ -231,17 +232,7 @@ def _stack_order(roles: np.ndarray) -> np.ndarray:
 def _batches(rng: np.random.Generator) -> tuple[np.ndarray, ...]:
     """One step's per-actor batches, ``(1, N, B, ...)``, as ``PopulationLearner.update``
     takes them."""
-    lead = (1, N, BATCH)
-    done = rng.random(lead) < 0.3
-    done[..., 0] = True
-    return (
-        rng.normal(size=(*lead, OBS)).astype(np.float32),
-        rng.uniform(-1, 1, (*lead, ACT)).astype(np.float32),
-        rng.normal(size=lead).astype(np.float32),
-        rng.random(lead).astype(np.float32),
-        rng.normal(size=(*lead, OBS)).astype(np.float32),
-        done,
-    )
+    return random_batches(rng, (1, N, BATCH), OBS, ACT)
 
 
 def _learner_actor_targets(learner: PopulationLearner, order: np.ndarray) -> np.ndarray:

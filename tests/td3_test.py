@@ -7,7 +7,7 @@ import io
 import numpy as np
 import pytest
 import torch
-from conftest import no_gpu
+from conftest import no_gpu, random_batches
 from torch import nn
 
 from qdray import step as step_module
@@ -41,18 +41,8 @@ def _phase(
 ) -> tuple[np.ndarray, ...]:
     """Random (obs, actions, rewards, novelty, next_obs, terminated), ``g`` steps: one shared
     batch a step, or with ``actors`` one batch per actor, ``(g, actors, batch, ...)``."""
-    rng = np.random.default_rng(seed)
     lead = (g, batch) if actors is None else (g, actors, batch)
-    terminated = rng.random(lead) < 0.3
-    terminated[..., 0] = True  # every batch masks at least one bootstrap
-    return (
-        rng.normal(size=(*lead, OBS)).astype(np.float32),
-        rng.uniform(-1, 1, (*lead, ACT)).astype(np.float32),
-        rng.normal(size=lead).astype(np.float32),
-        rng.random(lead).astype(np.float32),
-        rng.normal(size=(*lead, OBS)).astype(np.float32),
-        terminated,
-    )
+    return random_batches(np.random.default_rng(seed), lead, OBS, ACT)
 
 
 def _learner(seed: int = 0, kinds=(QUALITY, DIVERSITY), n: int = 4, **cfg) -> PopulationLearner:
