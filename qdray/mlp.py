@@ -24,16 +24,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-
-def layer_sizes(obs_dim: int, action_dim: int, hidden: tuple[int, ...]) -> list[tuple[int, int]]:
-    """``(fan_in, fan_out)`` of each layer, input to output."""
-    widths = [obs_dim, *hidden, action_dim]
-    return list(zip(widths[:-1], widths[1:], strict=True))
-
-
-def param_dim(obs_dim: int, action_dim: int, hidden: tuple[int, ...]) -> int:
-    """The number of parameters of one network (QD-TD3's actor's too)."""
-    return sum(i * o + o for i, o in layer_sizes(obs_dim, action_dim, tuple(hidden)))
+from qdray.td3 import actor_param_dim, layer_sizes, unflatten_layers
 
 
 def normc_params(
@@ -48,7 +39,7 @@ def normc_params(
     drawn standard normal, each column then rescaled to the norm ``scale``
     (``w *= scale / sqrt(sum_i w_i^2)``, the sum over the column's ``fan_in`` entries), biases
     0; layer by layer, input first, each network drawn whole before the next."""
-    out = np.zeros((n, param_dim(obs_dim, action_dim, tuple(hidden))), dtype=np.float32)
+    out = np.zeros((n, actor_param_dim(obs_dim, action_dim, tuple(hidden))), dtype=np.float32)
     for row in out:
         at = 0
         for fan_in, fan_out in layer_sizes(obs_dim, action_dim, tuple(hidden)):
@@ -74,8 +65,8 @@ def fold_normalisation(
     params = np.asarray(params, dtype=np.float32)
     flat = np.atleast_2d(params).copy()
     fan_in, fan_out = layer_sizes(obs_dim, action_dim, tuple(hidden))[0]
-    if flat.shape[1] != param_dim(obs_dim, action_dim, tuple(hidden)):
-        raise ValueError(f"params: expected {param_dim(obs_dim, action_dim, hidden)} per row")
+    if flat.shape[1] != actor_param_dim(obs_dim, action_dim, tuple(hidden)):
+        raise ValueError(f"params: expected {actor_param_dim(obs_dim, action_dim, hidden)} per row")
     mean = np.asarray(mean, dtype=np.float64).reshape(-1, fan_in)
     std = np.asarray(std, dtype=np.float64).reshape(-1, fan_in)
     w = flat[:, : fan_in * fan_out].reshape(-1, fan_in, fan_out).astype(np.float64)
@@ -99,18 +90,12 @@ class TanhPolicies:
         self, params: np.ndarray, obs_dim: int, action_dim: int, hidden: tuple[int, ...]
     ) -> None:
         sizes = layer_sizes(obs_dim, action_dim, tuple(hidden))
-        p = param_dim(obs_dim, action_dim, tuple(hidden))
+        p = actor_param_dim(obs_dim, action_dim, tuple(hidden))
         if params.ndim != 2 or params.shape[1] != p:
             raise ValueError(f"params: expected shape (n, {p}), got {params.shape}")
         self.n_actors, self.obs_dim, self.action_dim = params.shape[0], obs_dim, action_dim
-        flat = torch.from_numpy(np.array(params, dtype=np.float32))  # a copy torch may own
-        self._layers, at = [], 0
-        for fan_in, fan_out in sizes:
-            w = flat[:, at : at + fan_in * fan_out].reshape(-1, fan_in, fan_out).contiguous()
-            at += fan_in * fan_out
-            b = flat[:, at : at + fan_out].reshape(-1, 1, fan_out).contiguous()
-            at += fan_out
-            self._layers.append((w, b))
+        layers = unflatten_layers(torch.from_numpy(np.asarray(params, dtype=np.float32)), sizes)
+        self._layers = list(zip(layers[0::2], layers[1::2], strict=True))
         # One output buffer per layer, reused by every call (act runs once per env step).
         self._buffers = [torch.empty(self.n_actors, 1, out) for _, out in sizes]
         self._actions = self._buffers[-1].numpy().reshape(self.n_actors, action_dim)

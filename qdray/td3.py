@@ -169,14 +169,15 @@ def sign_agreement(grads: np.ndarray) -> np.ndarray:
 # --- flat actor parameters -------------------------------------------------------------------
 
 
-def _layer_sizes(in_dim: int, out_dim: int, hidden: tuple[int, ...]) -> list[tuple[int, int]]:
+def layer_sizes(in_dim: int, out_dim: int, hidden: tuple[int, ...]) -> list[tuple[int, int]]:
+    """``(fan_in, fan_out)`` of each layer of an MLP ``in -> hidden ... -> out``, input first."""
     dims = [in_dim, *hidden, out_dim]
     return list(zip(dims[:-1], dims[1:], strict=True))
 
 
 def actor_param_dim(obs_dim: int, action_dim: int, hidden: tuple[int, ...]) -> int:
     """Number of parameters of one actor MLP ``obs -> hidden (ReLU) ... -> action (tanh)``."""
-    return sum(i * o + o for i, o in _layer_sizes(obs_dim, action_dim, tuple(hidden)))
+    return sum(i * o + o for i, o in layer_sizes(obs_dim, action_dim, tuple(hidden)))
 
 
 def _uniform_stack(
@@ -206,7 +207,7 @@ def init_actor_params(
         ``(n, actor_param_dim(...))`` float32, in the flat layout of the module docstring.
     """
     layers = []
-    for fan_in, fan_out in _layer_sizes(obs_dim, action_dim, tuple(hidden)):
+    for fan_in, fan_out in layer_sizes(obs_dim, action_dim, tuple(hidden)):
         layers.extend(_uniform_stack(n, fan_in, fan_out, generator))
     return flatten_layers(layers).numpy()
 
@@ -280,7 +281,7 @@ def init_critic_layers(
     """``n`` stacked critics ``(obs, action) -> hidden (ReLU) ... -> 1`` with nn.Linear's init
     (the first layer drawn whole with fan_in = o + a, then split into its obs and action rows)."""
     layers = []
-    for i, (fan_in, fan_out) in enumerate(_layer_sizes(obs_dim + action_dim, 1, tuple(hidden))):
+    for i, (fan_in, fan_out) in enumerate(layer_sizes(obs_dim + action_dim, 1, tuple(hidden))):
         w, b = _uniform_stack(n, fan_in, fan_out, generator)
         if i == 0:
             layers += [w[:, :obs_dim].contiguous(), w[:, obs_dim:].contiguous(), b]
@@ -305,7 +306,7 @@ class BatchedActors:
     def __init__(
         self, params: np.ndarray, obs_dim: int, action_dim: int, hidden: tuple[int, ...]
     ) -> None:
-        sizes = _layer_sizes(obs_dim, action_dim, tuple(hidden))
+        sizes = layer_sizes(obs_dim, action_dim, tuple(hidden))
         p = actor_param_dim(obs_dim, action_dim, tuple(hidden))
         if params.ndim != 2 or params.shape[1] != p:
             raise ValueError(f"params: expected shape (n, {p}), got {params.shape}")
@@ -479,7 +480,7 @@ class PopulationLearner:
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.n_actors, self.kinds = n_actors, kinds
         self.actors_per_kind = n_actors // len(kinds)
-        self._actor_sizes = _layer_sizes(obs_dim, action_dim, tuple(config.actor_hidden))
+        self._actor_sizes = layer_sizes(obs_dim, action_dim, tuple(config.actor_hidden))
         self.device = torch.device(device)
         self._generator = torch.Generator().manual_seed(int(seed))
 

@@ -23,7 +23,8 @@ from qdray.es.core import (
     es_gradient,
     novelty,
 )
-from qdray.mlp import TanhPolicies, fold_normalisation, normc_params, param_dim
+from qdray.mlp import TanhPolicies, fold_normalisation, normc_params
+from qdray.td3 import actor_param_dim
 
 
 def _table(values: list[float]) -> NoiseTable:
@@ -263,7 +264,7 @@ def test_the_policy_is_the_codes_network():
     normalisation folded into the first layer is the network on ``(s - mean) / std``."""
     obs_dim, action_dim, hidden = 3, 2, (4, 5)
     params = normc_params(2, obs_dim, action_dim, hidden, np.random.default_rng(0))
-    assert params.shape == (2, param_dim(obs_dim, action_dim, hidden))
+    assert params.shape == (2, actor_param_dim(obs_dim, action_dim, hidden))
     at = 0
     for fan_in, fan_out in ((3, 4), (4, 5), (5, 2)):
         w = params[:, at : at + fan_in * fan_out].reshape(2, fan_in, fan_out)
