@@ -52,29 +52,13 @@ from qdray.summary import from_file, is_older, read_summary, write_summary
 ROOT = Path(__file__).resolve().parents[1]
 PROBES = ROOT / "results" / "ant_maze" / "probes"
 NAME = re.compile(r"^(?P<probe>.+)-(?P<variant>q-td3|qd-td3)-seed(?P<seed>\d+)$")
-#: the metrics a probe's curves.csv keeps, an iteration a row
-CURVES = (
-    "score/best",
-    "score/best_so_far",
-    "archive/coverage",
-    "archive/size",
-    "policy/at_bound",
-    "policy/moved_mean",
-    "policy/moved_max",
-    "q_mean/quality",
-    "critic_loss/quality",
-    "actor_loss/quality",
-    "q_mean/diversity",
-    "gradient_steps",
-    "time/iteration_s",
-)
 LAST = 10  # the final iterations whose medians and means the table gives
 
 
 def export(summary_path: Path, tracking_uri: str | None = None) -> bool:
     """Writes ``<run>.curves.csv`` and ``<run>.probe.json`` beside a probe's summary, unless they
     are there. Returns whether it wrote them."""
-    from qdray.analysis.runs import metric_history
+    from qdray.analysis.runs import run_curves
 
     curves_path = summary_path.with_suffix(".curves.csv")
     probe_path = summary_path.with_suffix(".probe.json")
@@ -91,18 +75,11 @@ def export(summary_path: Path, tracking_uri: str | None = None) -> bool:
         return True
     from qdray.tracking import tracking_uri as current_uri
 
-    run = {"tracking_uri": tracking_uri or current_uri(), "run_id": summary["mlflow_run_id"]}
-    columns = {}
-    for key in CURVES:
-        history = metric_history(run, key)
-        if len(history):
-            columns[key] = history.set_index("step")["value"]
-    if "score/best" not in columns:
-        raise SystemExit(f"{summary_path}: its MLflow run {run['run_id']} has no history here")
-    curves = pd.DataFrame(columns)
-    curves.index = curves.index.astype(int)
-    curves.index.name = "env_steps"
-    curves.to_csv(curves_path)
+    run_id = summary["mlflow_run_id"]
+    curves = run_curves(tracking_uri or current_uri(), run_id)
+    if not any("score/best" in row for row in curves.rows):
+        raise SystemExit(f"{summary_path}: its MLflow run {run_id} has no history here")
+    curves.write(curves_path)  # as the run would have written it beside its summary
     probe_path.write_text(json.dumps(slope_of(summary), indent=2) + "\n")
     return True
 

@@ -21,31 +21,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from qdray.summary import Curves, curves_path, read_summary  # noqa: E402
-
-#: What MLflow holds of a run that is not a per-iteration metric: the summary's values, logged
-#: once at the end.
-NOT_PER_ITERATION = ("summary/",)
-
-
-def history(tracking_uri: str, run_id: str) -> Curves:
-    """The run's per-iteration metrics as a run's own :class:`Curves` holds them, its rows by
-    env steps (MLflow's step of every qdray metric)."""
-    from mlflow.tracking import MlflowClient
-
-    client = MlflowClient(tracking_uri=tracking_uri)
-    keys = [k for k in client.get_run(run_id).data.metrics if not k.startswith(NOT_PER_ITERATION)]
-    rows: dict[int, dict[str, float]] = {}
-    for key in keys:
-        for m in client.get_metric_history(run_id, key):
-            rows.setdefault(int(m.step), {})[key] = m.value
-    curves = Curves()
-    for step in sorted(rows):
-        metrics = rows[step]
-        iteration = int(metrics.pop("iteration", len(curves.rows)))
-        metrics.pop("env_steps", None)
-        curves.add(iteration, step, metrics)
-    return curves
+from qdray.analysis.runs import run_curves  # noqa: E402
+from qdray.summary import curves_path, read_summary  # noqa: E402
 
 
 def export(summary_path: Path, tracking_uri: str, force: bool = False) -> Path | None:
@@ -54,7 +31,7 @@ def export(summary_path: Path, tracking_uri: str, force: bool = False) -> Path |
     if target.exists() and not force:
         return None
     summary = read_summary(summary_path)
-    curves = history(tracking_uri, summary["mlflow_run_id"])
+    curves = run_curves(tracking_uri, summary["mlflow_run_id"])
     if not curves.rows:
         raise SystemExit(
             f"{summary_path}: its MLflow run {summary['mlflow_run_id']} has no history in "

@@ -12,6 +12,7 @@ import pandas as pd
 import pytest
 
 from qdray import analysis as qa
+from qdray.summary import Curves
 
 POINT, ANT = qa.POINT_MAZE, qa.ANT_MAZE
 STEPS = [100, 200, 300, 400, 500]
@@ -1097,9 +1098,11 @@ def test_the_ant_probes_rewrite_an_older_summary_from_its_folder(tmp_path, monke
         read.append(Path(path))
         return {"slope_agreement": [0.1], "episodes": [], "env_steps": 1_000, "gradient_steps": 9}
 
-    history = pd.DataFrame({"step": [500, 1_000], "value": [-30.0, -25.0]})
+    history = Curves()
+    for i, (steps, best) in enumerate([(500, -30.0), (1_000, -25.0)]):
+        history.add(i, steps, {"score/best": best})
     monkeypatch.setattr(qdray.policies, "report", report)
-    monkeypatch.setattr(qdray.analysis.runs, "metric_history", lambda run, key: history)
+    monkeypatch.setattr(qdray.analysis.runs, "run_curves", lambda uri, run_id: history)
     assert script.export(probes / "shape-q-td3-seed0.json", tracking_uri="sqlite:///x.db")
     assert read == [saved]
     assert json.loads((probes / "shape-q-td3-seed0.probe.json").read_text())["slope_agreement"]
@@ -1121,10 +1124,10 @@ def test_the_ant_probes_keep_the_history_a_run_wrote_beside_its_summary(tmp_path
     report = {"slope_agreement": [0.2], "episodes": [], "env_steps": 24_000, "gradient_steps": 9}
     monkeypatch.setattr(qdray.policies, "report", lambda path: report)
 
-    def no_store(run, key):
+    def no_store(uri, run_id):
         raise AssertionError("the MLflow store was read")
 
-    monkeypatch.setattr(qdray.analysis.runs, "metric_history", no_store)
+    monkeypatch.setattr(qdray.analysis.runs, "run_curves", no_store)
     assert script.export(run.with_suffix(".json"))
     assert pd.read_csv(run.with_suffix(".curves.csv")).equals(mine)
     assert json.loads(run.with_suffix(".probe.json").read_text())["slope_agreement"] == [0.2]

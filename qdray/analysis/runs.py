@@ -18,6 +18,7 @@ from qdray.envs import ANT_MAZE_ID as ANT_MAZE
 from qdray.envs import ENVS
 from qdray.envs import POINT_MAZE_ID as POINT_MAZE
 from qdray.paper import LABELS
+from qdray.summary import Curves
 from qdray.tracking import (
     COMMIT_TAG,
     ENV_TAG,
@@ -495,6 +496,31 @@ def metric_history(run: pd.Series | dict, key: str) -> pd.DataFrame:
     (env steps) and ``value``, sorted by step."""
     steps, values = _history(run["tracking_uri"], run["run_id"], key)
     return pd.DataFrame({"step": steps, "value": values})
+
+
+#: What MLflow holds of a run that is not a per-iteration metric: the summary's values, logged
+#: once at the end.
+NOT_PER_ITERATION = ("summary/",)
+
+
+def run_curves(uri: str, run_id: str) -> Curves:
+    """A run's per-iteration metrics from its MLflow run, as the run's own :class:`Curves`
+    holds them (the curves file a run writes beside its summary), its rows by env steps, the
+    step of every qdray metric; a step logged twice (a resumed run) keeps its later value."""
+    keys = [
+        k for k in _client(uri).get_run(run_id).data.metrics if not k.startswith(NOT_PER_ITERATION)
+    ]
+    rows: dict[int, dict[str, float]] = {}
+    for key in keys:
+        for step, value in zip(*_history(uri, run_id, key), strict=True):
+            rows.setdefault(int(step), {})[key] = float(value)
+    curves = Curves()
+    for step in sorted(rows):
+        metrics = rows[step]
+        iteration = int(metrics.pop("iteration", len(curves.rows)))
+        metrics.pop("env_steps", None)
+        curves.add(iteration, step, metrics)
+    return curves
 
 
 def _metric(runs: pd.DataFrame, key: str) -> pd.Series:
