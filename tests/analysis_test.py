@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import load_script
 
 from qdray import analysis as qa
 from qdray.summary import Curves
@@ -457,14 +458,7 @@ def test_plot_coverage_still_writes_a_png(tmp_path):
 
 
 def _script(name: str):
-    """``analysis/<name>.py``, the script, as a module."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "analysis" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(name)
 
 
 def _point_maze_seeds():

@@ -266,3 +266,15 @@ def random_batches(
         rng.normal(size=(*lead, obs_dim)).astype(np.float32),
         terminated,
     )
+
+
+def load_script(name: str):
+    """``analysis/<name>.py``, the script, as a module (registered under its name, which its
+    dataclasses look their module up by)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, ROOT / "analysis" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault(name, module)
+    spec.loader.exec_module(module)
+    return module

@@ -2,10 +2,10 @@
 
 import json
 import re
-import sys
 from pathlib import Path
 
 import pytest
+from conftest import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 # [`Name`](qdray/x.py#L12) or [`Class.method`](qdray/x.py#L12)
@@ -29,14 +29,7 @@ def test_a_line_link_points_at_the_definition_it_names(doc, name, path, line):
 
 
 def _results_table():
-    import importlib.util
-
-    path = ROOT / "analysis" / "results_table.py"
-    spec = importlib.util.spec_from_file_location("results_table", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("results_table", module)  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+    return load_script("results_table")
 
 
 @pytest.mark.parametrize("doc", ["README.md", "docs/results.md"])
@@ -52,12 +45,20 @@ def test_a_docs_results_table_is_the_one_the_committed_summaries_give(doc):
 def test_a_results_cell_follows_its_summaries(tmp_path):
     table = _results_table()
     for seed, best, goal in ((0, -26.44, 1000), (1, -125.91, None)):
-        summary = {"best_return": best, "goal_reached_at": goal, "exploration_goal_reached_at": None}
+        summary = {
+            "best_return": best,
+            "goal_reached_at": goal,
+            "exploration_goal_reached_at": None,
+        }
         (tmp_path / f"qd-td3-seed{seed}.json").write_text(json.dumps(summary))
     row = table.Row("Table 1", "POINT-MAZE", "qd-td3", "2e5", None, None, "s", "make run")
-    assert table.cell(row, table.Seeds(str(tmp_path), (0, 1))) == "-26.4, -125.9 (1 of 2 at the goal)"
+    assert (
+        table.cell(row, table.Seeds(str(tmp_path), (0, 1))) == "-26.4, -125.9 (1 of 2 at the goal)"
+    )
     # an older summary, from before the archive's own goal count, says nothing of the goal
-    (tmp_path / "qd-td3-seed1.json").write_text(json.dumps({"best_return": -30.0, "goal_reached_at": 5}))
+    (tmp_path / "qd-td3-seed1.json").write_text(
+        json.dumps({"best_return": -30.0, "goal_reached_at": 5})
+    )
     assert table.cell(row, table.Seeds(str(tmp_path), (1,))) == "-30.0"
     with pytest.raises(SystemExit, match="missing"):
         table.cell(row, table.Seeds(str(tmp_path), (7,)))
