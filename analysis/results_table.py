@@ -1,12 +1,13 @@
 """qdray's results table: each of the paper's rows against qdray's, from the committed summaries.
 
 The README's results table and the summary at the top of docs/results.md (every row, and each
-row's command) are this script's output, written between ``<!-- results-table -->`` and ``<!-- /results-table -->`` markers, so
-that every number in them comes from a run summary committed under ``results/``:
+row's command) are this script's output, written between the markers ``<!-- results-table -->``
+and ``<!-- /results-table -->``, so that every number in them comes from a run summary
+committed under ``results/``:
 
-    .venv/bin/python analysis/results_table.py            # print both tables
-    .venv/bin/python analysis/results_table.py --write    # rewrite them in README.md and docs/results.md
-    .venv/bin/python analysis/results_table.py --check    # exit 1 where a doc differs (make check-docs)
+    .venv/bin/python analysis/results_table.py           # print both tables
+    .venv/bin/python analysis/results_table.py --write   # rewrite them in the two docs
+    .venv/bin/python analysis/results_table.py --check   # exit 1 where one differs
 
 Each row names the summaries it reads (a folder and the seeds), for the tuning seeds (those any
 choice was made on) and the confirmation seeds (those no choice was made on) apart. A cell gives
@@ -64,13 +65,15 @@ class Row:
     section: str  # the anchor of its section in docs/results.md
     command: str  # the command that makes the row's runs
     kind: str = "return"  # "return", "goal" (Table 2, POINT-MAZE) or "ant"
-    policy_goal: bool = False  # the archive scored the noisy episode: an old goal count is a policy's
+    #: the archive scored the noisy episode, so an older summary's goal count is a policy's
+    policy_goal: bool = False
     label: str = ""  # the row's name where not the paper's name of its variant
     readme: bool = True  # False: in docs/results.md's table only (the README's stays short)
 
 
 PM = "results/point_maze"
 AM = "results/ant_maze"
+TIMED_ALONE = "qdray-200k-compiled-timing-alone/qd-td3-seed100-compiled.json"
 S_PAPER = "table-1-with-the-papers-algorithm-at-300000-env-steps"
 S_QDRAY = "the-rest-of-table-1-with-the-preset-on-the-confirmation-seeds"
 S_COMPILED = "the-compiled-learner-a-run-alone-and-the-confirmation-seeds-again"
@@ -81,56 +84,150 @@ QDRAY_CMD = 'make point-maze-seeds RUN_ARGS="--preset qdray --max-env-steps 2000
 PAPER_CMD = 'make point-maze-seeds RUN_ARGS="--max-env-steps 300000"'
 PAPER_2M_CMD = 'make point-maze-seeds VARIANTS=qd-td3 RUN_ARGS="--max-env-steps 2000000"'
 ES_CMD = "make point-maze-es ES_PAIRS=50"
-WALK_ARGS = ("--set td3.reward_shaping=potential --set rollout.noise_exponent=1 "
-             "--set rollout.action_noise=0.5")
+WALK_ARGS = (
+    "--set td3.reward_shaping=potential --set rollout.noise_exponent=1 "
+    "--set rollout.action_noise=0.5"
+)
 
 ROWS = (
     # Table 1 under the qdray preset (200,000 env steps): QD-TD3 on the compiled learner, the other
     # rows on the learner before it (the same algorithm, timed apart).
-    Row("Table 1", "POINT-MAZE", "qd-td3", "2e5, `qdray`",
+    Row(
+        "Table 1",
+        "POINT-MAZE",
+        "qd-td3",
+        "2e5, `qdray`",
         Seeds(f"{PM}/table2-es", TUNING3),
-        Seeds(f"{PM}/qdray-200k-compiled-confirmation", CONFIRM5,
-              elsewhere={100: f"{PM}/qdray-200k-compiled-timing-alone/qd-td3-seed100-compiled.json"}),
-        S_COMPILED, QDRAY_CMD),
-    Row("Table 1", "POINT-MAZE", "d-td3-pareto", "2e5, `qdray`",
+        Seeds(
+            f"{PM}/qdray-200k-compiled-confirmation",
+            CONFIRM5,
+            elsewhere={100: f"{PM}/{TIMED_ALONE}"},
+        ),
+        S_COMPILED,
+        QDRAY_CMD,
+    ),
+    Row(
+        "Table 1",
+        "POINT-MAZE",
+        "d-td3-pareto",
+        "2e5, `qdray`",
         Seeds(f"{PM}/qdray-200k-preset-S-tuning-rerun", TUNING5),
         Seeds(f"{PM}/qdray-200k-preset-S-confirmation-rerun", CONFIRM5),
-        S_QDRAY, QDRAY_CMD),
-    *(Row("Table 1", "POINT-MAZE", v, "2e5, `qdray`", None,
-          Seeds(f"{PM}/qdray-200k-preset-S-confirmation-others", CONFIRM5), S_QDRAY,
-          QDRAY_CMD) for v in ("d-td3", "q-td3-pareto", "q-td3")),
+        S_QDRAY,
+        QDRAY_CMD,
+    ),
+    *(
+        Row(
+            "Table 1",
+            "POINT-MAZE",
+            v,
+            "2e5, `qdray`",
+            None,
+            Seeds(f"{PM}/qdray-200k-preset-S-confirmation-others", CONFIRM5),
+            S_QDRAY,
+            QDRAY_CMD,
+        )
+        for v in ("d-td3", "q-td3-pareto", "q-td3")
+    ),
     # Table 1 under the paper's own preset (300,000 env steps), then QD-TD3 run longer.
-    Row("Table 1", "POINT-MAZE", "qd-td3", "3e5, `paper`",
+    Row(
+        "Table 1",
+        "POINT-MAZE",
+        "qd-td3",
+        "3e5, `paper`",
         Seeds(f"{PM}/paper-300k-novelty_half", TUNING5),
         Seeds(f"{PM}/paper-300k-confirmation", CONFIRM5),
-        S_PAPER, PAPER_CMD, policy_goal=True),
-    *(Row("Table 1", "POINT-MAZE", v, "3e5, `paper`",
-          Seeds(f"{PM}/paper-300k-others", TUNING5), None, S_PAPER,
-          PAPER_CMD, policy_goal=True, readme=False)
-      for v in ("d-td3-pareto", "d-td3", "q-td3-pareto", "q-td3")),
-    Row("Table 1", "POINT-MAZE", "qd-td3", "2e6, `paper`",
+        S_PAPER,
+        PAPER_CMD,
+        policy_goal=True,
+    ),
+    *(
+        Row(
+            "Table 1",
+            "POINT-MAZE",
+            v,
+            "3e5, `paper`",
+            Seeds(f"{PM}/paper-300k-others", TUNING5),
+            None,
+            S_PAPER,
+            PAPER_CMD,
+            policy_goal=True,
+            readme=False,
+        )
+        for v in ("d-td3-pareto", "d-td3", "q-td3-pareto", "q-td3")
+    ),
+    Row(
+        "Table 1",
+        "POINT-MAZE",
+        "qd-td3",
+        "2e6, `paper`",
         Seeds(f"{PM}/table2-qd-td3-paper", TUNING3),
         Seeds(f"{PM}/table2-qd-td3-paper", CONFIRM3),
-        S_PAPER, PAPER_2M_CMD, policy_goal=True),
+        S_PAPER,
+        PAPER_2M_CMD,
+        policy_goal=True,
+    ),
     # Table 2's rows on POINT-MAZE, at equal budgets: QD-TD3 (qdray, 2e5) and the ES family
     # (50 mirrored pairs an iteration, 1e8 env steps).
-    Row("Table 2", "POINT-MAZE", "qd-td3", "2e5, `qdray`",
-        Seeds(f"{PM}/table2-es-p50", TUNING3), Seeds(f"{PM}/table2-es-p50", CONFIRM3),
-        S_ES, ES_CMD, kind="goal"),
-    *(Row("Table 2", "POINT-MAZE", v, "1e8, 50 pairs",
-          Seeds(f"{PM}/table2-es-p50", TUNING3), Seeds(f"{PM}/table2-es-p50", CONFIRM3),
-          S_ES, ES_CMD, kind="goal")
-      for v in ("ns-es", "nsr-es", "nsra-es", "me-es-explore-exploit", "me-es-explore",
-                "me-es-exploit")),
+    Row(
+        "Table 2",
+        "POINT-MAZE",
+        "qd-td3",
+        "2e5, `qdray`",
+        Seeds(f"{PM}/table2-es-p50", TUNING3),
+        Seeds(f"{PM}/table2-es-p50", CONFIRM3),
+        S_ES,
+        ES_CMD,
+        kind="goal",
+    ),
+    *(
+        Row(
+            "Table 2",
+            "POINT-MAZE",
+            v,
+            "1e8, 50 pairs",
+            Seeds(f"{PM}/table2-es-p50", TUNING3),
+            Seeds(f"{PM}/table2-es-p50", CONFIRM3),
+            S_ES,
+            ES_CMD,
+            kind="goal",
+        )
+        for v in (
+            "ns-es",
+            "nsr-es",
+            "nsra-es",
+            "me-es-explore-exploit",
+            "me-es-explore",
+            "me-es-exploit",
+        )
+    ),
     # Table 2 on ANT-MAZE, one machine: the qdray-ant preset (4e6 env steps), then the probe of
     # the shaped reward with pink noise (1,020,000 env steps, tuning seeds only).
-    *(Row("Table 2", "ANT-MAZE", v, "4e6, `qdray-ant`",
-          Seeds(f"{AM}/qdray-ant", TUNING3), Seeds(f"{AM}/qdray-ant", CONFIRM3),
-          S_ANT, "make ant-maze-seeds", kind="ant")
-      for v in ("qd-td3", "q-td3")),
-    Row("Table 2", "ANT-MAZE", "q-td3", "1.02e6, `qdray-ant-walk`",
-        Seeds(f"{AM}/probes", TUNING3, variant="shape-pink05-q-td3"), None, S_WALK,
-        f'make ant-maze-probe PROBE=shape-pink05 PROBE_ARGS="{WALK_ARGS}"', kind="ant"),
+    *(
+        Row(
+            "Table 2",
+            "ANT-MAZE",
+            v,
+            "4e6, `qdray-ant`",
+            Seeds(f"{AM}/qdray-ant", TUNING3),
+            Seeds(f"{AM}/qdray-ant", CONFIRM3),
+            S_ANT,
+            "make ant-maze-seeds",
+            kind="ant",
+        )
+        for v in ("qd-td3", "q-td3")
+    ),
+    Row(
+        "Table 2",
+        "ANT-MAZE",
+        "q-td3",
+        "1.02e6, `qdray-ant-walk`",
+        Seeds(f"{AM}/probes", TUNING3, variant="shape-pink05-q-td3"),
+        None,
+        S_WALK,
+        f'make ant-maze-probe PROBE=shape-pink05 PROBE_ARGS="{WALK_ARGS}"',
+        kind="ant",
+    ),
 )
 
 
@@ -140,10 +237,6 @@ def _summary(cell: Seeds, variant: str, seed: int) -> dict:
     if not path.is_file():
         raise SystemExit(f"results_table: {rel} is missing (a row of analysis/results_table.py)")
     return json.loads(path.read_text())
-
-
-def _num(x: float) -> str:
-    return f"{x:.1f}"
 
 
 def _steps(x: float) -> str:
@@ -164,14 +257,14 @@ def cell(row: Row, cell_seeds: Seeds | None) -> str:
     runs = [_summary(cell_seeds, row.variant, s) for s in cell_seeds.seeds]
     n = len(runs)
     if row.kind == "ant":
-        best = ", ".join(_num(s["best_score"]) for s in runs)
+        best = ", ".join(f"{s['best_score']:.1f}" for s in runs)
         cover = ", ".join(f"{s['archive_coverage']:.2f}" for s in runs)
         return f"{best} (coverage {cover})"
     if row.kind == "goal":
         at = [s["goal_reached_at"] for s in runs if s.get("goal_reached_at") is not None]
         steps = f" ({', '.join(_steps(x) for x in at)})" if at else ""
         return f"{len(at)} of {n}{steps}"
-    best = ", ".join(_num(s["best_return"]) for s in runs)
+    best = ", ".join(f"{s['best_return']:.1f}" for s in runs)
     goals = [_goal(s, row.policy_goal) for s in runs]
     if any(g is None for g in goals):
         return best
@@ -196,8 +289,15 @@ def _measure(row: Row) -> str:
 
 
 def render(with_command: bool) -> str:
-    head = ["table", "row", "budget, preset", "measure", "tuning seeds", "confirmation seeds",
-            "the paper"]
+    head = [
+        "table",
+        "row",
+        "budget, preset",
+        "measure",
+        "tuning seeds",
+        "confirmation seeds",
+        "the paper",
+    ]
     if with_command:
         head.append("command")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -206,8 +306,15 @@ def render(with_command: bool) -> str:
         if not (with_command or row.readme):
             continue
         name = row.label or LABELS[row.variant]
-        values = [f"[{row.table}, {row.maze}]({link}{row.section})", name, row.budget,
-                  _measure(row), cell(row, row.tuning), cell(row, row.confirmation), paper(row)]
+        values = [
+            f"[{row.table}, {row.maze}]({link}{row.section})",
+            name,
+            row.budget,
+            _measure(row),
+            cell(row, row.tuning),
+            cell(row, row.confirmation),
+            paper(row),
+        ]
         if with_command:
             values.append(f"`{row.command}`")
         lines.append("| " + " | ".join(values) + " |")
@@ -255,8 +362,11 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(f"{doc}:\n{table}\n")
     if stale:
-        print(f"results table out of date in {', '.join(stale)}: "
-              "python analysis/results_table.py --write", file=sys.stderr)
+        print(
+            f"results table out of date in {', '.join(stale)}: "
+            "python analysis/results_table.py --write",
+            file=sys.stderr,
+        )
         return 1
     return 0
 
