@@ -185,7 +185,9 @@ ROWS = (
             "Table 2",
             "POINT-MAZE",
             v,
-            "1e8, 50 pairs",
+            # These runs predate the ES's ME-ES rules (es.policy = "me-es" and the rest): their
+            # policy is QD-TD3's actor and their budget counts the mean's evaluation steps too.
+            "1e8, 50 pairs, ES before the ME-ES rules",
             Seeds(f"{PM}/table2-es-p50", TUNING3),
             Seeds(f"{PM}/table2-es-p50", CONFIRM3),
             S_ES,
