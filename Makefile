@@ -272,6 +272,9 @@ ANT_OUT ?= outputs/ant_maze
 ANT_RUN_ARGS ?=
 # The MLflow experiment the runs log to and the notebook reads (another preset's rows: their own).
 ANT_EXPERIMENT ?= qdray-ant-maze-one-machine
+# The config files, ANT_CONFIGS<variant>.toml: experiments/ant_maze/ for the paper's sizes (with
+# ANT_RUN_ARGS="--preset paper-walk --max-env-steps 4000000", say).
+ANT_CONFIGS ?= experiments/ant_maze/qdray-ant-
 ant-maze-seeds: install  ## ANT-MAZE Table 2 on one machine: the qdray-ant preset, ANT_VARIANTS x ANT_SEEDS, resumable; then the notebook
 	@mkdir -p $(ANT_OUT)
 	@for s in $(ANT_SEEDS); do for v in $(ANT_VARIANTS); do \
@@ -282,7 +285,7 @@ ant-maze-seeds: install  ## ANT-MAZE Table 2 on one machine: the qdray-ant prese
 	    $(BIN)/qdray resume $$(dirname $$saved) --quiet --summary $$run.json --out $$run || exit 1; \
 	  else \
 	    echo "$$v seed $$s"; \
-	    $(BIN)/qdray run experiments/ant_maze/qdray-ant-$$v.toml --seed $$s --quiet $(ANT_RUN_ARGS) \
+	    $(BIN)/qdray run $(ANT_CONFIGS)$$v.toml --seed $$s --quiet $(ANT_RUN_ARGS) \
 	      --set tracking.experiment=$(ANT_EXPERIMENT) \
 	      --set checkpoint.dir=$$run/checkpoints --summary $$run.json --out $$run || exit 1; \
 	  fi; done; done
@@ -316,7 +319,7 @@ ant-maze-probe: install  ## probe an ANT-MAZE learning change: PROBE=name PROBE_
 	    $(BIN)/qdray resume $$(dirname $$saved) --quiet $$budget --summary $$run.json --out $$run || exit 1; \
 	  else \
 	    echo "probe $$name"; \
-	    $(BIN)/qdray run experiments/ant_maze/qdray-ant-$$v.toml --seed $$s --quiet \
+	    $(BIN)/qdray run $(ANT_CONFIGS)$$v.toml --seed $$s --quiet \
 	      --max-env-steps $(PROBE_STEPS) $(PROBE_ARGS) --set tracking.experiment=qdray-ant-probes \
 	      --set tracking.run_name=$$name --set checkpoint.dir=$$run/checkpoints \
 	      --summary $$run.json --out $$run || exit 1; \

@@ -635,14 +635,23 @@ PRESETS["qdray-ant-walk"] = {
     ),
 }
 
+# The paper's algorithm at Table 3's sizes with only those keys of qdray-ant-walk that leave the
+# objective as the paper sets it: a potential-based shaping keeps the optimal policy (Ng et al.
+# 1999) and the noise changes what the buffer holds, not what is learned from it. With
+# experiments/ant_maze/qd-td3.toml (or q-td3.toml) it shows what the paper's own settings gain
+# from them (docs/results.md, "The ant walks").
+PAPER_WALK_KEYS = ("td3.reward_shaping", "rollout.noise_exponent", "rollout.action_noise")
+PRESETS["paper-walk"] = {key: PRESETS["qdray-ant-walk"][key] for key in PAPER_WALK_KEYS}
+
 
 @dataclass
 class ExperimentConfig:
     preset: str = _help(
         "'paper' (the defaults: everything as the paper defines it), 'qdray' (qdray's own "
         "choices where the paper is silent), 'qdray-fast' (qdray's with half the gradient "
-        "steps), 'qdray-ant' (ANT-MAZE sized for one machine) or 'qdray-ant-walk' (qdray-ant "
-        "with the shaped quality reward and pink noise); `qdray presets` lists them; "
+        "steps), 'qdray-ant' (ANT-MAZE sized for one machine), 'qdray-ant-walk' (qdray-ant "
+        "with the shaped quality reward and pink noise) or 'paper-walk' (the paper's algorithm "
+        "with those two only); `qdray presets` lists them; "
         "the file's own keys and --set win over it",
         default="paper",
     )

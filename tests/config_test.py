@@ -148,6 +148,25 @@ def test_qdray_ant_walk_is_qdray_ant_with_the_shaped_reward_and_pink_noise():
     assert cfg.rollout.noise_correlation == 0.0  # coloured noise refuses a correlation
 
 
+def test_paper_walk_is_the_paper_with_qdray_ant_walks_shaping_and_noise_only():
+    walk, ant = PRESETS["qdray-ant-walk"], PRESETS["qdray-ant"]
+    assert PRESETS["paper-walk"] == {k: v for k, v in walk.items() if k not in ant}
+    # Over the paper's ANT-MAZE file: Table 3's sizes stay, the shaping and the noise come in.
+    cfg = load_config(ANT / "qd-td3.toml", ["preset=paper-walk"])
+    paper = load_config(ANT / "qd-td3.toml")
+    assert (cfg.qdrl.n_actors, cfg.td3.actor_hidden, cfg.qdrl.gradient_steps_ratio) == (
+        paper.qdrl.n_actors,
+        paper.td3.actor_hidden,
+        paper.qdrl.gradient_steps_ratio,
+    )
+    assert (cfg.td3.reward_shaping, cfg.rollout.noise_exponent, cfg.rollout.action_noise) == (
+        "potential",
+        1.0,
+        0.5,
+    )
+    assert paper.td3.reward_shaping != "potential" and paper.qdrl.n_actors == 20
+
+
 def test_qdray_fast_is_the_qdray_preset_with_half_the_gradient_steps():
     fast, qdray = PRESETS["qdray-fast"], PRESETS["qdray"]
     assert {k: v for k, v in fast.items() if k != "qdrl.gradient_steps_ratio"} == qdray
