@@ -275,6 +275,9 @@ ANT_EXPERIMENT ?= qdray-ant-maze-one-machine
 # The config files, ANT_CONFIGS<variant>.toml: experiments/ant_maze/ for the paper's sizes (with
 # ANT_RUN_ARGS="--preset paper-walk --max-env-steps 4000000", say).
 ANT_CONFIGS ?= experiments/ant_maze/qdray-ant-
+# What a run continued from its checkpoint may change: runtime.* only (--set runtime.torch_threads=1
+# for two runs side by side).
+ANT_RESUME_ARGS ?=
 ant-maze-seeds: install  ## ANT-MAZE Table 2 on one machine: the qdray-ant preset, ANT_VARIANTS x ANT_SEEDS, resumable; then the notebook
 	@mkdir -p $(ANT_OUT)
 	@for s in $(ANT_SEEDS); do for v in $(ANT_VARIANTS); do \
@@ -282,7 +285,7 @@ ant-maze-seeds: install  ## ANT-MAZE Table 2 on one machine: the qdray-ant prese
 	  saved=$$(ls -t $$run/checkpoints/*/checkpoint.pt 2>/dev/null | head -n 1); \
 	  if [ -n "$$saved" ]; then \
 	    echo "$$v seed $$s: continuing from $$saved"; \
-	    $(BIN)/qdray resume $$(dirname $$saved) --quiet --summary $$run.json --out $$run || exit 1; \
+	    $(BIN)/qdray resume $$(dirname $$saved) --quiet $(ANT_RESUME_ARGS) --summary $$run.json --out $$run || exit 1; \
 	  else \
 	    echo "$$v seed $$s"; \
 	    $(BIN)/qdray run $(ANT_CONFIGS)$$v.toml --seed $$s --quiet $(ANT_RUN_ARGS) \

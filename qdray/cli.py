@@ -22,6 +22,7 @@ from qdray.config import (
     preset_values,
     to_dict,
     toml_value,
+    with_resume_overrides,
 )
 from qdray.envs import ANT_MAZE_ID, ENVS, POINT_MAZE_ID
 from qdray.experiment import RunOptions, format_duration, load_resume, run_experiment
@@ -197,8 +198,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _cmd_resume(args: argparse.Namespace) -> int:
     cfg, resume = load_resume(args.run)
+    cfg, changed = with_resume_overrides(cfg, args.set)
     if args.max_env_steps is not None:
         cfg.qdrl.max_env_steps = args.max_env_steps
+    for line in changed:  # the checkpoints written from now on carry the new values
+        print(f"qdray: resumed with {line}", flush=True)
     options = RunOptions(
         summary_path=Path(args.summary) if args.summary else None,
         quiet=args.quiet,
@@ -443,6 +447,14 @@ def build_parser() -> argparse.ArgumentParser:
     resume.add_argument("--address", help=ADDRESS_HELP)
     resume.add_argument("--quiet", action="store_true", help="no progress lines")
     resume.add_argument("--out", metavar="DIR", help="also write archive.csv and coverage.png here")
+    resume.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="runtime.* only, where and how fast it runs (runtime.torch_threads=1, "
+        "runtime.workers=15); any other key is refused",
+    )
     resume.set_defaults(func=_cmd_resume)
 
     sweep = sub.add_parser(

@@ -971,6 +971,37 @@ def load_config_text(text: str) -> ExperimentConfig:
     return validate(_build(ExperimentConfig, _with_preset(data)))
 
 
+#: The sections a resumed run may change: where and how fast it runs, never what it computes.
+RESUME_SECTIONS = ("runtime",)
+
+
+def with_resume_overrides(
+    cfg: ExperimentConfig, overrides: typing.Sequence[str]
+) -> tuple[ExperimentConfig, list[str]]:
+    """``cfg`` (a resumed run's) with ``key=value`` overrides of :data:`RESUME_SECTIONS` only
+    (``runtime.torch_threads=1``, ``runtime.workers=15``), validated; and a ``key old -> new``
+    line for each value that changed. Any other key raises :class:`ConfigError` before anything
+    runs: a resumed run goes on computing what it began to."""
+    data = to_dict(cfg)
+    for text in overrides:
+        key, value = parse_override(text)
+        if key[0] not in RESUME_SECTIONS or len(key) != 2:
+            raise ConfigError(
+                f"--set {text!r}: a resumed run may change only "
+                f"{', '.join(s + '.*' for s in RESUME_SECTIONS)} (where and how fast it runs); "
+                f"{'.'.join(key)} would change what it computes: start a new run for that"
+            )
+        _set_nested(data, key, value)
+    new = validate(_build(ExperimentConfig, data))
+    before, after = flatten(to_dict(cfg)), flatten(to_dict(new))
+    changed = [
+        f"{key} {toml_value(before[key])} -> {toml_value(value)}"
+        for key, value in after.items()
+        if value != before[key]
+    ]
+    return new, changed
+
+
 def load_config(
     path: str | Path | None = None,
     overrides: typing.Sequence[str] = (),

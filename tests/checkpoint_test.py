@@ -183,6 +183,33 @@ def test_a_checkpoint_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
     assert load_checkpoint(tmp_path) == {"a": 1}  # the previous checkpoint is intact
 
 
+def test_a_resume_may_change_where_it_runs_and_nothing_else(workdir, capsys):
+    """``qdray resume --set runtime.*`` goes on with the new value (a line says so, and the
+    checkpoints from then on carry it); any other key is refused before anything runs."""
+    run = ["--local", "--quiet", "--set", "tracking.enabled=false", "--set", "checkpoint.every=2"]
+    run += ["--set", "checkpoint.dir=saved", "--set", "runtime.max_worker_restarts=3"]
+    assert main(["run", str(SMOKE), *run]) == 0
+    (folder,) = (workdir / "saved").iterdir()
+    before = load_checkpoint(folder)
+    capsys.readouterr()
+
+    refused = ["resume", str(folder), "--set", "td3.lr=1e-2", "--summary", "refused.json"]
+    assert main(refused) == 2
+    assert "a resumed run may change only runtime.*" in capsys.readouterr().err
+    assert not (workdir / "refused.json").exists()
+    untouched = load_checkpoint(folder)
+    assert untouched["config"] == before["config"]
+    assert untouched["state"]["counters"] == before["state"]["counters"]
+
+    more = ["--max-env-steps", "4800", "--set", "runtime.max_worker_restarts=5"]
+    assert main(["resume", str(folder), *more, "--summary", "more.json"]) == 0
+    assert "qdray: resumed with runtime.max_worker_restarts 3 -> 5" in capsys.readouterr().out
+    after = load_checkpoint(folder)
+    assert "max_worker_restarts = 5" in after["config"]
+    assert "max_worker_restarts = 3" in before["config"]
+    assert after["state"]["counters"]["iteration"] > before["state"]["counters"]["iteration"]
+
+
 def test_resume_of_nothing_is_a_clear_error(workdir, capsys):
     assert main(["resume", "no-such-run"]) == 2
     assert "neither a checkpoint folder nor an MLflow run id" in capsys.readouterr().err
