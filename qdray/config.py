@@ -22,7 +22,7 @@ import tomllib
 
 from qdray.archive import ArchiveConfig
 from qdray.rollout import RANDOM_KINDS
-from qdray.td3 import BATCH_MODES, REWARD_SHAPINGS, TD3Config
+from qdray.td3 import BATCH_MODES, NOVELTY_SHAPINGS, REWARD_SHAPINGS, TD3Config
 
 
 class ConfigError(ValueError):
@@ -809,6 +809,11 @@ def validate(cfg: ExperimentConfig) -> ExperimentConfig:
     _check_choice("td3.reward_shaping", t.reward_shaping, REWARD_SHAPINGS)
     if t.reward_shaping != "none" and ENVS[cfg.env.id].state_reward is None:
         raise ConfigError(f"td3.reward_shaping: {cfg.env.id} gives no state reward to shape with")
+    _check_choice("td3.novelty_shaping", t.novelty_shaping, NOVELTY_SHAPINGS)
+    if t.novelty_shaping != "none" and ENVS[cfg.env.id].state_outcome is None:
+        raise ConfigError(
+            f"td3.novelty_shaping: {cfg.env.id}'s observation gives no outcome to shape with"
+        )
     _check_positive("td3.actor_lr", t.actor_lr, strict=False)
     _check_positive("td3.actor_start_steps", t.actor_start_steps, strict=False)
     _check_positive("td3.saturation_penalty", t.saturation_penalty, strict=False)

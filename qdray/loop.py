@@ -174,6 +174,8 @@ class Learner:
         batch = self.buffer.get(idx, outcomes=False)
         reference = self._novelty_reference(archive_outcomes)
         rewards_d = diversity_reward(self._novelty_at(idx, reference), self.cfg.qdrl)
+        if self.cfg.td3.novelty_shaping == "potential":
+            rewards_d = shaped_novelty(self.cfg, batch, rewards_d, reference)
         rewards_q = batch.rewards
         if self.cfg.td3.reward_shaping == "potential":
             rewards_q = shaped_rewards(self.cfg, batch)
@@ -312,6 +314,29 @@ def shaped_rewards(cfg: ExperimentConfig, batch) -> np.ndarray:
     phi = info.state_reward(batch.obs, cfg.env) * scale
     phi_next = info.state_reward(batch.next_obs, cfg.env) * scale
     return potential_shaping(batch.rewards, phi, phi_next, batch.terminated, cfg.td3.gamma)
+
+
+def shaped_novelty(
+    cfg: ExperimentConfig, batch, rewards_d: np.ndarray, reference: np.ndarray
+) -> np.ndarray:
+    """The diversity critic's potential-shaped rewards (``td3.novelty_shaping = "potential"``):
+    with ``Phi(s) = r_D(s) / (1 - gamma)``, r_D(s) the novelty reward of the outcome of state s
+    (``EnvInfo.state_outcome`` of its observation) against the phase's ``reference``,
+    ``r_D(s') + gamma (1 - terminated) Phi(s') - Phi(s)``: along an episode the gain in novelty
+    a step makes, over ``1 - gamma``. ``rewards_d`` is r_D at each step's outcome, the state it
+    arrives in (as float32 of the batch's shape); the novelty of the state it leaves is queried
+    here, each distinct outcome once. The reference is fixed for the phase, so for it the
+    shaping keeps the optimal policy, as the quality critic's does (:func:`shaped_rewards`)."""
+    info = ENVS[cfg.env.id]  # the config refused the shaping without a state outcome
+    before = np.ascontiguousarray(info.state_outcome(batch.obs), np.float32)  # as stored
+    flat = before.reshape(-1, before.shape[-1])
+    first, inverse = _unique_rows(flat)
+    scores = novelty(flat[first], reference, cfg.archive.k)[inverse].astype(np.float32)
+    r_before = diversity_reward(scores, cfg.qdrl).reshape(before.shape[:-1])
+    scale = 1.0 / (1.0 - cfg.td3.gamma)
+    phi = r_before.astype(np.float64) * scale
+    phi_next = np.asarray(rewards_d, np.float64) * scale
+    return potential_shaping(rewards_d, phi, phi_next, batch.terminated, cfg.td3.gamma)
 
 
 def potential_shaping(

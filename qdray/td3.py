@@ -52,6 +52,8 @@ DIVERSITY = 1
 KIND_NAMES = {QUALITY: "quality", DIVERSITY: "diversity"}
 BATCH_MODES = ("per_actor", "shared")
 REWARD_SHAPINGS = ("none", "potential")
+#: The diversity critic's reward: the novelty itself (the paper) or shaped by its potential.
+NOVELTY_SHAPINGS = ("none", "potential")
 
 
 @dataclass
@@ -153,6 +155,18 @@ class TD3Config:
             "of about -6,000 whose action slope is fitting error. Potential-based shaping keeps "
             "the optimal policy (Ng et al. 1999); the archive, the selection and every reported "
             "number keep the env's reward (qdray's knob)"
+        },
+    )
+    novelty_shaping: str = field(
+        default="none",
+        metadata={
+            "help": "the diversity critic's reward: 'none' (the novelty of the step's outcome, "
+            "the paper's r_D) or 'potential': the same shaping with Phi(s) = r_D(s) / (1 - "
+            "gamma), r_D(s) the novelty reward of the outcome of state s against the phase's "
+            "reference: (r_D(s') - r_D(s)) / (1 - gamma), the gain in novelty a step makes, in "
+            "place of a value of about the novelty over 1 - gamma. For a fixed reference (the "
+            "phase's) it keeps the diversity critic's optimal policy; the archive and the "
+            "selection keep the paper's novelty (qdray's knob)"
         },
     )
 

@@ -15,6 +15,7 @@ from qdray.loop import (
     _unique_rows,
     drawn_rows,
     potential_shaping,
+    shaped_novelty,
     shaped_rewards,
     train,
 )
@@ -669,6 +670,90 @@ def test_shaping_refuses_an_env_without_a_state_reward(monkeypatch):
     monkeypatch.setitem(ENVS, "qdray/AntMaze-v0", dataclasses.replace(info, state_reward=None))
     with pytest.raises(ConfigError, match="td3.reward_shaping"):
         load_config(ANT_QUICK, ["td3.reward_shaping=potential"])
+
+
+# --- qdray's novelty shaping (td3.novelty_shaping = "potential") ---------------------------------
+
+
+def test_novelty_shaping_on_ant_maze_is_the_gain_in_novelty_by_hand():
+    cfg = load_config(ANT_QUICK, ["td3.novelty_shaping=potential", "td3.gamma=0.9"])
+    reference = np.array([[0.0, 0.0], [10.0, 0.0]])
+    cfg.archive.k = 1  # the squared distance to the nearest reference point
+    # From 1 to 2 away from (0, 0) (novelty 1 -> 4), from 4 to 3 away from (10, 0) (16 -> 9),
+    # and a step into a terminal state 5 from (0, 0) (its potential counts as 0).
+    s = np.array([[1.0, 0.0], [6.0, 0.0], [0.0, 4.0]])
+    s_next = np.array([[2.0, 0.0], [7.0, 0.0], [0.0, 5.0]])
+    rewards_d = novelty(s_next, reference, 1).astype(np.float32)  # r_D at each step's outcome
+    np.testing.assert_allclose(rewards_d, [4.0, 9.0, 25.0])
+    batch = Batch(
+        obs=_ant_obs(s),
+        actions=np.zeros((3, 8), np.float32),
+        outcomes=s_next.astype(np.float32),
+        rewards=np.zeros(3, np.float32),
+        next_obs=_ant_obs(s_next),
+        terminated=np.array([False, False, True]),
+    )
+    shaped = shaped_novelty(cfg, batch, rewards_d, reference)
+    assert shaped.dtype == np.float32 and shaped.shape == (3,)
+    # (r_D(s') - r_D(s)) / (1 - gamma), and r_D(s') - Phi(s) = 25 - 16 / 0.1 into the terminal
+    # state; the x, y come back from float32 observations to about 4e-6.
+    np.testing.assert_allclose(shaped, [30.0, -70.0, 25.0 - 160.0], atol=2e-3)
+    # The transform of the reward is the potential's too: times novelty_scale.
+    cfg.qdrl.novelty_scale = 2.0
+    np.testing.assert_allclose(
+        shaped_novelty(cfg, batch, 2.0 * rewards_d, reference), 2.0 * shaped, rtol=1e-5
+    )
+
+
+def test_the_outcome_read_from_an_observation_is_the_one_stored_for_the_step_before():
+    """state_outcome(next_obs) is the step's outcome on both mazes, so that the shaping's
+    r_D(s') is the novelty of the stored outcome the paper's reward uses."""
+    from qdray.envs import ENVS
+
+    ant, _ = run_tiny_ant(200, "qdrl.variant=qd-td3")
+    point, _ = run()
+    for algo in (ant, point):
+        buffer = algo.parts.learner.buffer
+        stored = buffer.get(np.arange(len(buffer)))
+        read = ENVS[algo.cfg.env.id].state_outcome(stored.next_obs)
+        np.testing.assert_allclose(read, stored.outcomes, atol=1e-4)
+        assert np.ptp(stored.outcomes, axis=0).min() > 0  # the outcomes move
+
+
+def test_with_novelty_shaping_the_diversity_critic_learns_gains_and_the_archive_novelty(
+    monkeypatch,
+):
+    seen = []
+    update = PopulationLearner.update
+
+    def spy(self, obs, actions, rewards_q, rewards_d, *rest):
+        seen.append((np.array(rewards_q), np.array(rewards_d)))
+        return update(self, obs, actions, rewards_q, rewards_d, *rest)
+
+    monkeypatch.setattr(PopulationLearner, "update", spy)
+    run_tiny_ant(300, "qdrl.variant=qd-td3")
+    plain_seen, seen[:] = list(seen), []
+    shaped, _ = run_tiny_ant(300, "qdrl.variant=qd-td3", "td3.novelty_shaping=potential")
+    assert len(seen) == len(plain_seen) > 1
+    # The same run up to its first update; then the quality rewards agree, the diversity ones
+    # do not: the novelty of a step is about its outcome's distance squared from the archive's
+    # (never negative), its gain a small number of either sign.
+    (q0, d0), (q1, d1) = plain_seen[0], seen[0]
+    np.testing.assert_array_equal(q0, q1)
+    assert (d0 >= 0).all() and (d1 < 0).any() and np.abs(d1).mean() != np.abs(d0).mean()
+    # The same batch: the shaped rewards are the plain ones' gains, r_D(s') over 1 - gamma
+    # less Phi(s), with Phi(s) >= 0: never above r_D(s') / (1 - gamma).
+    assert (d1 <= d0 / (1 - shaped.cfg.td3.gamma) + 1e-3).all()
+
+
+def test_novelty_shaping_refuses_an_env_without_a_state_outcome(monkeypatch):
+    from qdray.config import ConfigError
+    from qdray.envs import ENVS
+
+    info = ENVS["qdray/AntMaze-v0"]
+    monkeypatch.setitem(ENVS, "qdray/AntMaze-v0", dataclasses.replace(info, state_outcome=None))
+    with pytest.raises(ConfigError, match="td3.novelty_shaping"):
+        load_config(ANT_QUICK, ["td3.novelty_shaping=potential"])
 
 
 def test_running_stats_are_the_mean_and_std_of_every_observation_floored():

@@ -63,6 +63,10 @@ class EnvInfo:
             state of each observation ``(..., obs_dim)`` (float64) under the config's `env`
             section: the potential of qdray's reward shaping (``td3.reward_shaping =
             "potential"``); None where the env has none.
+        state_outcome: ``state_outcome(obs)``, the outcome ``(..., outcome_dim)`` (float64) of
+            the state of each observation, what an episode ending there would have: the
+            potential of qdray's novelty shaping (``td3.novelty_shaping``); None where the
+            observation does not give it.
         grid_bounds: ME-ES's MAP-Elites grid, `(low, high)` per outcome dimension, where it is
             not `outcome_bounds`: the ME-ES code's own grid for the env (`es.grid_bounds`
             overrides it).
@@ -82,6 +86,7 @@ class EnvInfo:
     config_keys: dict[str, str] = field(default_factory=dict)
     episode_picture: bool = False
     state_reward: Callable[..., np.ndarray] | None = None
+    state_outcome: Callable[[np.ndarray], np.ndarray] | None = None
     grid_bounds: tuple[tuple[float, float], ...] | None = None
 
     def scores(self, final_outcomes: Any) -> np.ndarray | None:
@@ -136,6 +141,8 @@ ENVS: dict[str, EnvInfo] = {
         goal=(float(point_maze.GOAL[0]), float(point_maze.GOAL[1]), point_maze.GOAL_HALF_SIZE),
         config_keys={"reward": "reward_type"},
         state_reward=_point_maze_state_reward,
+        # The observation is the point's position, which is the outcome.
+        state_outcome=lambda obs: np.asarray(obs, np.float64),
     ),
     ANT_MAZE_ID: EnvInfo(
         id=ANT_MAZE_ID,
@@ -159,6 +166,7 @@ ENVS: dict[str, EnvInfo] = {
         config_keys={"max_episode_steps": "max_episode_steps"},
         episode_picture=True,
         state_reward=_ant_maze_state_reward,
+        state_outcome=ant_maze.state_outcome,
     ),
 }
 

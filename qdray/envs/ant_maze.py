@@ -224,9 +224,16 @@ def state_reward(obs: np.ndarray) -> np.ndarray:
     so to about 4e-6), ``(...)`` float64. The potential of qdray's reward shaping
     (``td3.reward_shaping``): any function of the state keeps the optimal policy, so the
     rounding changes nothing but the shaped reward's last digits."""
+    xy = state_outcome(obs)
+    return -goal_distance(xy.reshape(-1, 2)).reshape(xy.shape[:-1])
+
+
+def state_outcome(obs: np.ndarray) -> np.ndarray:
+    """The outcome (the torso's x, y) of the state of each observation ``(..., 29)``, read back
+    from the observation's normalised x, y, ``(..., 2)`` float64: what the episode's outcome
+    would be were it to end there. The novelty potential of ``td3.novelty_shaping``."""
     obs = np.asarray(obs)
-    xy = obs[..., :2].astype(np.float64) * OBS_XY_SCALE + OBS_XY_SHIFT
-    return -goal_distance(xy.reshape(-1, 2)).reshape(obs.shape[:-1])
+    return obs[..., :2].astype(np.float64) * OBS_XY_SCALE + OBS_XY_SHIFT
 
 
 def reset_data(model: mujoco.MjModel, data: mujoco.MjData, qpos, qvel) -> None:
