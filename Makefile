@@ -319,7 +319,7 @@ ant-maze-probe: install  ## probe an ANT-MAZE learning change: PROBE=name PROBE_
 	  saved=$$(ls -t $$run/checkpoints/*/checkpoint.pt 2>/dev/null | head -n 1); \
 	  if [ -n "$$saved" ]; then \
 	    echo "probe $$name: continuing from $$saved $$budget"; \
-	    $(BIN)/qdray resume $$(dirname $$saved) --quiet $$budget --summary $$run.json --out $$run || exit 1; \
+	    $(BIN)/qdray resume $$(dirname $$saved) --quiet $$budget $(ANT_RESUME_ARGS) --summary $$run.json --out $$run || exit 1; \
 	  else \
 	    echo "probe $$name"; \
 	    $(BIN)/qdray run $(ANT_CONFIGS)$$v.toml --seed $$s --quiet \
