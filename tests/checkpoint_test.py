@@ -319,6 +319,36 @@ def test_a_driver_sent_sigterm_ends_its_mlflow_run_as_killed_and_names_its_check
     assert stopped.data.metrics["iteration"] == KILL_AT
 
 
+@pytest.mark.slow
+@pytest.mark.usefixtures("tmp_store")
+def test_a_driver_on_ray_sent_sigterm_ends_as_killed_too(tmp_path):
+    """The same on an embedded Ray, where ``ray.init`` sets a SIGTERM handler of its own (and
+    its C++ failure handler would abort the process 3 s into a graceful end): qdray's handler is
+    the one that runs, the MLflow run is KILLED, the exit status 143, and nothing aborts."""
+    import subprocess
+    import sys
+
+    from conftest import scrubbed_environ
+
+    run = ["run", str(SMOKE), "--address", "local", "--quiet", "--max-env-steps", "8000"]
+    run += ["--set", "checkpoint.every=2", "--set", "runtime.workers=1"]
+    done = subprocess.run(
+        [sys.executable, "-c", _TERMINATE_AFTER_LOGGING, *run],
+        cwd=tmp_path,
+        env=scrubbed_environ(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 143, done.stderr[-3000:]
+    assert "qdray: terminated (SIGTERM)" in done.stderr
+    assert "its last checkpoint is in" in done.stderr
+    assert "Aborted" not in done.stderr and "SIGTERM received" not in done.stderr
+    client = mlflow_client(tmp_path)
+    (stopped,) = client.search_runs([client.get_experiment_by_name("qdray-smoke").experiment_id])
+    assert stopped.info.status == "KILLED"
+
+
 @pytest.mark.slow  # runs through make, in subprocesses
 @pytest.mark.time_limit(1200)  # its own calls may take 300 + 600 s
 def test_make_point_maze_seeds_continues_a_killed_run_from_its_checkpoint(tmp_store):

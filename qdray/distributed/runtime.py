@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import sys
+import threading
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -89,6 +93,23 @@ def cluster_address(address: str | None = None) -> tuple[str | None, str]:
     return _head_on_this_machine(), "the head ray start started on this machine"
 
 
+@contextlib.contextmanager
+def _sigterm_handler_kept() -> Iterator[None]:
+    """Puts back the SIGTERM handler that Python code set before ``ray.init``, which sets its
+    own: Ray's raises SystemExit, and its C++ failure handler, chained before it, prints a stack
+    and aborts the process 3 s later, in the middle of a graceful end. Python's signal.signal
+    installs its own C handler again, so the caller's (qdray's: the run ends as KILLED, status
+    143) is the one that runs, and nothing aborts. A handler not set from Python (SIG_DFL, one
+    set in C) and a thread other than the main one are left as Ray makes them."""
+    in_main = threading.current_thread() is threading.main_thread()
+    before = signal.getsignal(signal.SIGTERM) if in_main else None
+    try:
+        yield
+    finally:
+        if callable(before):
+            signal.signal(signal.SIGTERM, before)
+
+
 def init_ray(address: str | None = None, num_cpus: int | None = None) -> bool:
     """Joins the cluster that :func:`cluster_address` names, else starts an embedded local Ray
     (``num_cpus``, default all). Inside a Ray job (``ray job submit``) the job's cluster is
@@ -98,10 +119,14 @@ def init_ray(address: str | None = None, num_cpus: int | None = None) -> bool:
         return False
     target, source = cluster_address(address)
     if target is None:
-        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=True)
+        with _sigterm_handler_kept():
+            ray.init(
+                address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=True
+            )
         return True
     try:
-        ray.init(address=target)
+        with _sigterm_handler_kept():
+            ray.init(address=target)
     except ConnectionError as err:
         raise ConfigError(
             f"no Ray cluster answers at {target} ({source}): start it, or run on an "
