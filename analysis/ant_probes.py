@@ -30,6 +30,11 @@ The measures (docs/results.md, "The ant walks"):
 
     .venv/bin/python analysis/ant_probes.py                      # export new runs, write the table
     .venv/bin/python analysis/ant_probes.py --table-only         # the table from committed data
+    .venv/bin/python analysis/ant_probes.py --dir results/ant_maze/qdray-ant-walk   # a preset's rows
+
+A preset's rows (``make ant-maze-seeds``, summaries ``<variant>-seed<s>.json``) take the same
+measures, labelled by their folder's name, with ``probes-tuning.md`` and
+``probes-confirmation.md`` beside the table: each seed set apart.
 
 The export reads the MLflow store of the runs (MLFLOW_TRACKING_URI, else ./mlflow.db); a run
 already exported at its summary's env steps is not read again. A summary an older qdray wrote
@@ -51,7 +56,10 @@ from qdray.summary import from_file, is_older, read_summary, write_summary
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBES = ROOT / "results" / "ant_maze" / "probes"
-NAME = re.compile(r"^(?P<probe>.+)-(?P<variant>q-td3|qd-td3)-seed(?P<seed>\d+)$")
+# A probe's run is <probe>-<variant>-seed<s>; a row of `make ant-maze-seeds` (its folder's
+# preset, tuning and confirmation seeds) is <variant>-seed<s>, labelled by its folder's name.
+NAME = re.compile(r"^(?:(?P<probe>.+)-)?(?P<variant>q-td3|qd-td3)-seed(?P<seed>\d+)$")
+TUNING, CONFIRMATION = {0, 1, 2}, {100, 101, 102}
 LAST = 10  # the final iterations whose medians and means the table gives
 
 
@@ -173,7 +181,7 @@ def table(directory: Path = PROBES, seeds: set[int] | None = None) -> str:
             continue
         if seeds is not None and int(match["seed"]) not in seeds:
             continue
-        key = (match["probe"], match["variant"])
+        key = (match["probe"] or directory.name, match["variant"])
         rows.setdefault(key, []).append((int(match["seed"]), measures(path)))
     header = (
         "| probe | variant | seeds | at the bound | at the bound, noiseless | moved (last 10 its.) "
@@ -218,7 +226,8 @@ def figure(directory: Path = PROBES) -> Path:
     for path in sorted(directory.glob("*.curves.csv")):
         match = NAME.match(path.name[: -len(".curves.csv")])
         if match is not None:
-            runs.append((match["probe"], match["variant"], match["seed"], pd.read_csv(path)))
+            probe = match["probe"] or directory.name
+            runs.append((probe, match["variant"], match["seed"], pd.read_csv(path)))
     probes = list(dict.fromkeys((p, v) for p, v, _, _ in runs))
     colours = dict(zip(probes, plt.rcParams["axes.prop_cycle"].by_key()["color"], strict=False))
     fig, axes = plt.subplots(1, len(PANELS), figsize=(4.2 * len(PANELS), 3.4))
@@ -263,6 +272,9 @@ def main() -> None:
     (args.dir / "probes.md").write_text(text)
     print(text, end="")
     (args.dir / "probes-seed0.md").write_text(table(args.dir, seeds={0}))
+    # A preset's rows: the tuning and the confirmation seeds apart, each set its own table.
+    for name, seeds in (("tuning", TUNING), ("confirmation", CONFIRMATION)):
+        (args.dir / f"probes-{name}.md").write_text(table(args.dir, seeds=seeds))
     print(f"figure: {figure(args.dir)}")
 
 

@@ -1002,32 +1002,36 @@ def test_summaries_before_their_settings_and_bad_paths(tmp_path):
         qa.load_runs(experiment="x", summaries=[tmp_path])
 
 
+def _fake_ant_run(name: Path, seed: int, best: float, bound: float, slope: float) -> None:
+    """A probe's or a row's committed files (summary, curves, probe) at ``name``."""
+    summary = {
+        "best_score": best,
+        "steps_to_score_-30": 180_000 if seed == 0 else None,
+        "archive_coverage": 0.2,
+        "env_steps": 1_020_000,
+        "gradient_steps": 100_800,
+        "wall_s": 1_200.0,
+    }
+    name.with_suffix(".json").write_text(json.dumps(summary))
+    steps = np.arange(1, 16) * 12_000
+    pd.DataFrame(
+        {
+            "env_steps": steps,
+            # The last 10 iterations' median, not the first five's 0.9.
+            "policy/at_bound": [0.9] * 5 + [bound] * 10,
+            "policy/moved_mean": [1.0] * 5 + [30.0] * 10,
+            "policy/moved_max": [35.0] * 15,
+        }
+    ).to_csv(name.with_suffix(".curves.csv"), index=False)
+    noiseless = [{"saturated": bound / 2, "moved": 33.0}] * 4
+    probe = {"slope_agreement": [slope] * 4, "noiseless": noiseless}
+    name.with_suffix(".probe.json").write_text(json.dumps(probe))
+
+
 def test_the_ant_probe_table_reads_each_runs_committed_files(tmp_path):
     script = _script("ant_probes")
     for seed, (best, bound, slope) in {0: (-25.0, 0.2, 0.1), 2: (-27.0, 0.4, 0.3)}.items():
-        name = tmp_path / f"shape-q-td3-seed{seed}"
-        summary = {
-            "best_score": best,
-            "steps_to_score_-30": 180_000 if seed == 0 else None,
-            "archive_coverage": 0.2,
-            "env_steps": 1_020_000,
-            "gradient_steps": 100_800,
-            "wall_s": 1_200.0,
-        }
-        name.with_suffix(".json").write_text(json.dumps(summary))
-        steps = np.arange(1, 16) * 12_000
-        pd.DataFrame(
-            {
-                "env_steps": steps,
-                # The last 10 iterations' median, not the first five's 0.9.
-                "policy/at_bound": [0.9] * 5 + [bound] * 10,
-                "policy/moved_mean": [1.0] * 5 + [30.0] * 10,
-                "policy/moved_max": [35.0] * 15,
-            }
-        ).to_csv(name.with_suffix(".curves.csv"), index=False)
-        noiseless = [{"saturated": bound / 2, "moved": 33.0}] * 4
-        probe = {"slope_agreement": [slope] * 4, "noiseless": noiseless}
-        name.with_suffix(".probe.json").write_text(json.dumps(probe))
+        _fake_ant_run(tmp_path / f"shape-q-td3-seed{seed}", seed, best, bound, slope)
     (tmp_path / "noise.md").write_text("not a run")
     lines = script.table(tmp_path).splitlines()
     assert len(lines) == 3  # the header, its rule, one probe
@@ -1037,6 +1041,31 @@ def test_the_ant_probe_table_reads_each_runs_committed_files(tmp_path):
     assert cells[4] == "15% (10%, 20%)"  # played without noise
     assert cells[5] == "30.0 (30.0, 30.0)" and cells[8] == "0.20 (0.10, 0.30)"
     assert cells[9] == "-26.0 (-25.0, -27.0)" and cells[10] == "1/2: 0.18e6, never"
+
+
+def test_a_presets_rows_take_the_probe_measures_under_its_folders_name_each_seed_set_apart(
+    tmp_path,
+):
+    script = _script("ant_probes")
+    rows = tmp_path / "qdray-ant-walk"
+    rows.mkdir()
+    _fake_ant_run(rows / "q-td3-seed0", 0, -25.0, 0.2, 0.1)
+    _fake_ant_run(rows / "q-td3-seed100", 100, -27.0, 0.6, 0.3)
+    _fake_ant_run(rows / "qd-td3-seed101", 101, -15.0, 0.4, 0.2)
+    both = [line.split("|")[1:4] for line in script.table(rows).splitlines()[2:]]
+    assert [[c.strip() for c in row] for row in both] == [
+        ["qdray-ant-walk", "q-td3", "0, 100"],
+        ["qdray-ant-walk", "qd-td3", "101"],
+    ]
+    confirmation = script.table(rows, seeds=script.CONFIRMATION).splitlines()[2:]
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in confirmation]
+    assert [c[:3] for c in cells] == [
+        ["qdray-ant-walk", "q-td3", "100"],
+        ["qdray-ant-walk", "qd-td3", "101"],
+    ]
+    assert cells[0][4] == "30% (30%)"  # the final generation without noise: 0.6 / 2
+    tuning = script.table(rows, seeds=script.TUNING).splitlines()[2:]
+    assert [line.split("|")[3].strip() for line in tuning] == ["0"]
 
 
 def test_the_ant_probes_rewrite_an_older_summary_from_its_folder(tmp_path, monkeypatch):
