@@ -30,7 +30,7 @@ The measures (docs/results.md, "The ant walks"):
 
     .venv/bin/python analysis/ant_probes.py                      # export new runs, write the table
     .venv/bin/python analysis/ant_probes.py --table-only         # the table from committed data
-    .venv/bin/python analysis/ant_probes.py --dir results/ant_maze/qdray-ant-walk   # a preset's rows
+    .venv/bin/python analysis/ant_probes.py --dir results/ant_maze/qdray-ant-walk  # its rows
 
 A preset's rows (``make ant-maze-seeds``, summaries ``<variant>-seed<s>.json``) take the same
 measures, labelled by their folder's name, with ``probes-tuning.md`` and
