@@ -75,6 +75,10 @@ PM = "results/point_maze"
 AM = "results/ant_maze"
 TIMED_ALONE = "qdray-200k-compiled-timing-alone/qd-td3-seed100-compiled.json"
 S_PAPER = "table-1-with-the-papers-algorithm-at-300000-env-steps"
+WALK_ROWS_CMD = (
+    "make ant-maze-seeds ANT_OUT=results/ant_maze/qdray-ant-walk ANT_EXPERIMENT=qdray-ant-walk "
+    'ANT_RUN_ARGS="--preset qdray-ant-walk"'
+)
 S_QDRAY = "the-rest-of-table-1-with-the-preset-on-the-confirmation-seeds"
 S_COMPILED = "the-compiled-learner-a-run-alone-and-the-confirmation-seeds-again"
 S_ES = "a-population-of-50-pairs-es-reaches-the-goal-qd-td3-is-still-hundreds-of-times-cheaper"
@@ -229,6 +233,19 @@ ROWS = (
         S_WALK,
         f'make ant-maze-probe PROBE=shape-pink05 PROBE_ARGS="{WALK_ARGS}"',
         kind="ant",
+    ),
+    # The qdray-ant-walk preset's rows at 4e6, as they finish (the tuning seeds first).
+    Row(
+        "Table 2",
+        "ANT-MAZE",
+        "qd-td3",
+        "4e6, `qdray-ant-walk`",
+        Seeds(f"{AM}/qdray-ant-walk", (0,)),
+        None,
+        S_WALK,
+        WALK_ROWS_CMD,
+        kind="ant",
+        readme=False,
     ),
 )
 
