@@ -293,45 +293,24 @@ _TERMINATE_AFTER_LOGGING = _DIE_AFTER_LOGGING.replace("signal.SIGKILL", "signal.
 
 @pytest.mark.slow
 @pytest.mark.usefixtures("tmp_store")
-def test_a_driver_sent_sigterm_ends_its_mlflow_run_as_killed_and_names_its_checkpoint(tmp_path):
+@pytest.mark.parametrize(
+    "where",
+    [["--local"], ["--address", "local", "--set", "runtime.workers=1"]],
+    ids=["in process", "on Ray"],
+)
+def test_a_driver_sent_sigterm_ends_its_mlflow_run_as_killed_and_names_its_checkpoint(
+    tmp_path, where
+):
     """``kill`` (SIGTERM) ends a run as Ctrl-C does: the MLflow run KILLED, not left RUNNING,
-    and the line that says where its last checkpoint is; exit status 128 + 15."""
+    and the line that says where its last checkpoint is; exit status 128 + 15. On an embedded
+    Ray too, where ``ray.init`` sets a SIGTERM handler of its own (and Ray's C++ failure handler
+    would abort the process 3 s into a graceful end): qdray's is the one that runs."""
     import subprocess
     import sys
 
     from conftest import scrubbed_environ
 
-    run = ["run", str(SMOKE), "--local", "--quiet", "--max-env-steps", "8000", *LOCAL[1:]]
-    done = subprocess.run(
-        [sys.executable, "-c", _TERMINATE_AFTER_LOGGING, *run],
-        cwd=tmp_path,
-        env=scrubbed_environ(),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert done.returncode == 143, done.stderr[-3000:]
-    assert "qdray: terminated (SIGTERM)" in done.stderr
-    assert "its last checkpoint is in" in done.stderr
-    client = mlflow_client(tmp_path)
-    (stopped,) = client.search_runs([client.get_experiment_by_name("qdray-smoke").experiment_id])
-    assert stopped.info.status == "KILLED"
-    assert stopped.data.metrics["iteration"] == KILL_AT
-
-
-@pytest.mark.slow
-@pytest.mark.usefixtures("tmp_store")
-def test_a_driver_on_ray_sent_sigterm_ends_as_killed_too(tmp_path):
-    """The same on an embedded Ray, where ``ray.init`` sets a SIGTERM handler of its own (and
-    its C++ failure handler would abort the process 3 s into a graceful end): qdray's handler is
-    the one that runs, the MLflow run is KILLED, the exit status 143, and nothing aborts."""
-    import subprocess
-    import sys
-
-    from conftest import scrubbed_environ
-
-    run = ["run", str(SMOKE), "--address", "local", "--quiet", "--max-env-steps", "8000"]
-    run += ["--set", "checkpoint.every=2", "--set", "runtime.workers=1"]
+    run = ["run", str(SMOKE), *where, "--quiet", "--max-env-steps", "8000", *LOCAL[1:]]
     done = subprocess.run(
         [sys.executable, "-c", _TERMINATE_AFTER_LOGGING, *run],
         cwd=tmp_path,
@@ -347,6 +326,7 @@ def test_a_driver_on_ray_sent_sigterm_ends_as_killed_too(tmp_path):
     client = mlflow_client(tmp_path)
     (stopped,) = client.search_runs([client.get_experiment_by_name("qdray-smoke").experiment_id])
     assert stopped.info.status == "KILLED"
+    assert stopped.data.metrics["iteration"] == KILL_AT
 
 
 @pytest.mark.slow  # runs through make, in subprocesses
