@@ -3,6 +3,7 @@ tags, metrics and artifacts that qdray records, a few seeds per variant, both ma
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from pathlib import Path
@@ -728,12 +729,11 @@ def test_table2_point_maze_counts_ratios_and_bounds_by_hand():
     assert shown.loc[("QD-TD3", "ratio to QD-TD3"), confirmation] == "1"
     assert shown.loc[("QD-TD3", "ratio to QD-TD3"), tuning] == "1"
     assert shown.loc[("ME-ES-EXPLORE", "ratio to QD-TD3"), tuning] == "≥ 65"
-    # Seed by seed: 1,000 / 50 and 2,000 / 150; seed 100's 10,000 budget over 200; seed 101's
-    # run of NS-ES is missing; ME-ES seed 1 never got there: its budget over QD-TD3's 150.
-    assert shown.loc[("NS-ES", "ratio, seed by seed"), tuning] == "20, 13.3"
-    assert shown.loc[("NS-ES", "ratio, seed by seed"), confirmation] == "≥ 50"
-    assert shown.loc[("ME-ES-EXPLORE", "ratio, seed by seed"), tuning] == "60, ≥ 66.7"
-    assert shown.loc[("QD-TD3", "ratio, seed by seed"), tuning] == qa.DASH
+    # No seed-by-seed ratio (seed k of two algorithms shares nothing), and no interval with
+    # fewer than three seeds at the goal on a side.
+    assert "ratio, seed by seed" not in set(table.display["Measure"])
+    assert shown.loc[("NS-ES", "ratio to QD-TD3, 95% interval"), tuning] == qa.DASH
+    assert shown.loc[("QD-TD3", "ratio to QD-TD3, 95% interval"), tuning] == qa.DASH
     assert shown.loc[("NS-ES", "steps to the goal"), tuning] == "2/2: 1e3, 2e3"
     assert shown.loc[("NS-ES", "steps to the goal"), confirmation].startswith("0/1: never")
     assert shown.loc[("NS-ES", "sampled steps"), tuning] == "1e4"
@@ -742,6 +742,48 @@ def test_table2_point_maze_counts_ratios_and_bounds_by_hand():
     data = table.data
     kept = data[(data["variant"] == "ns-es") & (data["seed"] == 0)]
     assert kept["goal_reached_at"].tolist() == [1000.0]
+
+
+def test_the_ratio_interval_resamples_each_side_on_its_own_by_enumeration():
+    # Every resample of three seeds, each side drawn apart: the exact bootstrap distribution of
+    # the ratio of the two means, and its 2.5% and 97.5% quantiles (the smallest ratio whose
+    # share of the 27 x 27 outcomes reaches each).
+    def exact(mine, reference):
+        means = [
+            [sum(c) / len(c) for c in itertools.product(side, repeat=len(side))]
+            for side in (mine, reference)
+        ]
+        ratios = sorted(a / b for a in means[0] for b in means[1])
+        n = len(ratios)
+        return ratios[math.ceil(0.025 * n) - 1], ratios[math.ceil(0.975 * n) - 1]
+
+    for mine, reference in (([1, 2, 3], [1, 2, 3]), ([1, 2, 3], [1, 1, 1]), ([4, 4, 9], [1, 2, 3])):
+        lo, hi = qa.bootstrap_ratio_interval(mine, reference)
+        want_lo, want_hi = exact(mine, reference)
+        assert lo == pytest.approx(want_lo) and hi == pytest.approx(want_hi), (mine, reference)
+    # Equal sides resampled together (paired by seed) would give 1 to 1; apart, 0.5 to 2.
+    assert qa.bootstrap_ratio_interval([1, 2, 3], [1, 2, 3]) == pytest.approx((0.5, 2.0))
+    assert math.isnan(qa.bootstrap_ratio_interval([1.0, float("nan")], [1.0])[0])
+
+
+def test_table2_point_maze_gives_the_ratio_an_interval_with_three_seeds_at_the_goal():
+    nan = float("nan")
+    rows = [
+        *(_es_row("qd-td3", s, g, -0.05, 1000.0) for s, g in ((0, 100.0), (1, 200.0), (2, 300.0))),
+        *(_es_row("ns-es", s, g, -0.05, 1e4) for s, g in ((0, 1000.0), (1, 2000.0), (2, 3000.0))),
+        # Two of three at the goal: no interval.
+        *(_es_row("nsr-es", s, g, -0.05, 1e4) for s, g in ((0, 1000.0), (1, nan), (2, 3000.0))),
+    ]
+    table = qa.table2_point_maze(pd.DataFrame(rows))
+    shown = table.display.set_index(["Algorithm", "Measure"])
+    tuning = "tuning seeds 0, 1, 2"
+    assert shown.loc[("NS-ES", "ratio to QD-TD3"), tuning] == "10"
+    lo, hi = qa.bootstrap_ratio_interval([1000.0, 2000.0, 3000.0], [100.0, 200.0, 300.0])
+    assert (lo, hi) == pytest.approx((5.0, 20.0))
+    assert shown.loc[("NS-ES", "ratio to QD-TD3, 95% interval"), tuning] == "5 to 20"
+    assert shown.loc[("NSR-ES", "ratio to QD-TD3"), tuning] == "≥ 23.3"
+    assert shown.loc[("NSR-ES", "ratio to QD-TD3, 95% interval"), tuning] == qa.DASH
+    assert shown.loc[("QD-TD3", "ratio to QD-TD3, 95% interval"), tuning] == qa.DASH
 
 
 def test_table2_point_maze_takes_its_ratios_to_the_qdray_preset():
@@ -766,10 +808,8 @@ def test_table2_point_maze_takes_its_ratios_to_the_qdray_preset():
     # NS-ES: 6e6 over the qdray preset's 2e5; the paper's preset: (2e6 + 1e6) / 2 = 1.5e6 over
     # 2e5, a lower bound (its seed 0 never reached the goal).
     assert shown.loc[("NS-ES", "ratio to QD-TD3"), tuning] == "30"
-    assert shown.loc[("NS-ES", "ratio, seed by seed"), tuning] == "40, 26.7"
     assert shown.loc[(f"QD-TD3 ({qdray})", "ratio to QD-TD3"), tuning] == "1"
     assert shown.loc[(f"QD-TD3 ({paper})", "ratio to QD-TD3"), tuning] == "≥ 7.5"
-    assert shown.loc[(f"QD-TD3 ({paper})", "ratio, seed by seed"), tuning] == "≥ 20, 3.33"
     assert f"Ratio to QD-TD3: to QD-TD3 ({qdray})." in table.notes
     # Asked for by name, the paper's preset is the reference.
     by_paper = qa.table2_point_maze(pd.DataFrame(rows), reference=paper)
@@ -781,15 +821,15 @@ def test_table2_point_maze_takes_its_ratios_to_the_qdray_preset():
     ratios = qa.table2_point_maze_ratios(pd.DataFrame(rows)).display
     ratios = ratios.set_index(["reference", "Algorithm", "Measure"])
     assert ratios.loc[(f"QD-TD3 ({paper})", "NS-ES", "ratio to QD-TD3"), tuning] == "≤ 4"
-    assert ratios.loc[(f"QD-TD3 ({qdray})", "NS-ES", "ratio, seed by seed"), tuning] == "40, 26.7"
+    assert ratios.loc[(f"QD-TD3 ({qdray})", "NS-ES", "ratio to QD-TD3"), tuning] == "30"
     assert ratios.loc[(f"QD-TD3 ({qdray})", f"QD-TD3 ({paper})", "ratio to QD-TD3"), tuning] == (
         "≥ 7.5"
     )
-    assert len(ratios) == 12  # two references, two other rows each, three measures
+    assert len(ratios) == 16  # two references, two other rows each, four measures
     assert qa.table2_point_maze_ratios(pd.DataFrame(rows[4:])).display.empty
     # A QD-TD3 setting whose runs are all outside the seed sets is no reference (nor a row).
     outside = [*rows, row("qd-td3", 7, 50_000.0, 100_000.0, "preset qdray, 1e5 steps")]
-    assert len(qa.table2_point_maze_ratios(pd.DataFrame(outside)).display) == 12
+    assert len(qa.table2_point_maze_ratios(pd.DataFrame(outside)).display) == 16
 
 
 def test_table2_point_maze_gives_the_ratio_on_both_counts_by_hand():
@@ -964,15 +1004,13 @@ def test_summaries_give_the_table_a_store_would(tmp_path):
     shown = qa.table2_point_maze(runs).display.set_index(["Algorithm", "Measure"])
     tuning = "tuning seeds 0, 1, 2"
     p50 = "NS-ES (50 pairs, QD-TD3's actor, preset paper, 1e4 steps)"
-    # Seed 0: 3,000 / 100; seed 1 never: its budget, 10,000, over QD-TD3's 200.
-    assert shown.loc[(p50, "ratio, seed by seed"), tuning] == "30, ≥ 50"
     assert shown.loc[(p50, "steps to the goal"), tuning] == "1/2: 3e3, never"
     assert shown.loc[(p50, "ratio to QD-TD3, perturbation steps"), tuning] == qa.DASH
     p500 = "NS-ES (500 pairs, QD-TD3's actor, preset paper, 1e4 steps)"
-    assert shown.loc[(p500, "ratio, seed by seed"), tuning] == "50"
+    assert shown.loc[(p500, "steps to the goal"), tuning] == "1/1: 5e3"
     # The ME-ES network's run: 2,000 over QD-TD3's 100 in all, 1,600 of its perturbations'.
     mees = "NS-ES (50 pairs, preset paper, 1e4 steps)"
-    assert shown.loc[(mees, "ratio, seed by seed"), tuning] == "20"
+    assert shown.loc[(mees, "steps to the goal"), tuning] == "1/1: 2e3"
     assert shown.loc[(mees, "sampled steps, perturbations"), tuning] == "8e3"
     assert shown.loc[(mees, "steps to the goal, perturbations"), tuning] == "1/1: 1.6e3"
 

@@ -14,7 +14,8 @@ store travelled with them: the tables, without curves.
 - :func:`table2`: ANT-MAZE (the paper's Table 2): final score, sampled steps, steps to -10 and the
   ratio to QD-TD3 of our runs, with the paper's rows quoted.
 - :func:`table2_point_maze`: Table 2's comparison on POINT-MAZE, QD-TD3 against the ES family,
-  one column per seed set; :func:`table2_point_maze_ratios`, its ratios to each QD-TD3 setting;
+  one column per seed set; :func:`table2_point_maze_ratios`, its ratios to each QD-TD3 setting
+  (:func:`bootstrap_ratio_interval`, their 95% intervals);
 - :func:`table2_seed_sets`: qdray's ANT-MAZE rows on one machine, one column per seed set
   (tuning, confirmation): best final distance, env steps to -30/-20/-10, archive coverage, wall
   time; :func:`with_budget_labels` tells runs of other presets or budgets apart.
@@ -74,9 +75,11 @@ from qdray.analysis.runs import (
 from qdray.analysis.tables import (
     ANT_START_SCORE,
     CONFIRMATION_SEEDS,
+    INTERVAL_MIN_SEEDS,
     QUICK_BELOW_ENV_STEPS,
     TUNING_SEEDS,
     Table,
+    bootstrap_ratio_interval,
     table1,
     table2,
     table2_per_seed,
@@ -107,12 +110,14 @@ __all__ = [
     "SCORE_METRIC",
     "STD_DDOF",
     "TABLE1_METRIC",
+    "INTERVAL_MIN_SEEDS",
     "THRESHOLD",
     "TUNING_SEEDS",
     "VARIANTS",
     "AnalysisError",
     "Table",
     "archive_table",
+    "bootstrap_ratio_interval",
     "default_tracking_uri",
     "describe_source",
     "env_slug",

@@ -356,6 +356,37 @@ def _ratio_of(steps: float, qd_steps: float) -> float:
     return math.inf if math.isinf(steps) else steps / qd_steps
 
 
+#: A ratio of means gets a bootstrap interval where both sides have at least this many seeds
+#: at the goal in the set: with fewer, resampling two or three numbers says little.
+INTERVAL_MIN_SEEDS = 3
+#: The interval's level, resamples and generator seed (fixed, so a table is the same each time).
+INTERVAL_LEVEL = 0.95
+INTERVAL_RESAMPLES = 10_000
+INTERVAL_SEED = 0
+
+
+def bootstrap_ratio_interval(
+    mine: list[float],
+    reference: list[float],
+    level: float = INTERVAL_LEVEL,
+    resamples: int = INTERVAL_RESAMPLES,
+    seed: int = INTERVAL_SEED,
+) -> tuple[float, float]:
+    """The percentile bootstrap interval of ``mean(mine) / mean(reference)``: each side's seeds
+    resampled with replacement on their own (the two sides' seeds are unpaired: seed k of one
+    algorithm shares nothing with seed k of another), the ratio of the two means each time, and
+    the ``(1 - level) / 2`` and ``(1 + level) / 2`` quantiles of those ratios."""
+    a, b = np.asarray(mine, dtype=float), np.asarray(reference, dtype=float)
+    if a.size == 0 or b.size == 0 or np.isnan(a).any() or np.isnan(b).any():
+        return math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    ma = a[rng.integers(0, a.size, size=(resamples, a.size))].mean(axis=1)
+    mb = b[rng.integers(0, b.size, size=(resamples, b.size))].mean(axis=1)
+    ratios = ma / mb
+    lo, hi = np.quantile(ratios, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
 #: The tuning seeds and the confirmation seeds of a preset chosen by measurement: the choice is
 #: made on the first, reported on the second (seeds nothing was tuned on).
 TUNING_SEEDS = (0, 1, 2)
@@ -647,14 +678,16 @@ def table2_point_maze(
     - archive coverage: the share of a 10 x 10 grid over the arena that the final archive's
       outcomes reach (``summary/archive_coverage``; ME-ES's grid elites, the other ES variants'
       evaluated means);
-    - ratio, seed by seed: each seed's steps to the goal over QD-TD3's on the same seed, bounded
-      in the same way; measured where both got there;
     - ratio to QD-TD3: the mean over the set of the steps to the goal, over QD-TD3's. A seed
       that never reached the goal counts its whole budget, so the ratio is a lower bound, written
       ``≥``, when one of the variant's seeds did not get there, and an upper bound (``≤``) when
       one of QD-TD3's did not. Given on both counts: ``ratio to QD-TD3`` on every env step,
       ``ratio to QD-TD3, perturbation steps`` on an ES run's perturbations' (the ME-ES code's
-      count), each over QD-TD3's env steps.
+      count), each over QD-TD3's env steps. Each has a 95% bootstrap interval
+      (:func:`bootstrap_ratio_interval`, each side's seeds resampled on their own) where both
+      sides have at least :data:`INTERVAL_MIN_SEEDS` seeds at the goal in the set, – elsewhere.
+      There is no seed-by-seed ratio: QD-TD3's seed k and an ES's seed k share nothing, so only
+      the sets' means are compared.
 
     The ratios are to one QD-TD3 setting: ``reference`` (a ``setting`` label, such as
     ``"preset qdray, 2e5 steps"``); by default the first of qdray's own ``qdray`` preset, or
@@ -694,14 +727,26 @@ def table2_point_maze(
         budget = [float(x) for x in _metric(r, "summary/env_steps")]
         return reached, budget
 
+    def to_goal_values(r: pd.DataFrame, perturbations: bool = False) -> tuple[list[float], int]:
+        """Each seed's steps to the goal (its budget where it never got there) and how many
+        got there; the values are NaN where a seed's count is not known."""
+        reached, budget = goal_steps(r, perturbations)
+        vals = [b if math.isnan(x) else x for x, b in zip(reached, budget, strict=True)]
+        return vals, sum(not math.isnan(x) for x in reached)
+
     def mean_to_goal(r: pd.DataFrame, perturbations: bool = False) -> tuple[float, bool]:
         """The mean over seeds of the steps to the goal (the budget for a seed that never got
         there), and whether every seed got there; NaN where a seed's count is not known."""
-        reached, budget = goal_steps(r, perturbations)
-        if not reached or any(math.isnan(b) for b in budget):
+        vals, at_goal = to_goal_values(r, perturbations)
+        if not vals or any(math.isnan(v) for v in vals):
             return math.nan, False
-        vals = [b if math.isnan(x) else x for x, b in zip(reached, budget, strict=True)]
-        return sum(vals) / len(vals), not any(math.isnan(x) for x in reached)
+        return sum(vals) / len(vals), at_goal == len(vals)
+
+    def interval_cell(mine: tuple[list[float], int], ref: tuple[list[float], int]) -> str:
+        if min(mine[1], ref[1]) < INTERVAL_MIN_SEEDS:
+            return DASH
+        lo, hi = bootstrap_ratio_interval(mine[0], ref[0])
+        return DASH if math.isnan(lo) else f"{_ratio(lo)} to {_ratio(hi)}"
 
     group_list = groups(picked, required=(QD_TD3,)) if len(picked) else []
     qd_settings = [g for g in group_list if g[0] == QD_TD3]
@@ -716,25 +761,12 @@ def table2_point_maze(
         # "preset qdray" as a whole part of the label (not "preset qdray-ant", "qdray-fast").
         preset = [g for g in qd_settings if "preset qdray," in f"{g[1]},"]
         qd = (preset or qd_settings or [None])[0]
-    qd_mean, qd_seed = {}, {}
+    qd_mean, qd_values = {}, {}
     if qd is not None:
         mine = picked[(picked["variant"] == qd[0]) & (picked["setting"] == qd[1])]
         # QD-TD3 has one count of env steps: both ratios are over it.
         qd_mean = {k: mean_to_goal(r) for k, r in per_set(mine).items()}
-        for r in per_set(mine).values():
-            reached, budget = goal_steps(r)
-            pairs = zip(reached, budget, strict=True)
-            qd_seed.update(zip(r["seed"].astype(int), pairs, strict=True))
-
-    def seed_ratio(seed: int, at: float, budget: float) -> str:
-        """The run's steps to the goal over QD-TD3's on the same seed; a side that never got
-        there counts its budget (≥, ≤, ? as for the mean)."""
-        if seed not in qd_seed:
-            return DASH
-        qd_at, qd_budget = qd_seed[seed]
-        mine_done, qd_done = not math.isnan(at), not math.isnan(qd_at)
-        value = (at if mine_done else budget) / (qd_at if qd_done else qd_budget)
-        return f"{_bound_mark(mine_done, qd_done)}{_ratio(value)}"
+        qd_values = {k: to_goal_values(r) for k, r in per_set(mine).items()}
 
     rows, data = [], []
     for variant, setting in group_list:
@@ -756,7 +788,7 @@ def table2_point_maze(
             measures["sampled steps, perturbations"][col] = (
                 _steps(sum(counted_budget) / len(counted_budget)) if is_es else DASH
             )
-            reached, budgets = goal_steps(r)
+            reached, _ = goal_steps(r)
             measures["steps to the goal"][col] = _reached_cell(reached)
             measures["steps to the goal, perturbations"][col] = (
                 DASH
@@ -779,13 +811,13 @@ def table2_point_maze(
             measures["ratio to QD-TD3, perturbation steps"][col] = (
                 DASH if math.isnan(ratio_p) else f"{bound_p}{_ratio(ratio_p)}".strip()
             )
-            measures["ratio, seed by seed"][col] = (
-                DASH
-                if (variant, setting) == qd
-                else ", ".join(
-                    seed_ratio(int(sd), at, b)
-                    for sd, at, b in zip(r["seed"], reached, budgets, strict=True)
-                )
+            own = (variant, setting) == qd
+            ref = qd_values.get(k, ([], 0))
+            measures["ratio to QD-TD3, 95% interval"][col] = (
+                DASH if own else interval_cell(to_goal_values(r), ref)
+            )
+            measures["ratio to QD-TD3, perturbation steps, 95% interval"][col] = (
+                DASH if own else interval_cell(to_goal_values(r, perturbations=True), ref)
             )
             for seed, score, at in zip(r["seed"], scores, reached, strict=True):
                 data.append(
@@ -815,8 +847,9 @@ def table2_point_maze(
         f"set (ddof={STD_DDOF}) and each seed's. Steps to the goal: seeds whose run had a policy "
         "end an episode in the goal, and the env step of the first. Ratio: mean steps to the goal "
         "over QD-TD3's, a seed that never got there counting its whole budget (≥: a lower bound, "
-        "≤: an upper bound, ?: both bounded). Seed by seed: each seed's steps to the goal over "
-        "QD-TD3's on the same seed, with the same bounds. An ES run's env steps are its "
+        "≤: an upper bound, ?: both bounded); its 95% interval: a percentile bootstrap, each "
+        f"side's seeds resampled on their own, where both have {INTERVAL_MIN_SEEDS} or more seeds "
+        "at the goal in the set. An ES run's env steps are its "
         "perturbations' and its mean's evaluations'; the rows marked perturbations count the "
         "first alone, the ME-ES code's count of sampled steps (– for a run from before qdray "
         "counted them apart); QD-TD3 has one count.",
@@ -851,7 +884,12 @@ def table2_point_maze_ratios(
     # The QD-TD3 settings with a run in the table (its env, seed sets, latest run per seed).
     shown_runs = table2_point_maze(labelled, sets).data
     qd = shown_runs[shown_runs["variant"] == QD_TD3] if len(shown_runs) else shown_runs
-    measures = ("ratio to QD-TD3", "ratio to QD-TD3, perturbation steps", "ratio, seed by seed")
+    measures = (
+        "ratio to QD-TD3",
+        "ratio to QD-TD3, 95% interval",
+        "ratio to QD-TD3, perturbation steps",
+        "ratio to QD-TD3, perturbation steps, 95% interval",
+    )
     parts, data, notes = [], [], []
     for setting in sorted(set(qd.get("setting", ()))):
         table = table2_point_maze(labelled, sets, reference=setting)
@@ -882,7 +920,8 @@ MEASURES_POINT_MAZE_TABLE2 = (
     "steps to the goal",
     "steps to the goal, perturbations",
     "ratio to QD-TD3",
+    "ratio to QD-TD3, 95% interval",
     "ratio to QD-TD3, perturbation steps",
-    "ratio, seed by seed",
+    "ratio to QD-TD3, perturbation steps, 95% interval",
     "archive coverage",
 )
