@@ -31,6 +31,8 @@ The measures (docs/results.md, "The ant walks"):
     .venv/bin/python analysis/ant_probes.py                      # export new runs, write the table
     .venv/bin/python analysis/ant_probes.py --table-only         # the table from committed data
     .venv/bin/python analysis/ant_probes.py --dir results/ant_maze/qdray-ant-walk  # its rows
+    .venv/bin/python analysis/ant_probes.py --at-env-steps 1020000 \
+        --with results/ant_maze/qdray-ant-walk      # every run at one budget, from its curves
 
 A preset's rows (``make ant-maze-seeds``, summaries ``<variant>-seed<s>.json``) take the same
 measures, labelled by their folder's name, with ``probes-tuning.md`` and
@@ -205,6 +207,58 @@ def table(directory: Path = PROBES, seeds: set[int] | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
+def measures_at(curves_path: Path, env_steps: int) -> dict | None:
+    """One run's measures at ``env_steps``, from its curves alone (the checkpoint's measures are
+    of the run's end): its history up to that step, or None where the run ended before it."""
+    curves = pd.read_csv(curves_path)
+    if int(curves["env_steps"].iloc[-1]) < env_steps:
+        return None
+    upto = curves[curves["env_steps"] <= env_steps]
+    last = upto.tail(LAST)
+    best = upto["score/best_so_far"]
+    hit = upto.loc[best >= -30, "env_steps"]
+    return {
+        "at_bound": float(last["policy/at_bound"].median()),
+        "moved": float(last["policy/moved_mean"].mean()),
+        "moved_max": float(upto["policy/moved_max"].max()),
+        "best": float(best.iloc[-1]),
+        "to_30": int(hit.iloc[0]) if len(hit) else None,
+        "coverage": float(upto["archive/coverage"].iloc[-1]),
+        "env_steps": int(upto["env_steps"].iloc[-1]),
+    }
+
+
+def table_at(directories: list[Path], env_steps: int) -> str:
+    """``probes-at-<env_steps>.md``: every run of ``directories`` (probes, a preset's rows) at
+    the same env step, the measures its curves give; a run that ended before it is left out."""
+    rows: dict[tuple[str, str], list[tuple[int, dict]]] = {}
+    for directory in directories:
+        for path in sorted(directory.glob("*.curves.csv")):
+            match = NAME.match(path.name[: -len(".curves.csv")])
+            at = None if match is None else measures_at(path, env_steps)
+            if at is not None:
+                key = (match["probe"] or directory.name, match["variant"])
+                rows.setdefault(key, []).append((int(match["seed"]), at))
+    lines = [
+        f"At {env_steps:,} env steps, from each run's curves (a run that ended before is left "
+        "out):",
+        "",
+        "| probe | variant | seeds | at the bound (last 10 its.) | moved (last 10 its.) | "
+        "moved, run's max | best final distance | reached -30 | coverage |",
+        "|" + "---|" * 9,
+    ]
+    for (probe, variant), runs in rows.items():
+        runs.sort(key=lambda item: item[0])
+        m = {k: [r[k] for _, r in runs] for k in runs[0][1]}
+        lines.append(
+            f"| {probe} | {variant} | {', '.join(str(s) for s, _ in runs)} | "
+            f"{_cell(m['at_bound'], 0, percent=True)} | {_cell(m['moved'], 1)} | "
+            f"{_cell(m['moved_max'], 1)} | {_cell(m['best'], 1)} | {_steps(m['to_30'])} | "
+            f"{_cell(m['coverage'], 2)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 #: the panels of probes.png: (column of curves.csv, title)
 PANELS = (
     ("score/best", "the iteration's best final distance"),
@@ -261,7 +315,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--dir", type=Path, default=PROBES)
     parser.add_argument("--table-only", action="store_true", help="no export: committed data")
+    parser.add_argument(
+        "--at-env-steps",
+        type=int,
+        help="only the table of every run at this env step, from the curves "
+        "(probes-at-<N>.md in --dir), the runs of --with too",
+    )
+    parser.add_argument("--with", dest="others", type=Path, nargs="*", default=[])
     args = parser.parse_args()
+    if args.at_env_steps is not None:
+        text = table_at([args.dir, *args.others], args.at_env_steps)
+        (args.dir / f"probes-at-{args.at_env_steps}.md").write_text(text)
+        print(text, end="")
+        return
     if not args.table_only:
         for path in sorted(args.dir.glob("*.json")):
             if NAME.match(path.stem) and normalise(path):

@@ -1106,6 +1106,39 @@ def test_a_presets_rows_take_the_probe_measures_under_its_folders_name_each_seed
     assert [line.split("|")[3].strip() for line in tuning] == ["0"]
 
 
+def test_the_ant_probes_at_one_budget_read_each_runs_curves_up_to_it(tmp_path):
+    script = _script("ant_probes")
+
+    def curves(path: Path, iterations: int) -> None:
+        steps = np.arange(1, iterations + 1) * 12_000
+        pd.DataFrame(
+            {
+                "env_steps": steps,
+                "policy/at_bound": np.where(steps <= 120_000, 0.8, 0.2),
+                "policy/moved_mean": np.where(steps <= 120_000, 2.0, 30.0),
+                "policy/moved_max": steps / 12_000,
+                # Past -30 at 72,000, better still after the budget.
+                "score/best_so_far": np.select([steps < 72_000, steps <= 150_000], [-50, -28], -20),
+                "archive/coverage": steps / 1_200_000,
+            }
+        ).to_csv(path, index=False)
+
+    probes, rows = tmp_path / "probes", tmp_path / "qdray-ant-walk"
+    probes.mkdir(), rows.mkdir()
+    curves(probes / "walk-novshape-qd-td3-seed0.curves.csv", 20)
+    curves(probes / "walk-novshape-qd-td3-seed1.curves.csv", 8)  # ended at 96,000: left out
+    curves(rows / "qd-td3-seed0.curves.csv", 20)
+    lines = script.table_at([probes, rows], 120_000).splitlines()
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in lines[4:]]
+    # The measures of the first 10 iterations, not of the whole run (0.2, 30.0, -20, 0.2).
+    want = ["80% (80%)", "2.0 (2.0)", "10.0 (10.0)", "-28.0 (-28.0)", "1/1: 0.07e6", "0.10 (0.10)"]
+    assert cells == [
+        ["walk-novshape", "qd-td3", "0", *want],
+        ["qdray-ant-walk", "qd-td3", "0", *want],
+    ]
+    assert "120,000 env steps" in lines[0]
+
+
 def test_the_ant_probes_rewrite_an_older_summary_from_its_folder(tmp_path, monkeypatch):
     import qdray.analysis.runs
     import qdray.policies
