@@ -11,6 +11,8 @@ summary, then the table:
   run's last checkpoint (which is not committed: its replay buffer is 140 MB);
 - ``probes.md``: one row per probe, each measure as the mean over seeds and each seed's value;
   ``probes-seed0.md`` the same on tuning seed 0 alone;
+- ``probes-roles.md``: for the runs with both roles (QD-TD3), the final generation played
+  without noise, its quality and its diversity members apart;
 - ``probes.png``: each probe's curves, one line a seed.
 
 The measures (docs/results.md, "The ant walks"):
@@ -54,6 +56,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from qdray.config import VARIANTS
 from qdray.summary import from_file, is_older, read_summary, write_summary
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -207,6 +210,44 @@ def table(directory: Path = PROBES, seeds: set[int] | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
+def roles(variant: str, members: int) -> list[str]:
+    """Each final-generation member's role, in the order the loop gives them: the first
+    ``round(n * quality_fraction)`` train for quality, the rest for diversity."""
+    n_quality = int(round(members * VARIANTS[variant].quality_fraction))
+    return ["quality"] * n_quality + ["diversity"] * (members - n_quality)
+
+
+def roles_table(directory: Path = PROBES) -> str:
+    """``probes-roles.md``: each run whose final generation has both roles, its members played
+    once without noise (the probe file's), the quality and the diversity members apart: the
+    median member's torques at the bound and the members' mean distance moved."""
+    lines = [
+        "The final generation played once without noise, by role (median member's torques at "
+        "the bound; mean distance moved):",
+        "",
+        "| probe | variant | seed | quality: at the bound | quality: moved | "
+        "diversity: at the bound | diversity: moved |",
+        "|" + "---|" * 7,
+    ]
+    for path in sorted(directory.glob("*.probe.json")):
+        match = NAME.match(path.name[: -len(".probe.json")])
+        members = [] if match is None else json.loads(path.read_text()).get("noiseless") or []
+        of = roles(match["variant"], len(members)) if members else []
+        if set(of) != {"quality", "diversity"}:
+            continue
+        cells = []
+        for role in ("quality", "diversity"):
+            mine = [m for m, r in zip(members, of, strict=True) if r == role]
+            cells.append(f"{100 * float(np.median([m['saturated'] for m in mine])):.0f}%")
+            cells.append(f"{float(np.mean([m['moved'] for m in mine])):.1f}")
+        lines.append(
+            f"| {match['probe'] or directory.name} | {match['variant']} | {match['seed']} | "
+            + " | ".join(cells)
+            + " |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def measures_at(curves_path: Path, env_steps: int) -> dict | None:
     """One run's measures at ``env_steps``, from its curves alone (the checkpoint's measures are
     of the run's end): its history up to that step, or None where the run ended before it."""
@@ -341,6 +382,7 @@ def main() -> None:
     # A preset's rows: the tuning and the confirmation seeds apart, each set its own table.
     for name, seeds in (("tuning", TUNING), ("confirmation", CONFIRMATION)):
         (args.dir / f"probes-{name}.md").write_text(table(args.dir, seeds=seeds))
+    (args.dir / "probes-roles.md").write_text(roles_table(args.dir))
     print(f"figure: {figure(args.dir)}")
 
 

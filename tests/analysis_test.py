@@ -1260,3 +1260,22 @@ def test_export_curves_writes_a_runs_history_from_its_mlflow_run(tmp_path):
     summary.write_text(json.dumps({"env_steps": 3_000, "mlflow_run_id": run_id}))
     with pytest.raises(SystemExit, match="not the run summarised"):
         script.export(summary, uri, force=True)
+
+
+def test_the_ant_probes_split_a_qd_td3_generation_by_role_in_the_loops_order(tmp_path):
+    script = _script("ant_probes")
+    _fake_ant_run(tmp_path / "walk-q-td3-seed0", 0, -25.0, 0.2, 0.1)  # one role: no row
+    _fake_ant_run(tmp_path / "walk-qd-td3-seed1", 1, -25.0, 0.2, 0.1)
+    members = [  # the first half quality (walking), the second diversity (pinned)
+        {"saturated": 0.2, "moved": 34.0},
+        {"saturated": 0.4, "moved": 30.0},
+        {"saturated": 0.7, "moved": 1.0},
+        {"saturated": 0.9, "moved": 2.0},
+    ]
+    probe = tmp_path / "walk-qd-td3-seed1.probe.json"
+    probe.write_text(json.dumps({"slope_agreement": [0.1], "noiseless": members}))
+    lines = script.roles_table(tmp_path).splitlines()
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in lines[4:]]
+    assert cells == [["walk", "qd-td3", "1", "30%", "32.0", "80%", "1.5"]]
+    assert script.roles("qd-td3", 4) == ["quality", "quality", "diversity", "diversity"]
+    assert script.roles("q-td3", 2) == ["quality", "quality"]
