@@ -379,10 +379,18 @@ def main() -> None:
     (args.dir / "probes.md").write_text(text)
     print(text, end="")
     (args.dir / "probes-seed0.md").write_text(table(args.dir, seeds={0}))
-    # A preset's rows: the tuning and the confirmation seeds apart, each set its own table.
-    for name, seeds in (("tuning", TUNING), ("confirmation", CONFIRMATION)):
-        (args.dir / f"probes-{name}.md").write_text(table(args.dir, seeds=seeds))
-    (args.dir / "probes-roles.md").write_text(roles_table(args.dir))
+    # A preset's rows: the tuning and the confirmation seeds apart, each set its own table; a
+    # table with no run (no confirmation seed among the probes, no QD-TD3) is not written.
+    written = {
+        f"probes-{name}.md": table(args.dir, seeds=seeds)
+        for name, seeds in (("tuning", TUNING), ("confirmation", CONFIRMATION))
+    }
+    written["probes-roles.md"] = roles_table(args.dir)
+    for name, text in written.items():
+        if text.rstrip().endswith("---|"):  # its header and rule alone
+            (args.dir / name).unlink(missing_ok=True)
+        else:
+            (args.dir / name).write_text(text)
     print(f"figure: {figure(args.dir)}")
 
 

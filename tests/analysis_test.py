@@ -1279,3 +1279,16 @@ def test_the_ant_probes_split_a_qd_td3_generation_by_role_in_the_loops_order(tmp
     assert cells == [["walk", "qd-td3", "1", "30%", "32.0", "80%", "1.5"]]
     assert script.roles("qd-td3", 4) == ["quality", "quality", "diversity", "diversity"]
     assert script.roles("q-td3", 2) == ["quality", "quality"]
+
+
+def test_the_ant_probes_write_no_table_without_a_run_and_remove_a_stale_one(tmp_path, monkeypatch):
+    script = _script("ant_probes")
+    _fake_ant_run(tmp_path / "shape-q-td3-seed0", 0, -25.0, 0.2, 0.1)
+    (tmp_path / "probes-confirmation.md").write_text("a table of an earlier run\n")
+    monkeypatch.setattr(script, "figure", lambda directory: directory / "probes.png")
+    monkeypatch.setattr("sys.argv", ["ant_probes.py", "--dir", str(tmp_path), "--table-only"])
+    script.main()
+    written = sorted(p.name for p in tmp_path.glob("probes*.md"))
+    # No confirmation seed and no QD-TD3 among the runs: those two tables are not there.
+    assert written == ["probes-seed0.md", "probes-tuning.md", "probes.md"]
+    assert "| shape | q-td3 | 0 |" in (tmp_path / "probes-tuning.md").read_text()
