@@ -234,6 +234,21 @@ ROWS = (
         f'make ant-maze-probe PROBE=shape-pink05 PROBE_ARGS="{WALK_ARGS}"',
         kind="ant",
     ),
+    # QD-TD3's probes at 1,020,000 env steps: qdray-ant-walk alone (seeds 1 and 2; seed 0 is its
+    # 4e6 row's) and with the novelty shaped too, the qdray-ant-walk-novelty preset.
+    Row(
+        "Table 2",
+        "ANT-MAZE",
+        "qd-td3",
+        "1.02e6, `qdray-ant-walk-novelty`",
+        Seeds(f"{AM}/probes", TUNING3, variant="walk-novshape-qd-td3"),
+        None,
+        S_WALK,
+        "make ant-maze-probe PROBE=walk-novshape PROBE_VARIANTS=qd-td3 "
+        'PROBE_ARGS="--preset qdray-ant-walk --set td3.novelty_shaping=potential"',
+        kind="ant",
+        readme=False,
+    ),
     # The qdray-ant-walk preset's rows at 4e6, as they finish (the tuning seeds first).
     Row(
         "Table 2",

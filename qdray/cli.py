@@ -37,13 +37,15 @@ PRESET_WORDS = {
     "qdray-fast": "qdray's choices with half the gradient steps",
     "qdray-ant": "the paper's ANT-MAZE algorithm sized for one machine",
     "qdray-ant-walk": "qdray-ant with a shaped quality reward and pink exploration noise",
-    "paper-walk": "the paper's algorithm with qdray-ant-walk's shaped reward and pink noise",
+    "qdray-ant-walk-novelty": "qdray-ant-walk with the diversity critic's novelty shaped too",
+    "paper-walk": "the paper's algorithm with qdray-ant-walk-novelty's two shapings and pink noise",
 }
 #: What a preset's first line offers instead (the paper's algorithm unless listed).
 PRESET_OTHER = {
     "paper": "--preset qdray-fast (make run's default) for qdray's own choices",
     "qdray-ant": "experiments/ant_maze/qd-td3.toml and q-td3.toml run the paper's sizes",
     "qdray-ant-walk": "--preset qdray-ant for the paper's algorithm at these sizes",
+    "qdray-ant-walk-novelty": "--preset qdray-ant for the paper's algorithm at these sizes",
     "paper-walk": "--preset paper for the paper's algorithm as it defines it",
 }
 #: What a preset's keys are set over, for `qdray presets` (the paper's defaults unless listed):
@@ -51,6 +53,9 @@ PRESET_OTHER = {
 PRESET_OVER = {
     "qdray-ant": "experiments/ant_maze/qdray-ant-*.toml, the paper's ANT-MAZE",
     "qdray-ant-walk": "experiments/ant_maze/qdray-ant-*.toml with --preset qdray-ant-walk",
+    "qdray-ant-walk-novelty": (
+        "experiments/ant_maze/qdray-ant-*.toml with --preset qdray-ant-walk-novelty"
+    ),
     "paper-walk": "the paper's defaults (with experiments/ant_maze/qd-td3.toml: Table 3's sizes)",
 }
 

@@ -635,13 +635,36 @@ PRESETS["qdray-ant-walk"] = {
     ),
 }
 
-# The paper's algorithm at Table 3's sizes with only those keys of qdray-ant-walk that leave the
-# objective as the paper sets it: a potential-based shaping keeps the optimal policy (Ng et al.
-# 1999) and the noise changes what the buffer holds, not what is learned from it. With
+# qdray-ant-walk with the diversity critic's reward shaped as the quality critic's is: chosen on
+# the tuning seeds 0-2 by probes of QD-TD3 at 1,020,000 env steps against qdray-ant-walk alone
+# (docs/results.md, "The ant walks"); a preset of qdray's own, qdray-ant-walk's rows unchanged.
+PRESETS["qdray-ant-walk-novelty"] = {
+    **PRESETS["qdray-ant-walk"],
+    "td3.novelty_shaping": (
+        "potential",
+        "the diversity critic learns the gain in novelty a step makes, (r_D(s') - r_D(s)) / "
+        "(1 - gamma) against the phase's reference, not the novelty itself, a squared distance "
+        "of 0.01 to 1e3 maze units whose value it must fit first: under qdray-ant-walk alone "
+        "QD-TD3's diversity members stay pinned (seed 0 at 4e6: 69% of torques at the bound, "
+        "moved 0.9); with it, QD-TD3 at 1,020,000 env steps covers 0.28, 0.44, 0.28 of the maze on "
+        "tuning seeds 0-2 against 0.19, 0.17, 0.16 without, and its ants go up to 59-80 in an "
+        "episode against 35-49; all six runs are still in the trap by wall C (-26.0 to -26.3)",
+    ),
+}
+
+# The paper's algorithm at Table 3's sizes with only those keys of qdray-ant-walk-novelty that
+# leave the objective as the paper sets it: a potential-based shaping keeps the optimal policy (Ng
+# et al. 1999; the novelty's for the phase's fixed reference) and the noise changes what the
+# buffer holds, not what is learned from it. With
 # experiments/ant_maze/qd-td3.toml (or q-td3.toml) it shows what the paper's own settings gain
 # from them (docs/results.md, "The ant walks").
-PAPER_WALK_KEYS = ("td3.reward_shaping", "rollout.noise_exponent", "rollout.action_noise")
-PRESETS["paper-walk"] = {key: PRESETS["qdray-ant-walk"][key] for key in PAPER_WALK_KEYS}
+PAPER_WALK_KEYS = (
+    "td3.reward_shaping",
+    "td3.novelty_shaping",
+    "rollout.noise_exponent",
+    "rollout.action_noise",
+)
+PRESETS["paper-walk"] = {key: PRESETS["qdray-ant-walk-novelty"][key] for key in PAPER_WALK_KEYS}
 
 
 @dataclass
@@ -650,8 +673,9 @@ class ExperimentConfig:
         "'paper' (the defaults: everything as the paper defines it), 'qdray' (qdray's own "
         "choices where the paper is silent), 'qdray-fast' (qdray's with half the gradient "
         "steps), 'qdray-ant' (ANT-MAZE sized for one machine), 'qdray-ant-walk' (qdray-ant "
-        "with the shaped quality reward and pink noise) or 'paper-walk' (the paper's algorithm "
-        "with those two only); `qdray presets` lists them; "
+        "with the shaped quality reward and pink noise), 'qdray-ant-walk-novelty' (and the "
+        "shaped novelty reward) or 'paper-walk' (the paper's algorithm with the two shapings "
+        "and the noise only); `qdray presets` lists them; "
         "the file's own keys and --set win over it",
         default="paper",
     )

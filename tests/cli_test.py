@@ -167,6 +167,7 @@ def test_presets_lists_each_preset_with_its_reasons(capsys):
     blocks = {b.split(":", 1)[0]: b for b in out.split("\n") if b and not b.startswith(" ")}
     es_head = next(b for b in blocks if b.startswith("the ES family"))
     names = {"paper", "qdray", "qdray-fast", "qdray-ant", "qdray-ant-walk", "paper-walk"}
+    names.add("qdray-ant-walk-novelty")
     assert set(blocks) == names | {es_head}
     fast = out[out.index("qdray-fast:") : out.index("qdray-ant:")].splitlines()
     # A preset that holds another whole names it and lists only its own keys.
@@ -177,14 +178,18 @@ def test_presets_lists_each_preset_with_its_reasons(capsys):
     ant = out[out.index("qdray-ant:") : out.index("qdray-ant-walk:")].splitlines()
     assert ant[0].startswith("qdray-ant: experiments/ant_maze/qdray-ant-*.toml, the paper's")
     assert [line.split()[0] for line in ant[1:]] == list(PRESETS["qdray-ant"])
-    walk = out[out.index("qdray-ant-walk:") : out.index("paper-walk:")].splitlines()
+    walk = out[out.index("qdray-ant-walk:") : out.index("qdray-ant-walk-novelty:")].splitlines()
     assert walk[0] == "qdray-ant-walk: the qdray-ant preset and"
     own = [k for k in PRESETS["qdray-ant-walk"] if k not in PRESETS["qdray-ant"]]
     assert [line.split()[0] for line in walk[1:]] == own
+    novelty = out[out.index("qdray-ant-walk-novelty:") : out.index("paper-walk:")].splitlines()
+    assert novelty[0] == "qdray-ant-walk-novelty: the qdray-ant-walk preset and"
+    assert [line.split()[0] for line in novelty[1:]] == ["td3.novelty_shaping"]
     # paper-walk is over the paper's defaults, not a preset of qdray's: it lists its keys whole.
     paper_walk = out[out.index("paper-walk:") : out.index("the ES family")].splitlines()
     assert paper_walk[0].startswith("paper-walk: the paper's defaults")
-    assert [line.split()[0] for line in paper_walk[1:]] == own
+    assert [line.split()[0] for line in paper_walk[1:]] == list(PRESETS["paper-walk"])
+    assert set(PRESETS["paper-walk"]) == {*own, "td3.novelty_shaping"}
     # The ES family: one line per variant, naming its config on each maze (files that exist).
     es = out[out.index("the ES family") :].splitlines()[1:]
     assert [line.split()[0] for line in es] == list(ES_VARIANTS)

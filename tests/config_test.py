@@ -148,8 +148,22 @@ def test_qdray_ant_walk_is_qdray_ant_with_the_shaped_reward_and_pink_noise():
     assert cfg.rollout.noise_correlation == 0.0  # coloured noise refuses a correlation
 
 
-def test_paper_walk_is_the_paper_with_qdray_ant_walks_shaping_and_noise_only():
-    walk, ant = PRESETS["qdray-ant-walk"], PRESETS["qdray-ant"]
+def test_qdray_ant_walk_novelty_is_qdray_ant_walk_with_the_novelty_shaped():
+    novelty, walk = PRESETS["qdray-ant-walk-novelty"], PRESETS["qdray-ant-walk"]
+    assert {k: v for k, v in novelty.items() if k in walk} == walk
+    assert {k: value for k, (value, _) in novelty.items() if k not in walk} == {
+        "td3.novelty_shaping": "potential"
+    }
+    cfg = load_config(ANT / "qdray-ant-qd-td3.toml", ["preset=qdray-ant-walk-novelty"])
+    assert (cfg.td3.novelty_shaping, cfg.td3.reward_shaping, cfg.qdrl.n_actors) == (
+        "potential",
+        "potential",
+        4,
+    )
+
+
+def test_paper_walk_is_the_paper_with_the_walks_two_shapings_and_noise_only():
+    walk, ant = PRESETS["qdray-ant-walk-novelty"], PRESETS["qdray-ant"]
     assert PRESETS["paper-walk"] == {k: v for k, v in walk.items() if k not in ant}
     # Over the paper's ANT-MAZE file: Table 3's sizes stay, the shaping and the noise come in.
     cfg = load_config(ANT / "qd-td3.toml", ["preset=paper-walk"])
@@ -164,6 +178,7 @@ def test_paper_walk_is_the_paper_with_qdray_ant_walks_shaping_and_noise_only():
         1.0,
         0.5,
     )
+    assert cfg.td3.novelty_shaping == "potential" and paper.td3.novelty_shaping == "none"
     assert paper.td3.reward_shaping != "potential" and paper.qdrl.n_actors == 20
 
 
