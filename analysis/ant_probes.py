@@ -57,7 +57,9 @@ import numpy as np
 import pandas as pd
 
 from qdray.config import VARIANTS
+from qdray.loop import generation_roles
 from qdray.summary import from_file, is_older, read_summary, write_summary
+from qdray.td3 import QUALITY
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBES = ROOT / "results" / "ant_maze" / "probes"
@@ -140,20 +142,28 @@ def slope_of(summary: dict) -> dict:
     }
 
 
+def _curve_measures(curves: pd.DataFrame) -> dict:
+    """The measures a run's curves give up to their last row: the torques at the bound (the
+    last iterations' median), how far the ants moved (their mean) and the most any moved."""
+    last = curves.tail(LAST)
+    return {
+        "at_bound": float(last["policy/at_bound"].median()),
+        "moved": float(last["policy/moved_mean"].mean()),
+        "moved_max": float(curves["policy/moved_max"].max()),
+    }
+
+
 def measures(summary_path: Path) -> dict:
     """One probe run's measures, from its committed summary, curves and probe files."""
     summary = json.loads(summary_path.read_text())
     curves = pd.read_csv(summary_path.with_suffix(".curves.csv"), index_col="env_steps")
     probe = json.loads(summary_path.with_suffix(".probe.json").read_text())
-    last = curves.tail(LAST)
     agreement = probe["slope_agreement"]
     noiseless = probe.get("noiseless") or [{"saturated": np.nan, "moved": np.nan}]
     return {
-        "at_bound": float(last["policy/at_bound"].median()),
+        **_curve_measures(curves),
         "at_bound_noiseless": float(np.median([e["saturated"] for e in noiseless])),
         "moved_noiseless": float(np.mean([e["moved"] for e in noiseless])),
-        "moved": float(last["policy/moved_mean"].mean()),
-        "moved_max": float(curves["policy/moved_max"].max()),
         "slope_agreement": float(np.mean(agreement)) if agreement else float("nan"),
         "best": float(summary["best_score"]),
         "to_30": summary.get("steps_to_score_-30"),
@@ -211,10 +221,10 @@ def table(directory: Path = PROBES, seeds: set[int] | None = None) -> str:
 
 
 def roles(variant: str, members: int) -> list[str]:
-    """Each final-generation member's role, in the order the loop gives them: the first
-    ``round(n * quality_fraction)`` train for quality, the rest for diversity."""
-    n_quality = int(round(members * VARIANTS[variant].quality_fraction))
-    return ["quality"] * n_quality + ["diversity"] * (members - n_quality)
+    """Each final-generation member's role, in the order the loop gives them
+    (:func:`qdray.loop.generation_roles`)."""
+    split = generation_roles(members, VARIANTS[variant].quality_fraction)
+    return ["quality" if role == QUALITY else "diversity" for role in split]
 
 
 def roles_table(directory: Path = PROBES) -> str:
@@ -255,13 +265,10 @@ def measures_at(curves_path: Path, env_steps: int) -> dict | None:
     if int(curves["env_steps"].iloc[-1]) < env_steps:
         return None
     upto = curves[curves["env_steps"] <= env_steps]
-    last = upto.tail(LAST)
     best = upto["score/best_so_far"]
     hit = upto.loc[best >= -30, "env_steps"]
     return {
-        "at_bound": float(last["policy/at_bound"].median()),
-        "moved": float(last["policy/moved_mean"].mean()),
-        "moved_max": float(upto["policy/moved_max"].max()),
+        **_curve_measures(upto),
         "best": float(best.iloc[-1]),
         "to_30": int(hit.iloc[0]) if len(hit) else None,
         "coverage": float(upto["archive/coverage"].iloc[-1]),

@@ -60,10 +60,15 @@ def _policy_metrics(stats: EpisodeStats) -> dict[str, float]:
     }
 
 
+def generation_roles(n_actors: int, quality_fraction: float) -> np.ndarray:
+    """Each generation member's role (QUALITY or DIVERSITY), in the order the loop trains them:
+    the first ``round(n_actors * quality_fraction)`` for quality, the rest for diversity."""
+    n_quality = int(round(n_actors * quality_fraction))
+    return np.array([QUALITY] * n_quality + [DIVERSITY] * (n_actors - n_quality), dtype=np.int64)
+
+
 def _roles_for(cfg: ExperimentConfig) -> np.ndarray:
-    n = cfg.qdrl.n_actors
-    n_quality = int(round(n * cfg.variant.quality_fraction))
-    return np.array([QUALITY] * n_quality + [DIVERSITY] * (n - n_quality), dtype=np.int64)
+    return generation_roles(cfg.qdrl.n_actors, cfg.variant.quality_fraction)
 
 
 @dataclass
