@@ -15,7 +15,7 @@ SEED ?= 0
 # presets were measured on POINT-MAZE only.
 PRESET ?= qdray-fast
 
-.PHONY: help install run smoke test test-fast lint format bench point-maze-seeds point-maze-es ant-maze-seeds ant-maze-probe \
+.PHONY: help install run smoke test test-fast lint format bench point-maze-seeds point-maze-es ant-maze-seeds ant-maze-es ant-maze-probe \
   ant-maze-floor check-docs results-table ray-start ray-stop submit \
   submit-sweep reproduce-point-maze reproduce-point-maze-quick reproduce-ant-maze \
   reproduce-ant-maze-quick tables mlflow-ui mlflow-server gpu-check gpu-wheels clean
@@ -293,6 +293,18 @@ ant-maze-seeds: install  ## ANT-MAZE Table 2 on one machine: the qdray-ant prese
 	      --set checkpoint.dir=$$run/checkpoints --summary $$run.json --out $$run || exit 1; \
 	  fi; done; done
 	$(ANALYSIS) table2_ant_maze --experiment $(ANT_EXPERIMENT) --out $(ANT_OUT)/analysis
+
+# ANT-MAZE's ES family at qdray-ant's budget, 4e6 env steps (the qdray-ant-es preset:
+# experiments/ant_maze/qdray-ant-<variant>.toml, the ME-ES code's settings with 24 pairs a
+# generation): every ANT_ES_VARIANTS on ANT_ES_SEEDS (tuning seed 0, confirmation seed 100), one
+# run at a time on an embedded Ray (two ES workers), into ANT_EXPERIMENT beside QD-TD3's and
+# Q-TD3's rows; resumable as ant-maze-seeds is (a checkpoint every generation).
+ANT_ES_SEEDS ?= 0 100
+ANT_ES_VARIANTS ?= es ns-es nsr-es nsra-es me-es-explore me-es-exploit me-es-explore-exploit
+ANT_ES_OUT ?= outputs/ant_maze_es
+ant-maze-es: install  ## ANT-MAZE's ES family at qdray-ant's 4e6 env steps: ANT_ES_VARIANTS x ANT_ES_SEEDS, resumable; then the notebook
+	@$(MAKE) --no-print-directory ant-maze-seeds ANT_SEEDS="$(ANT_ES_SEEDS)" \
+	  ANT_VARIANTS="$(ANT_ES_VARIANTS)" ANT_OUT=$(ANT_ES_OUT)
 
 # A probe of a learning change on ANT-MAZE (docs/results.md, "The ant walks"): the qdray-ant
 # preset's PROBE_VARIANTS on PROBE_SEEDS (the tuning seeds 0-2) for PROBE_STEPS env steps

@@ -39,6 +39,7 @@ PRESET_WORDS = {
     "qdray-ant-walk": "qdray-ant with a shaped quality reward and pink exploration noise",
     "qdray-ant-walk-novelty": "qdray-ant-walk with the diversity critic's novelty shaped too",
     "paper-walk": "the paper's algorithm with qdray-ant-walk-novelty's two shapings and pink noise",
+    "qdray-ant-es": "the ME-ES code's ES family at qdray-ant's budget of 4e6 env steps",
 }
 #: What a preset's first line offers instead (the paper's algorithm unless listed).
 PRESET_OTHER = {
@@ -47,6 +48,7 @@ PRESET_OTHER = {
     "qdray-ant-walk": "--preset qdray-ant for the paper's algorithm at these sizes",
     "qdray-ant-walk-novelty": "--preset qdray-ant for the paper's algorithm at these sizes",
     "paper-walk": "--preset paper for the paper's algorithm as it defines it",
+    "qdray-ant-es": "experiments/ant_maze/<variant>.toml run the ME-ES code's sizes",
 }
 #: What a preset's keys are set over, for `qdray presets` (the paper's defaults unless listed):
 #: qdray-ant's over the paper's ANT-MAZE files, which set Table 3's sizes themselves.
@@ -57,6 +59,7 @@ PRESET_OVER = {
         "experiments/ant_maze/qdray-ant-*.toml with --preset qdray-ant-walk-novelty"
     ),
     "paper-walk": "the paper's defaults (with experiments/ant_maze/qd-td3.toml: Table 3's sizes)",
+    "qdray-ant-es": "experiments/ant_maze/qdray-ant-<ES variant>.toml, the ME-ES code's ANT-MAZE",
 }
 
 
@@ -302,10 +305,12 @@ def _cmd_presets(args: argparse.Namespace) -> int:
                 print(f"  {key + ' = ' + toml_value(value):40s} {why}")
     print(
         "the ES family (Table 2's other rows; qdrl.variant, settings es.*, each on the ES and "
-        "ME-ES codes' defaults), one config per maze:"
+        "ME-ES codes' defaults), its configs on POINT-MAZE, on ANT-MAZE, and on ANT-MAZE at "
+        "qdray-ant's budget (preset qdray-ant-es):"
     )
     for variant in ES_VARIANTS:
-        files = ", ".join(f"experiments/{env}/{variant}.toml" for env in ("point_maze", "ant_maze"))
+        names = (f"point_maze/{variant}", f"ant_maze/{variant}", f"ant_maze/qdray-ant-{variant}")
+        files = ", ".join(f"experiments/{name}.toml" for name in names)
         print(f"  {variant:40s} {files}")
     return 0
 

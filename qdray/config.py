@@ -666,6 +666,32 @@ PAPER_WALK_KEYS = (
 )
 PRESETS["paper-walk"] = {key: PRESETS["qdray-ant-walk-novelty"][key] for key in PAPER_WALK_KEYS}
 
+# ANT-MAZE's ES family at the budget of qdray-ant's QD-TD3 and Q-TD3 rows, so that Table 2's
+# question (how far each method gets for the env steps it spends) is asked at a budget one machine
+# affords; experiments/ant_maze/qdray-ant-<ES variant>.toml are the ME-ES code's ANT-MAZE files
+# (the ES configs of experiments/ant_maze/) less these keys. The ES's own settings (sigma, Adam, the
+# ME-ES policy, k, the grid) stay the ME-ES code's.
+PRESETS["qdray-ant-es"] = {
+    "qdrl.max_env_steps": (
+        4_000_000,
+        "qdray-ant's budget, the env steps of its QD-TD3 and Q-TD3 rows; counted as the ME-ES "
+        "code counts them, the perturbations' (es.budget_count), the mean's evaluations logged "
+        "apart and in the total",
+    ),
+    "es.pairs": (
+        24,
+        "48 episodes of 3,000 steps a generation, 144,000 env steps, so 28 generations reach 4e6 "
+        "(an ME-ES run 2-3 cells of 10 generations, an NS-ES member about 5); the ME-ES code's "
+        "5,000 pairs are 3e7 env steps a generation, 7.5 times the whole budget",
+    ),
+    "es.batch_pairs": (12, "half a generation a chunk: one chunk for each of two workers"),
+    "es.eval_episodes": (
+        6,
+        "the mean's evaluation at an eighth of the perturbations' episodes; the ME-ES code's 30 "
+        "would play 90,000 env steps a generation more, 62% of the perturbations'",
+    ),
+}
+
 
 @dataclass
 class ExperimentConfig:
@@ -674,8 +700,9 @@ class ExperimentConfig:
         "choices where the paper is silent), 'qdray-fast' (qdray's with half the gradient "
         "steps), 'qdray-ant' (ANT-MAZE sized for one machine), 'qdray-ant-walk' (qdray-ant "
         "with the shaped quality reward and pink noise), 'qdray-ant-walk-novelty' (and the "
-        "shaped novelty reward) or 'paper-walk' (the paper's algorithm with the two shapings "
-        "and the noise only); `qdray presets` lists them; "
+        "shaped novelty reward), 'paper-walk' (the paper's algorithm with the two shapings "
+        "and the noise only) or 'qdray-ant-es' (ANT-MAZE's ES family at qdray-ant's budget); "
+        "`qdray presets` lists them; "
         "the file's own keys and --set win over it",
         default="paper",
     )

@@ -167,7 +167,7 @@ def test_presets_lists_each_preset_with_its_reasons(capsys):
     blocks = {b.split(":", 1)[0]: b for b in out.split("\n") if b and not b.startswith(" ")}
     es_head = next(b for b in blocks if b.startswith("the ES family"))
     names = {"paper", "qdray", "qdray-fast", "qdray-ant", "qdray-ant-walk", "paper-walk"}
-    names.add("qdray-ant-walk-novelty")
+    names |= {"qdray-ant-walk-novelty", "qdray-ant-es"}
     assert set(blocks) == names | {es_head}
     fast = out[out.index("qdray-fast:") : out.index("qdray-ant:")].splitlines()
     # A preset that holds another whole names it and lists only its own keys.
@@ -186,15 +186,22 @@ def test_presets_lists_each_preset_with_its_reasons(capsys):
     assert novelty[0] == "qdray-ant-walk-novelty: the qdray-ant-walk preset and"
     assert [line.split()[0] for line in novelty[1:]] == ["td3.novelty_shaping"]
     # paper-walk is over the paper's defaults, not a preset of qdray's: it lists its keys whole.
-    paper_walk = out[out.index("paper-walk:") : out.index("the ES family")].splitlines()
+    paper_walk = out[out.index("paper-walk:") : out.index("qdray-ant-es:")].splitlines()
     assert paper_walk[0].startswith("paper-walk: the paper's defaults")
     assert [line.split()[0] for line in paper_walk[1:]] == list(PRESETS["paper-walk"])
     assert set(PRESETS["paper-walk"]) == {*own, "td3.novelty_shaping"}
-    # The ES family: one line per variant, naming its config on each maze (files that exist).
+    # qdray-ant-es is over the ME-ES code's ANT-MAZE files, which it names, and lists its keys.
+    es_ant = out[out.index("qdray-ant-es:") : out.index("the ES family")].splitlines()
+    assert es_ant[0].startswith("qdray-ant-es: experiments/ant_maze/qdray-ant-<ES variant>.toml")
+    assert [line.split()[0] for line in es_ant[1:]] == list(PRESETS["qdray-ant-es"])
+    # The ES family: one line per variant, naming its config on each maze and the one-machine
+    # ANT-MAZE one (files that exist).
     es = out[out.index("the ES family") :].splitlines()[1:]
     assert [line.split()[0] for line in es] == list(ES_VARIANTS)
     for line in es:
-        for path in line.split(None, 1)[1].split(", "):
+        paths = line.split(None, 1)[1].split(", ")
+        assert len(paths) == 3 and paths[2].endswith(f"qdray-ant-{line.split()[0]}.toml")
+        for path in paths:
             assert (SMOKE.parents[2] / path).is_file(), path
 
 

@@ -6,6 +6,7 @@ import pytest
 import tomllib
 
 from qdray.config import (
+    ES_VARIANTS,
     PARTITION_RULES,
     PRESETS,
     ConfigError,
@@ -119,6 +120,28 @@ def test_the_one_machine_ant_maze_files_are_the_papers_under_the_qdray_ant_prese
     assert all(why for _, why in PRESETS["qdray-ant"].values())
     own = flatten(tomllib.loads((ANT / f"qdray-ant-{variant}.toml").read_text()))
     assert not own.keys() & keys  # the file leaves them to the preset
+
+
+@pytest.mark.parametrize("variant", ES_VARIANTS)
+def test_the_one_machine_ant_maze_es_files_are_the_me_es_codes_under_the_qdray_ant_es_preset(
+    variant,
+):
+    mine = flatten(to_dict(load_config(ANT / f"qdray-ant-{variant}.toml")))
+    paper = flatten(to_dict(load_config(ANT / f"{variant}.toml")))
+    differ = {k for k in paper if paper[k] != mine[k]}
+    keys = set(PRESETS["qdray-ant-es"])
+    # Only the preset's keys (the budget, the generation's size) and where the run logs differ:
+    # sigma, Adam, the policy, k, the grid stay the ME-ES code's.
+    assert differ == {"preset", *keys, "tracking.experiment", "tracking.coverage_every"}
+    qd_td3 = load_config(ANT / "qdray-ant-qd-td3.toml")
+    assert mine["tracking.experiment"] == qd_td3.tracking.experiment
+    assert all(mine[k] == v for k, (v, _) in PRESETS["qdray-ant-es"].items())
+    assert all(why for _, why in PRESETS["qdray-ant-es"].values())
+    own = flatten(tomllib.loads((ANT / f"qdray-ant-{variant}.toml").read_text()))
+    assert not own.keys() & keys  # the file leaves them to the preset
+    # The budget is qdray-ant's, so the ES rows stand at the QD-TD3 rows' env steps.
+    assert mine["qdrl.max_env_steps"] == PRESETS["qdray-ant"]["qdrl.max_env_steps"][0]
+    assert mine["es.pairs"] % mine["es.batch_pairs"] == 0
 
 
 def test_point_maze_files_leave_every_preset_key_to_the_preset():
