@@ -1292,3 +1292,65 @@ def test_the_ant_probes_write_no_table_without_a_run_and_remove_a_stale_one(tmp_
     # No confirmation seed and no QD-TD3 among the runs: those two tables are not there.
     assert written == ["probes-seed0.md", "probes-tuning.md", "probes.md"]
     assert "| shape | q-td3 | 0 |" in (tmp_path / "probes-tuning.md").read_text()
+
+
+def test_the_ant_budget_reads_every_row_at_the_first_iteration_past_each_budget(tmp_path):
+    script = _script("ant_budget")
+    es, qd, old = tmp_path / "qdray-ant-es", tmp_path / "qdray-ant-walk", tmp_path / "qdray-ant"
+    for folder in (es, qd, old):
+        folder.mkdir()
+
+    def run(path: Path, steps, perturbations=None, best=None, cover=None, **summary) -> None:
+        steps = np.asarray(steps)
+        curves = {"env_steps": steps, "archive/coverage": cover, "score/best": best}
+        if perturbations is not None:
+            curves["es/perturbation_env_steps"] = perturbations
+            # An ES run's first row has its best so far only.
+            curves["score/best_so_far"] = [best[0], *[np.nan] * (len(steps) - 1)]
+            curves["score/best"] = [np.nan, *best[1:]]
+        pd.DataFrame(curves).to_csv(path.with_suffix(".curves.csv"), index=False)
+        path.with_suffix(".json").write_text(json.dumps({"env_steps": int(steps[-1]), **summary}))
+
+    # An ES run: 1.2e6 total (evaluations included) when its perturbations reach 1e6.
+    run(
+        es / "ns-es-seed0",
+        [2e5, 7e5, 1.2e6, 4.1e6],
+        [0, 6e5, 1e6, 3.6e6],
+        best=[-60.0, -50.0, -55.0, -40.0],
+        cover=[0.01, 0.02, 0.03, 0.05],
+    )
+    run(es / "ns-es-seed100", [2e5, 1.1e6], [0, 9e5], best=[-58.0, -57.0], cover=[0.01, 0.04])
+    # QD-TD3: the row past 1e6 is the one that had played it, not the last below it.
+    run(
+        qd / "qd-td3-seed1",
+        [9.96e5, 1.008e6, 4.008e6],
+        best=[-30.0, -27.0, -40.0],
+        cover=[0.1, 0.2, 0.3],
+    )
+    # A run from before curves were written: its end, at the budget it ended on, only.
+    (old / "q-td3-seed2.json").write_text(
+        json.dumps({"env_steps": 4_008_000, "best_score": -41.0, "archive_coverage": 0.09})
+    )
+    runs = script.load_runs([es, qd, old])
+    assert sorted((r.folder, r.variant, r.seed) for r in runs) == [
+        ("qdray-ant", "q-td3", 2),
+        ("qdray-ant-es", "ns-es", 0),
+        ("qdray-ant-es", "ns-es", 100),
+        ("qdray-ant-walk", "qd-td3", 1),
+    ]
+    text = script.report(runs, budgets=(1_000_000, 4_000_000, 20_000_000))
+    sections = text.split("## ")
+    total_1e6 = next(s for s in sections if s.startswith("At 1,000,000 env steps: every"))
+    assert "| NS-ES, `qdray-ant-es` | 0, 100 | -50.0 | -57.0 | 0.03 | 0.04 |" in total_1e6
+    assert "| QD-TD3, `qdray-ant-walk` | 1 | -27.0 | not run | 0.20 | not run |" in total_1e6
+    assert "Q-TD3" not in total_1e6
+    total_4e6 = next(s for s in sections if s.startswith("At 4,000,000 env steps: every"))
+    assert "| Q-TD3, `qdray-ant` | 2 | -41.0 | not run | 0.09 | not run |" in total_4e6
+    assert "| NS-ES, `qdray-ant-es` | 0 | -40.0 | not run | 0.05 | not run |" in total_4e6
+    # The perturbations' count: the ES rows alone, seed 100's run never had 1e6 of them.
+    pert = next(s for s in sections if s.startswith("At 1,000,000 env steps: the ES rows"))
+    assert "| NS-ES, `qdray-ant-es` | 0 | -50.0 | not run | 0.03 | not run |" in pert
+    assert "QD-TD3, `qdray" not in pert
+    # No run reached 2e7: no table for it; the paper's rows close the report.
+    assert "20,000,000" not in text
+    assert "| NSR-ES (the paper's) | 1e10 | -27 ± 0 | never |" in text
