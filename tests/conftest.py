@@ -103,13 +103,24 @@ def pytest_sessionfinish(session, exitstatus):
 REQUIRE_OFFSCREEN_GL = "QDRAY_REQUIRE_OFFSCREEN_GL"
 
 
+def free_ports(n: int) -> list[int]:
+    """``n`` distinct TCP ports free on 127.0.0.1 now (for the servers a test starts): each
+    socket stays bound until all are, so the kernel cannot hand the same port out twice, as two
+    calls of :func:`free_port` one after the other may (a Ray head once got its GCS port again
+    for its metrics)."""
+    import socket
+    from contextlib import ExitStack
+
+    with ExitStack() as stack:
+        sockets = [stack.enter_context(socket.socket()) for _ in range(n)]
+        for s in sockets:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in sockets]
+
+
 def free_port() -> int:
     """A TCP port free on 127.0.0.1 now (for a server a test starts)."""
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_ports(1)[0]
 
 
 def scrubbed_environ(**extra: str) -> dict[str, str]:

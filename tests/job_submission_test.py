@@ -10,7 +10,7 @@ import sysconfig
 import time
 
 import pytest
-from conftest import BIN, ROOT, free_port, scrubbed_environ
+from conftest import BIN, ROOT, free_port, free_ports, scrubbed_environ
 
 from qdray.distributed.head import stop_head
 
@@ -46,7 +46,7 @@ def cluster_python(tmp_path_factory) -> tuple[object, dict]:
 @pytest.fixture(scope="module")
 def head(cluster_python):
     venv, env = cluster_python
-    port, dashboard = free_port(), free_port()
+    port, dashboard, agent, metrics = free_ports(4)
     subprocess.run(
         [
             venv / "bin" / "ray",
@@ -56,8 +56,8 @@ def head(cluster_python):
             "--node-ip-address=127.0.0.1",
             "--dashboard-host=127.0.0.1",
             f"--dashboard-port={dashboard}",
-            f"--dashboard-agent-listen-port={free_port()}",
-            f"--metrics-export-port={free_port()}",
+            f"--dashboard-agent-listen-port={agent}",
+            f"--metrics-export-port={metrics}",
             "--num-cpus=2",
             "--disable-usage-stats",
         ],

@@ -11,7 +11,7 @@ import subprocess
 
 import pytest
 import ray
-from conftest import BIN, ROOT, SMOKE, free_port, mlflow_client, scrubbed_environ
+from conftest import BIN, ROOT, SMOKE, free_ports, mlflow_client, scrubbed_environ
 
 from qdray.config import load_config
 from qdray.distributed import RayParts
@@ -24,7 +24,7 @@ pytestmark = pytest.mark.slow
 CFG = [f"qdrl.max_env_steps={3600}", "runtime.workers=2", "tracking.enabled=false"]
 
 
-def _ray_start(*args: str) -> None:
+def _ray_start(*args: str, agent: int, metrics: int) -> None:
     out = subprocess.run(
         [
             BIN / "ray",
@@ -32,8 +32,8 @@ def _ray_start(*args: str) -> None:
             "--node-ip-address=127.0.0.1",
             "--disable-usage-stats",
             *args,
-            f"--dashboard-agent-listen-port={free_port()}",
-            f"--metrics-export-port={free_port()}",
+            f"--dashboard-agent-listen-port={agent}",
+            f"--metrics-export-port={metrics}",
         ],
         capture_output=True,
         text=True,
@@ -72,10 +72,12 @@ def one_node_reports():
 
 @pytest.fixture(scope="module")
 def two_nodes(one_node_reports):
-    port = free_port()
-    _ray_start("--head", f"--port={port}", "--num-cpus=3", "--include-dashboard=false")
+    # Every port the two nodes listen on, distinct (ports drawn one at a time may repeat).
+    port, head_agent, head_metrics, agent, metrics = free_ports(5)
+    head = ("--head", f"--port={port}", "--num-cpus=3", "--include-dashboard=false")
+    _ray_start(*head, agent=head_agent, metrics=head_metrics)
     try:
-        _ray_start(f"--address=127.0.0.1:{port}", "--num-cpus=3")
+        _ray_start(f"--address=127.0.0.1:{port}", "--num-cpus=3", agent=agent, metrics=metrics)
         yield port
     finally:
         if ray.is_initialized():
