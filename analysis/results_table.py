@@ -262,19 +262,18 @@ ROWS = (
         kind="ant",
         readme=False,
     ),
-    # qdray-ant-walk-novelty's rows at 4e6: seed 0 is its probe resumed from 1.02e6 to 4e6
+    # qdray-ant-walk-novelty's rows at 4e6: tuning seeds 0-2 are their probes resumed from 1.02e6
     # (`qdray resume <its checkpoint> --max-env-steps 4000000`), the preset's settings.
     Row(
         "Table 2",
         "ANT-MAZE",
         "qd-td3",
         "4e6, `qdray-ant-walk-novelty`",
-        Seeds(f"{AM}/qdray-ant-walk-novelty", (0,)),
+        Seeds(f"{AM}/qdray-ant-walk-novelty", TUNING3),
         None,
         S_WALK,
         WALK_ROWS_CMD.replace("qdray-ant-walk", "qdray-ant-walk-novelty"),
         kind="ant",
-        readme=False,
     ),
 )
 
