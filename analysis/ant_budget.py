@@ -34,6 +34,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from qdray.analysis import CONFIRMATION_SEEDS, TUNING_SEEDS
+from qdray.analysis.runs import short_steps
 from qdray.config import ES_VARIANTS, VARIANTS
 from qdray.paper import LABELS, PAPER_SEEDS, PAPER_TABLE2
 
@@ -41,8 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 ANT = ROOT / "results" / "ant_maze"
 FOLDERS = ("qdray-ant-es", "qdray-ant-walk-novelty", "qdray-ant-walk", "qdray-ant")
 BUDGETS = (1_000_000, 4_000_000, 20_000_000)
-TUNING = frozenset({0, 1, 2})
-CONFIRMATION = frozenset({100, 101, 102})
+TUNING, CONFIRMATION = frozenset(TUNING_SEEDS), frozenset(CONFIRMATION_SEEDS)
 #: a run without curves stands at budget B when it ended within this share past B
 END_SLACK = 0.02
 NAME = re.compile(
@@ -169,12 +170,6 @@ HEADER = (
 )
 
 
-def _sci(value: float) -> str:
-    """6e8 as the paper writes it, not 6e+08."""
-    mantissa, exponent = f"{value:.0e}".split("e")
-    return f"{mantissa}e{int(exponent)}"
-
-
 def paper_rows() -> list[str]:
     """The paper's Table 2 (its QD-TD3 and Q-TD3, and the ME-ES paper's rows it quotes)."""
     lines = [
@@ -185,8 +180,9 @@ def paper_rows() -> list[str]:
         "|---|---|---|---|",
     ]
     for name, _, mean, std, steps, to_10, _ in PAPER_TABLE2:
-        reached = "never" if math.isinf(to_10) else _sci(to_10)
-        lines.append(f"| {name} (the paper's) | {_sci(steps)} | {mean:g} ± {std:g} | {reached} |")
+        reached = "never" if math.isinf(to_10) else short_steps(to_10)
+        row = f"{short_steps(steps)} | {mean:g} ± {std:g} | {reached}"
+        lines.append(f"| {name} (the paper's) | {row} |")
     return lines
 
 
