@@ -665,7 +665,7 @@ def test_table2_per_seed_reads_the_histories_of_the_summaries_runs_from_their_st
     torques = shown.loc["archive episodes' torques at the bound, median over iterations"]
     assert torques.tolist()[1:] == ["55%", "not logged", qa.DASH]
     assert shown.loc["archive size"].tolist()[1:] == ["40", "140", "7"]
-    assert any("1 of these runs has no store" in n for n in t.notes)
+    assert any("1 of these runs has no metric history" in n for n in t.notes)
     # Table 2's final perf. is each seed's last score/best, here from the histories alone.
     t2 = qa.table2(stored)
     ours = t2.data[t2.data["source"] == "qdray"].set_index("variant")
@@ -1020,6 +1020,29 @@ def test_summaries_give_the_table_a_store_would(tmp_path):
     assert qa.archive_table(runs[runs["seed"] == 1].iloc[0]) is None
     # No store, so no metric history: no curve rather than a failed read.
     assert qa.learning_curves(runs, "score/best_so_far").empty
+
+
+def test_summaries_with_curves_files_give_curves_without_a_store(tmp_path):
+    qd = {"max_env_steps": 3_000, "gradient_steps_ratio": 1.0}
+    for seed, values in ((0, [-0.9, -0.5, -0.2]), (1, [-0.8, -0.8, -0.1])):
+        path = _summary_file(tmp_path / f"qd-td3-seed{seed}.json", "qd-td3", seed, None, 3_000, qd)
+        # a resumed run's curves file may hold an iteration twice: the later row counts
+        rows = {
+            "env_steps": [1_000, 2_000, 2_000, 3_000],
+            "score/best": [values[0], 7.0, *values[1:]],
+        }
+        pd.DataFrame(rows).to_csv(path.with_name(f"{path.stem}.curves.csv"), index=False)
+    _summary_file(tmp_path / "q-td3-seed0.json", "q-td3", 0, None, 3_000, qd)  # no curves file
+    runs = qa.load_summaries(tmp_path)
+    assert runs["tracking_uri"].isna().all()
+    qd0 = runs[(runs["variant"] == "qd-td3") & (runs["seed"] == 0)].iloc[0]
+    history = qa.metric_history(qd0, "score/best")
+    assert history["step"].tolist() == [1_000, 2_000, 3_000]
+    assert history["value"].tolist() == [-0.9, -0.5, -0.2]
+    assert qa.metric_history(qd0, "archive/coverage").empty  # a metric the file lacks
+    curves = qa.learning_curves(runs, "score/best")
+    assert set(curves["variant"]) == {"qd-td3"}  # the run without a file has no curve
+    assert curves["mean"].tolist() == pytest.approx([-0.85, -0.65, -0.15])
 
 
 def test_summaries_before_their_settings_and_bad_paths(tmp_path):

@@ -71,7 +71,10 @@ def learning_curves(
     runs, _ = latest_per_seed(runs)
     parts = []
     for (env, variant, setting), group in runs.groupby(["env", "variant", "setting"], sort=False):
-        histories = [_history(r.tracking_uri, r.run_id, metric) for r in group.itertuples()]
+        histories = [
+            _history(r.tracking_uri, r.run_id, metric, getattr(r, "curves_file", None))
+            for r in group.itertuples()
+        ]
         curve = mean_curve(histories, span=span, interpolation=interpolation)
         if len(curve):
             parts.append(curve.assign(env=env, variant=variant, setting=setting))

@@ -18,7 +18,7 @@ from qdray.envs import ANT_MAZE_ID as ANT_MAZE
 from qdray.envs import ENVS
 from qdray.envs import POINT_MAZE_ID as POINT_MAZE
 from qdray.paper import LABELS
-from qdray.summary import Curves
+from qdray.summary import Curves, curves_path, read_curves
 from qdray.tracking import (
     COMMIT_TAG,
     ENV_TAG,
@@ -273,8 +273,10 @@ def load_summaries(paths: str | Path | Sequence[str | Path]) -> pd.DataFrame:
     ``variant`` and a ``seed`` are skipped). Each number of the summary becomes ``summary/<key>``;
     ``env`` and the label's settings (``max_env_steps``, ``gradient_steps_ratio``, ``es_pairs``,
     ``stop_at_goal``) come from its ``settings`` (NaN, or False, in summaries written before they
-    were). A row has no store (``tracking_uri`` is None), so no metric history (curves leave it
-    out) unless :func:`with_store` attaches the store that holds its run; its artifacts
+    were). A row has no store (``tracking_uri`` is None): its metric histories (curves, the
+    tables' per-seed cells) come from the curves file beside its summary (``curves_file``,
+    :func:`qdray.summary.curves_path`; none where the summary has none) unless
+    :func:`with_store` attaches the store that holds its run; its artifacts
     (:func:`run_artifact`, ``archive.csv``) are the files of its ``out_dir``, the folder of its
     ``coverage_map`` (the run's ``--out``; a relative path is from the summary's folder,
     :func:`qdray.summary.read_summary`), where that is on this machine. ``experiment`` is the
@@ -324,6 +326,9 @@ def load_summaries(paths: str | Path | Sequence[str | Path]) -> pd.DataFrame:
             "batch_mode": None,
             "preset": summary.get("preset"),
             "out_dir": str(Path(coverage_map).parent) if coverage_map else None,
+            # Its metric history where no store holds the run (_history): the curves file
+            # beside the summary, committed with it.
+            "curves_file": str(curves_path(f)) if curves_path(f).is_file() else None,
         }
         for key in ("max_env_steps", "gradient_steps_ratio", "es_pairs"):
             value = settings.get(key)
@@ -476,8 +481,15 @@ def groups(runs: pd.DataFrame, required: Iterable[str] = ()) -> list[tuple[str, 
 
 
 @functools.lru_cache(maxsize=4096)
-def _history(uri: str | None, run_id: str, key: str) -> tuple[np.ndarray, np.ndarray]:
-    if not isinstance(uri, str):  # a row of load_summaries: no store, no history
+def _history(
+    uri: str | None, run_id: str, key: str, curves_file: str | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """One metric's history of one run: from its store ``uri``, else from its ``curves_file``
+    (a row of :func:`load_summaries` that no store holds: the curves file beside its summary),
+    else empty. Steps are env steps; a step logged twice (a resumed run) keeps its later value."""
+    if not isinstance(uri, str):
+        if isinstance(curves_file, str):
+            return _file_history(curves_file, key)
         return np.array([], dtype=float), np.array([], dtype=float)
     metrics = _client(uri).get_metric_history(run_id, key)
     if not metrics:
@@ -491,10 +503,32 @@ def _history(uri: str | None, run_id: str, key: str) -> tuple[np.ndarray, np.nda
     return steps, np.array([last[int(s)][1] for s in steps], dtype=float)
 
 
+def _file_history(path: str, key: str) -> tuple[np.ndarray, np.ndarray]:
+    """``key``'s history in the curves file ``path``: the rows that logged it, by env steps
+    (a curves file holds each iteration once, but for a row thinned out of a long run)."""
+    columns = _read_curves_cached(path, os.stat(path).st_mtime_ns)
+    values = columns.get(key)
+    if values is None:
+        return np.zeros(0), np.zeros(0)
+    last = {
+        float(step): float(v)
+        for step, v in zip(columns["env_steps"], values, strict=True)
+        if step is not None and v is not None
+    }
+    steps = np.array(sorted(last), dtype=float)
+    return steps, np.array([last[s] for s in steps], dtype=float)
+
+
+@functools.lru_cache(maxsize=64)
+def _read_curves_cached(path: str, mtime_ns: int) -> dict[str, list[float | None]]:
+    """A curves file read once per version (a table reads each run's several metrics)."""
+    return read_curves(path)
+
+
 def metric_history(run: pd.Series | dict, key: str) -> pd.DataFrame:
     """The history of one metric of one run (a row of :func:`load_runs`): columns ``step``
     (env steps) and ``value``, sorted by step."""
-    steps, values = _history(run["tracking_uri"], run["run_id"], key)
+    steps, values = _history(run["tracking_uri"], run["run_id"], key, run.get("curves_file"))
     return pd.DataFrame({"step": steps, "value": values})
 
 

@@ -273,7 +273,7 @@ def table2(
         to_threshold = first_step_at(curve, threshold)
         reaching = 0
         for r in mine.itertuples():
-            s, v = _history(r.tracking_uri, r.run_id, metric)
+            s, v = _history(r.tracking_uri, r.run_id, metric, getattr(r, "curves_file", None))
             reaching += bool(len(v) and (v >= threshold).any())
         if mine.empty:
             notes.append(f"{name}: no runs in {source}.")
@@ -550,7 +550,8 @@ def table2_per_seed(
             best_curve = metric_history(run, SCORE_METRIC)
             coverage = metric_history(run, "archive/coverage")
             at_bound = metric_history(run, "policy/at_bound")["value"].to_numpy()
-            stored = isinstance(run["tracking_uri"], str)
+            # a history to read: the run's store, or the curves file beside its summary
+            stored = isinstance(run["tracking_uri"], str) or isinstance(run.get("curves_file"), str)
             best = float(run.get("summary/best_score", math.nan))
             if math.isnan(best) and len(best_curve):
                 best = float(best_curve["value"].max())
@@ -618,11 +619,16 @@ def table2_per_seed(
                     **{col: by_seed.get(s, DASH) for s, col in columns.items()},
                 }
             )
-    no_store = int(sum(not isinstance(u, str) for u in picked.get("tracking_uri", [])))
+    no_store = int(
+        sum(
+            not isinstance(r.get("tracking_uri"), str) and not isinstance(r.get("curves_file"), str)
+            for _, r in picked.iterrows()
+        )
+    )
     if no_store:
         notes.append(
-            f"{no_store} of these runs {'has' if no_store == 1 else 'have'} no store (a summary "
-            "alone): the cells that need a metric history read –."
+            f"{no_store} of these runs {'has' if no_store == 1 else 'have'} no metric history (a "
+            "summary alone, no store, no curves file): the cells that need one read –."
         )
     if not rows:
         notes.append(f"no trained runs of {ENV_LABELS.get(env, env)}.")
