@@ -426,6 +426,10 @@ def test_a_recording_episode_sums_its_first_observation_and_each_one_it_steps_to
     assert played.obs_count.tolist() == [3, 0]
     assert played.obs_sum[:, 0].tolist() == [6.0, 0.0]
     assert played.obs_sumsq[:, 0].tolist() == [14.0, 0.0]
+    # The ended episode is frozen: its return, outcome and goal flag are those of its last step.
+    assert played.returns.tolist() == [2.0, 3.0]
+    assert played.final_outcomes[:, 0].tolist() == [3.0, 13.0]
+    assert played.reached_goal.tolist() == [True, False]
     noisy = play(_LineEnv(), _Ones(), None, noise=lambda: np.full((2, 1), 0.5))
     np.testing.assert_allclose(noisy.final_outcomes[:, 0], [1 + 2 * 1.5, 10 + 3 * 1.5])
     assert noisy.obs_sum is None  # nothing recorded, nothing kept

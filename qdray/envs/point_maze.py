@@ -83,19 +83,25 @@ def move(pos: np.ndarray, action: np.ndarray) -> np.ndarray:
     x1 = x0 + delta[:, 0]
     y1 = y0 + delta[:, 1]
 
-    # Lower wall, from below then from above; the two cases exclude each other.
+    # Lower wall, from below then from above; the two cases exclude each other. A step crosses a
+    # face line rarely: where no move does, the crossing points are not computed (the same
+    # values either way, each row's on its own).
     up = (y0 <= LOWER_WALL_BOTTOM) & (y1 > LOWER_WALL_BOTTOM)
-    up &= _crossing_x(x0, y0, x1, y1, LOWER_WALL_BOTTOM, up) >= LOWER_WALL_X_MIN
     down = (y1 < LOWER_WALL_TOP) & (y0 >= LOWER_WALL_TOP)
-    down &= _crossing_x(x0, y0, x1, y1, LOWER_WALL_TOP, down) >= LOWER_WALL_X_MIN
+    if up.any():
+        up &= _crossing_x(x0, y0, x1, y1, LOWER_WALL_BOTTOM, up) >= LOWER_WALL_X_MIN
+    if down.any():
+        down &= _crossing_x(x0, y0, x1, y1, LOWER_WALL_TOP, down) >= LOWER_WALL_X_MIN
     y1[up] = LOWER_WALL_BOTTOM
     y1[down] = LOWER_WALL_TOP
 
     # Upper wall, tested on the y the lower wall left.
     down = (y0 >= UPPER_WALL_TOP) & (y1 < UPPER_WALL_TOP)
-    down &= _crossing_x(x0, y0, x1, y1, UPPER_WALL_TOP, down) <= UPPER_WALL_X_MAX
     up = (y1 > UPPER_WALL_BOTTOM) & (y0 <= UPPER_WALL_BOTTOM)
-    up &= _crossing_x(x0, y0, x1, y1, UPPER_WALL_BOTTOM, up) <= UPPER_WALL_X_MAX
+    if down.any():
+        down &= _crossing_x(x0, y0, x1, y1, UPPER_WALL_TOP, down) <= UPPER_WALL_X_MAX
+    if up.any():
+        up &= _crossing_x(x0, y0, x1, y1, UPPER_WALL_BOTTOM, up) <= UPPER_WALL_X_MAX
     y1[down] = UPPER_WALL_TOP
     y1[up] = UPPER_WALL_BOTTOM
 

@@ -112,23 +112,34 @@ def play(env, actors, rng: Starts, noise=None, record: np.ndarray | None = None)
             obs_sum += seen
             obs_sumsq += seen * seen
             obs_count += record
+    recording = sums is not None and bool(record.any())
+    # While every episode runs (most steps: an episode ends early only at the goal), a step's
+    # bookkeeping needs no mask; the values are those the masked updates give.
+    everyone = True
     t = 0
-    while t < horizon and running.any():
+    while t < horizon and (everyone or running.any()):
         actions = actors.act(obs)
         if noise is not None:
             actions = actions + noise()
         obs, reward, terminated, outcome = env.step(actions)
-        returns += np.where(running, reward, 0.0)
-        final[running] = outcome[running]
-        lengths += running
-        if sums is not None and record.any():
+        if everyone:
+            returns += reward
+            final[:] = outcome
+            lengths += 1
+        else:
+            returns += np.where(running, reward, 0.0)
+            final[running] = outcome[running]
+            lengths += running
+        if recording:
             counted = record & running
             seen = np.where(counted[:, None], obs, 0.0)
             obs_sum += seen
             obs_sumsq += seen * seen
             obs_count += counted
-        reached |= running & terminated
-        running &= ~terminated
+        if terminated.any():
+            reached |= running & terminated
+            running &= ~terminated
+            everyone = False
         t += 1
     return Played(returns, final, lengths, reached, *(sums or (None, None, None)))
 
@@ -185,15 +196,24 @@ class ESEvaluator:
             )
         noise = None
         if es.action_noise > 0 and any(g is not None for g in training):
-            shapes = [(len(s.params), info.action_dim) for s in segments]
+            # Every step's noise drawn at once, the horizon's rows of each training segment's
+            # generator: the values a draw a step gives, in the same order (a generator fills
+            # an array in C order), for one call of numpy a batch instead of one a step.
+            horizon = self._env(sum(len(r) for r in rows)).max_episode_steps
+            drawn = np.concatenate(
+                [
+                    np.zeros((horizon, len(s.params), info.action_dim))
+                    if g is None
+                    else es.action_noise
+                    * g.standard_normal((horizon, len(s.params), info.action_dim))
+                    for s, g in zip(segments, training, strict=True)
+                ],
+                axis=1,
+            )
+            steps = iter(drawn)
 
             def noise() -> np.ndarray:
-                return np.concatenate(
-                    [
-                        np.zeros(shape) if g is None else es.action_noise * g.standard_normal(shape)
-                        for shape, g in zip(shapes, training, strict=True)
-                    ]
-                )
+                return next(steps)
 
         played = play(self._env(sum(len(r) for r in rows)), actors, starts, noise, record)
         bounds = np.cumsum([0] + [len(s.params) for s in segments])
