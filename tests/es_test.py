@@ -21,6 +21,7 @@ from qdray.es.core import (
     meta_population_probabilities,
     novelty,
 )
+from qdray.es.evaluate import Played
 
 
 def test_centered_ranks_by_hand():
@@ -289,9 +290,28 @@ def test_a_centre_played_with_a_chunk_is_the_centre_played_alone(env):
         np.testing.assert_array_equal(getattr(centre, f), getattr(alone, f))
         for a, b in zip(fused, chunks, strict=True):
             np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
-    # Only chunk 0 carries the centre.
-    _, elsewhere = ev.perturbed(theta, offsets, 3, [1], centre=(mean, 5, 2))
-    assert elsewhere is None
+    # Shares of the evaluation, as two workers play them (with their first chunk, or alone):
+    # together, the episodes of the whole, each from the start it has there.
+    (_, first), (_, second) = (
+        ESEvaluator(cfg).perturbed(theta, offsets, 3, chunks, centre=(mean, 5, 2, None, rows))
+        for chunks, rows in (([1], (0, 2)), ([], (2, 5)))
+    )
+    shares = [ESEvaluator(cfg).centre(mean, 5, 2, None, rows) for rows in ((0, 3), (3, 4), (4, 5))]
+    for parts in ([first, second], shares):
+        whole = Played.concatenate(parts)
+        for f in ("returns", "final_outcomes", "lengths", "reached_goal"):
+            np.testing.assert_array_equal(getattr(whole, f), getattr(alone, f))
+    assert len(set(alone.returns.tolist())) == 5  # each episode from a start of its own
+    with pytest.raises(ValueError, match="rows"):
+        ev.centre(mean, 5, 2, None, (3, 6))
+
+
+def test_shares_of_rows_are_contiguous_and_cover_them():
+    from qdray.es.evaluate import share_rows
+
+    assert share_rows(30, 2) == [(0, 15), (15, 30)]
+    assert share_rows(5, 3) == [(0, 1), (1, 3), (3, 5)]
+    assert share_rows(2, 4) == [(0, 1), (1, 2)]  # never an empty share
 
 
 @pytest.mark.parametrize("variant", ["es", "me-es-explore-exploit", "ns-es"])

@@ -15,7 +15,7 @@ import numpy as np
 import ray
 
 from qdray.config import ExperimentConfig
-from qdray.es.evaluate import ESEvaluator, Played
+from qdray.es.evaluate import ESEvaluator, Played, share_rows
 from qdray.report import PartDied
 
 
@@ -47,6 +47,13 @@ class _ESWorker(ESEvaluator):
 
 
 ESWorker = ray.remote(_ESWorker)
+
+
+class _CentreShares:
+    """The workers' tasks of one evaluation of a mean, in the order of its episodes."""
+
+    def __init__(self, refs: list) -> None:
+        self.refs = refs
 
 
 def worker_cpus(total_cpus: float, n_workers: int) -> float:
@@ -81,39 +88,59 @@ class ESRayParts:
     def perturbed(
         self, theta, offsets, iteration: int, n_chunks: int, centre=None, obs=None
     ) -> list:
-        """Deals the chunks; ``centre`` (a mean's evaluation) goes with chunk 0, to worker 0;
-        ``obs``: the observation statistics the perturbations read."""
+        """Deals the chunks in contiguous slices; ``centre`` (a mean's evaluation) is shared
+        among the workers too, each playing its share of the episodes in the batch of its first
+        chunk, so that neither waits on the other's evaluation; ``obs``: the observation
+        statistics the perturbations read."""
         theta_ref, offsets_ref = ray.put(np.asarray(theta)), ray.put(np.asarray(offsets))
         bounds = np.linspace(0, n_chunks, len(self.workers) + 1).astype(int)
+        shares = self._centre_shares(centre)
         self._pending = [
             w.perturbed_chunks.remote(
-                theta_ref,
-                offsets_ref,
-                iteration,
-                list(range(a, b)),
-                centre if a == 0 else None,
-                obs,
+                theta_ref, offsets_ref, iteration, list(range(a, b)), share, obs
             )
-            for w, a, b in zip(self.workers, bounds[:-1], bounds[1:], strict=True)
+            for w, a, b, share in zip(self.workers, bounds[:-1], bounds[1:], shares, strict=True)
         ]
         return self._pending
 
-    def centre(self, theta, episodes: int, iteration: int, obs=None):
-        return self.workers[0].centre.remote(theta, episodes, iteration, obs)
+    def _centre_shares(self, centre) -> list:
+        """Each worker's share of the mean's evaluation ``centre`` (None: none)."""
+        if centre is None:
+            return [None] * len(self.workers)
+        theta, episodes, iteration, *more = centre
+        obs = more[0] if more else None
+        shares = share_rows(episodes, len(self.workers))
+        return [(theta, episodes, iteration, obs, rows) for rows in shares] + [None] * (
+            len(self.workers) - len(shares)
+        )
+
+    def centre(self, theta, episodes: int, iteration: int, obs=None) -> _CentreShares:
+        """The mean's ``episodes``, each worker playing its share (:func:`share_rows`)."""
+        theta_ref = ray.put(np.asarray(theta))
+        shares = share_rows(episodes, len(self.workers))
+        return _CentreShares(
+            [
+                w.centre.remote(theta_ref, episodes, iteration, obs, rows)
+                for w, rows in zip(self.workers[: len(shares)], shares, strict=True)
+            ]
+        )
 
     def get(self, value):
         try:
             if isinstance(value, list) and value is self._pending:
                 out: list[Played] = []
-                centre_played = None
+                centre_parts = []
                 for i, (chunks, centre, pid) in enumerate(ray.get(value)):
                     if pid != self._pids[i]:
                         self._restarted.append(i)
                         self._pids[i] = pid
                     out.extend(chunks)
-                    centre_played = centre if centre is not None else centre_played
+                    if centre is not None:
+                        centre_parts.append(centre)
                 self._pending = []
-                return out, centre_played
+                return out, Played.concatenate(centre_parts) if centre_parts else None
+            if isinstance(value, _CentreShares):
+                return Played.concatenate(ray.get(value.refs))
             if isinstance(value, ray.ObjectRef):
                 return ray.get(value)
         except ray.exceptions.RayActorError as err:

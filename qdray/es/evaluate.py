@@ -83,6 +83,9 @@ class Segment:
     key: tuple[int, ...]
     obs: tuple[np.ndarray, np.ndarray] | None = None
     training: tuple[int, ...] | None = None
+    #: a share of the mean's evaluation: ``(first, total)``, the rows' place among the
+    #: generator's ``total`` starts (None: the rows are the whole)
+    share: tuple[int, int] | None = None
 
 
 def play(env, actors, rng: Starts, noise=None, record: np.ndarray | None = None) -> Played:
@@ -180,7 +183,7 @@ class ESEvaluator:
             for s in segments
         ]
         actors = self._policies(np.concatenate(rows), info.obs_dim, info.action_dim, self.hidden)
-        starts = [(self._rng(s.key), len(s.params)) for s in segments]
+        starts = [(self._rng(s.key), len(s.params), *(s.share or ())) for s in segments]
         # A training segment's generator draws its episodes' recording first, then every
         # step's action noise: the same draws whatever else shares the batch.
         training = [None if s.training is None else self._rng(s.training) for s in segments]
@@ -236,11 +239,12 @@ class ESEvaluator:
         training rollouts (the module's docstring) that read the observation statistics
         ``obs``, ``(mean, std)`` (None: raw observations).
 
-        ``centre``, ``(theta, episodes, iteration)`` or ``(theta, episodes, iteration, obs)``,
-        is a mean's evaluation (:meth:`centre`) played in the same batch as chunk 0, when
-        ``chunks`` holds it: its episodes cost almost nothing there, since a step's cost hardly
-        grows with the batch. Each episode keeps the starts and the result it has when played
-        alone.
+        ``centre``, ``(theta, episodes, iteration)``, ``(theta, episodes, iteration, obs)`` or
+        ``(theta, episodes, iteration, obs, (a, b))`` (episodes ``a`` to ``b`` of the
+        ``episodes``: a worker's share), is a mean's evaluation (:meth:`centre`) played in the
+        same batch as the first of ``chunks`` (alone when ``chunks`` is empty): its episodes
+        cost little there, since a step's cost grows slowly with the batch. Each episode keeps
+        the starts and the result it has when played alone.
 
         Returns:
             The chunks' episodes, and the centre's (None when not played here).
@@ -248,6 +252,9 @@ class ESEvaluator:
         sigma, size = self.cfg.es.sigma, self.cfg.es.batch_pairs
         theta = np.asarray(theta, dtype=np.float32)
         out, centre_played = [], None
+        mean_segment = None if centre is None else self._centre_segment(*centre)
+        if mean_segment is not None and not chunks:
+            return out, self._play([mean_segment])[0]
         for c in chunks:
             eps = self.table.rows(offsets[c * size : (c + 1) * size], self.dim)
             segments = [
@@ -258,20 +265,27 @@ class ESEvaluator:
                     (iteration, _TRAINING, c),
                 )
             ]
-            if centre is not None and c == 0:
-                mean, episodes, mean_iteration, *mean_obs = centre
-                segments.append(
-                    Segment(
-                        self._centre_params(mean, episodes),
-                        (mean_iteration, _CENTRE),
-                        mean_obs[0] if mean_obs else None,
-                    )
-                )
+            if mean_segment is not None and c == chunks[0]:
+                segments.append(mean_segment)
             played = self._play(segments)
             out.append(played[0])
             if len(played) > 1:
                 centre_played = played[1]
         return out, centre_played
+
+    def _centre_segment(
+        self,
+        theta: np.ndarray,
+        episodes: int,
+        iteration: int,
+        obs: tuple[np.ndarray, np.ndarray] | None = None,
+        rows: tuple[int, int] | None = None,
+    ) -> Segment:
+        a, b = (0, episodes) if rows is None else rows
+        if not 0 <= a < b <= episodes:
+            raise ValueError(f"rows {rows} of a mean's {episodes} episodes")
+        share = None if rows is None else (a, episodes)
+        return Segment(self._centre_params(theta, b - a), (iteration, _CENTRE), obs, share=share)
 
     def centre(
         self,
@@ -279,11 +293,18 @@ class ESEvaluator:
         episodes: int,
         iteration: int,
         obs: tuple[np.ndarray, np.ndarray] | None = None,
+        rows: tuple[int, int] | None = None,
     ) -> Played:
         """``episodes`` deterministic episodes of ``theta`` itself (reading the observation
-        statistics ``obs``), from starts of their own."""
-        segment = Segment(self._centre_params(theta, episodes), (iteration, _CENTRE), obs)
-        return self._play([segment])[0]
+        statistics ``obs``), from starts of their own; with ``rows = (a, b)``, episodes ``a``
+        to ``b`` of them alone, each as it plays among all."""
+        return self._play([self._centre_segment(theta, episodes, iteration, obs, rows)])[0]
+
+
+def share_rows(n: int, parts: int) -> list[tuple[int, int]]:
+    """``n`` rows cut into at most ``parts`` contiguous, nearly equal, non-empty shares."""
+    bounds = np.linspace(0, n, min(parts, n) + 1).astype(int)
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
 
 
 def chunk_count(n_pairs: int, batch_pairs: int) -> int:
