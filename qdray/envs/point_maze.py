@@ -83,9 +83,19 @@ def move(pos: np.ndarray, action: np.ndarray) -> np.ndarray:
     x1 = x0 + delta[:, 0]
     y1 = y0 + delta[:, 1]
 
-    # Lower wall, from below then from above; the two cases exclude each other. A step crosses a
-    # face line rarely: where no move does, the crossing points are not computed (the same
-    # values either way, each row's on its own).
+    # A move crosses a face line rarely. Where no move's span of y holds one (every crossing
+    # below needs it), the walls leave every move as it is: the same positions, fewer steps.
+    lo, hi = np.minimum(y0, y1), np.maximum(y0, y1)
+    near = ((lo <= LOWER_WALL_TOP) & (hi >= LOWER_WALL_BOTTOM)) | (
+        (lo <= UPPER_WALL_TOP) & (hi >= UPPER_WALL_BOTTOM)
+    )
+    if not near.any():
+        new_pos = np.stack([x1, y1], axis=1)
+        return np.clip(new_pos, ARENA_LOW, ARENA_HIGH, out=new_pos)
+
+    # Lower wall, from below then from above; the two cases exclude each other. Where no move
+    # crosses a line, its crossing points are not computed (the same values either way, each
+    # row's on its own).
     up = (y0 <= LOWER_WALL_BOTTOM) & (y1 > LOWER_WALL_BOTTOM)
     down = (y1 < LOWER_WALL_TOP) & (y0 >= LOWER_WALL_TOP)
     if up.any():
