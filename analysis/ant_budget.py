@@ -20,6 +20,7 @@ curves file (from before qdray wrote one) gives only its end, at the budget it e
 
     .venv/bin/python analysis/ant_budget.py             # the default folders, into qdray-ant-es/
     .venv/bin/python analysis/ant_budget.py --out DIR DIR1 DIR2 ...
+    .venv/bin/python analysis/ant_budget.py --write-docs  # and docs/results.md's 4e6 table
 """
 
 from __future__ import annotations
@@ -247,10 +248,45 @@ def figure(runs: list[Run], out: Path) -> Path:
     return path
 
 
+#: docs/results.md's copy of budget.md's 4e6 table on every env step, between these markers
+DOCS = ROOT / "docs" / "results.md"
+DOCS_BEGIN, DOCS_END = "<!-- ANT-ES-TABLE -->", "<!-- /ANT-ES-TABLE -->"
+DOCS_BUDGET = 4_000_000
+
+
+def docs_table(budget_md: str, budget: int = DOCS_BUDGET) -> str:
+    """The table of ``budget`` on every env step played, as ``budget.md`` has it."""
+    title = f"## At {budget:,} env steps: every env step played"
+    sections = [part for part in budget_md.split("\n## ") if ("## " + part).startswith(title)]
+    if not sections:
+        raise SystemExit(f"ant_budget: budget.md has no table at {budget:,} env steps")
+    return "\n".join(line for line in sections[0].splitlines() if line.startswith("|"))
+
+
+def docs_embedded(text: str) -> str | None:
+    """The table between the markers of docs/results.md, None where it has none."""
+    if DOCS_BEGIN not in text or DOCS_END not in text:
+        return None
+    return text.split(DOCS_BEGIN, 1)[1].split(DOCS_END, 1)[0].strip("\n")
+
+
+def write_docs(table_text: str, path: Path = DOCS) -> None:
+    text = path.read_text()
+    if docs_embedded(text) is None:
+        raise SystemExit(f"ant_budget: {path} has no {DOCS_BEGIN} ... {DOCS_END} markers")
+    before, rest = text.split(DOCS_BEGIN, 1)
+    path.write_text(f"{before}{DOCS_BEGIN}\n{table_text}\n{DOCS_END}{rest.split(DOCS_END, 1)[1]}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("folders", type=Path, nargs="*", default=[ANT / f for f in FOLDERS])
     parser.add_argument("--out", type=Path, default=ANT / "qdray-ant-es")
+    parser.add_argument(
+        "--write-docs",
+        action="store_true",
+        help="also copy the 4e6 table into docs/results.md (its ANT-ES-TABLE markers)",
+    )
     args = parser.parse_args()
     runs = load_runs([f for f in args.folders if f.is_dir()])
     if not runs:
@@ -259,6 +295,9 @@ def main() -> None:
     text = report(runs)
     (args.out / "budget.md").write_text(text)
     print(text, end="")
+    if args.write_docs:
+        write_docs(docs_table(text))
+        print(f"docs: {DOCS.relative_to(ROOT)}'s 4e6 table rewritten")
     if any(run.curves is not None for run in runs):
         print(f"figure: {figure(runs, args.out)}")
 

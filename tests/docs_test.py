@@ -28,6 +28,19 @@ def test_a_line_link_points_at_the_definition_it_names(doc, name, path, line):
     )
 
 
+def test_the_ant_es_sections_table_is_budget_mds_at_4e6():
+    """docs/results.md's ES-family table on ANT-MAZE is the committed budget.md's
+    (analysis/ant_budget.py --write-docs)."""
+    budget = load_script("ant_budget")
+    written = budget.docs_embedded((ROOT / "docs" / "results.md").read_text())
+    assert written, "docs/results.md has no ANT-ES-TABLE table"
+    committed = (ROOT / "results" / "ant_maze" / "qdray-ant-es" / "budget.md").read_text()
+    assert written == budget.docs_table(committed), (
+        "docs/results.md's ANT-ES table differs from budget.md: "
+        ".venv/bin/python analysis/ant_budget.py --write-docs"
+    )
+
+
 def _results_table():
     return load_script("results_table")
 
