@@ -84,6 +84,9 @@ S_COMPILED = "the-compiled-learner-a-run-alone-and-the-confirmation-seeds-again"
 S_ES = "a-population-of-50-pairs-es-reaches-the-goal-qd-td3-is-still-hundreds-of-times-cheaper"
 S_ANT = "the-rows-q-td3-and-qd-td3-under-qdray-ant-all-twelve-run"
 S_WALK = "the-ant-walks-probes-of-td3s-learning-on-ant-maze"
+S_ANT_ES = "the-es-family-at-the-same-4e6-env-steps-qdray-ant-es"
+#: the ES variants whose qdray-ant-es run on seed 0 is committed (the sweep goes on)
+ANT_ES_DONE = ("es", "ns-es", "nsr-es", "nsra-es")
 QDRAY_CMD = 'make point-maze-seeds RUN_ARGS="--preset qdray --max-env-steps 200000"'
 PAPER_CMD = 'make point-maze-seeds RUN_ARGS="--max-env-steps 300000"'
 PAPER_2M_CMD = 'make point-maze-seeds VARIANTS=qd-td3 RUN_ARGS="--max-env-steps 2000000"'
@@ -275,6 +278,22 @@ ROWS = (
         WALK_ROWS_CMD.replace("qdray-ant-walk", "qdray-ant-walk-novelty"),
         kind="ant",
     ),
+    # ANT-MAZE's ES family at the same 4e6 env steps (the perturbations' count), one seed a set.
+    *(
+        Row(
+            "Table 2",
+            "ANT-MAZE",
+            v,
+            "4e6, `qdray-ant-es`",
+            Seeds(f"{AM}/qdray-ant-es", (0,)),
+            None,
+            S_ANT_ES,
+            "make ant-maze-es ANT_ES_OUT=results/ant_maze/qdray-ant-es",
+            kind="ant",
+            readme=False,
+        )
+        for v in ANT_ES_DONE
+    ),
 )
 
 
@@ -328,7 +347,7 @@ def paper(row: Row) -> str:
         if variant == row.variant:
             reach = "never at -10" if math.isinf(to_goal) else f"-10 at {_steps(to_goal)}"
             return f"{mean:g} ± {std:g} ({reach})"
-    return ""
+    return "not in the paper"
 
 
 def _measure(row: Row) -> str:
