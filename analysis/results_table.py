@@ -86,7 +86,7 @@ S_ANT = "the-rows-q-td3-and-qd-td3-under-qdray-ant-all-twelve-run"
 S_WALK = "the-ant-walks-probes-of-td3s-learning-on-ant-maze"
 S_ANT_ES = "the-es-family-at-the-same-4e6-env-steps-qdray-ant-es"
 #: the ES variants whose qdray-ant-es run on seed 0 is committed (the sweep goes on)
-ANT_ES_DONE = ("es", "ns-es", "nsr-es", "nsra-es", "me-es-explore")
+ANT_ES_DONE = ("es", "ns-es", "nsr-es", "nsra-es", "me-es-explore", "me-es-exploit")
 QDRAY_CMD = 'make point-maze-seeds RUN_ARGS="--preset qdray --max-env-steps 200000"'
 PAPER_CMD = 'make point-maze-seeds RUN_ARGS="--max-env-steps 300000"'
 PAPER_2M_CMD = 'make point-maze-seeds VARIANTS=qd-td3 RUN_ARGS="--max-env-steps 2000000"'
