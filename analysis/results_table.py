@@ -85,8 +85,10 @@ S_ES = "a-population-of-50-pairs-es-reaches-the-goal-qd-td3-is-still-hundreds-of
 S_ANT = "the-rows-q-td3-and-qd-td3-under-qdray-ant-all-twelve-run"
 S_WALK = "the-ant-walks-probes-of-td3s-learning-on-ant-maze"
 S_ANT_ES = "the-es-family-at-the-same-4e6-env-steps-qdray-ant-es"
-#: the ES variants whose qdray-ant-es run on seed 0 is committed (the sweep goes on)
+#: the ES variants whose qdray-ant-es run on seed 0, and on seed 100, is committed (the sweep
+#: goes on)
 ANT_ES_DONE = ("es", "ns-es", "nsr-es", "nsra-es", "me-es-explore", "me-es-exploit")
+ANT_ES_CONFIRMED: tuple[str, ...] = ()
 QDRAY_CMD = 'make point-maze-seeds RUN_ARGS="--preset qdray --max-env-steps 200000"'
 PAPER_CMD = 'make point-maze-seeds RUN_ARGS="--max-env-steps 300000"'
 PAPER_2M_CMD = 'make point-maze-seeds VARIANTS=qd-td3 RUN_ARGS="--max-env-steps 2000000"'
@@ -286,7 +288,7 @@ ROWS = (
             v,
             "4e6, `qdray-ant-es`",
             Seeds(f"{AM}/qdray-ant-es", (0,)),
-            None,
+            Seeds(f"{AM}/qdray-ant-es", (100,)) if v in ANT_ES_CONFIRMED else None,
             S_ANT_ES,
             "make ant-maze-es ANT_ES_OUT=results/ant_maze/qdray-ant-es",
             kind="ant",
