@@ -219,7 +219,9 @@ def figure(runs: list[Run], out: Path) -> Path:
     import matplotlib.pyplot as plt
 
     drawn = [run for run in runs if run.curves is not None]
-    rows = list(dict.fromkeys(run.row for run in drawn))
+    # A run without curves (from before qdray wrote them) is its end alone: a marker.
+    ends = [run for run in runs if run.curves is None and "env_steps" in run.summary]
+    rows = list(dict.fromkeys(run.row for run in (*drawn, *ends)))
     palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     colours = {row: palette[i % len(palette)] for i, row in enumerate(rows)}
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
@@ -233,6 +235,22 @@ def figure(runs: list[Run], out: Path) -> Path:
         style = "--" if run.seed in CONFIRMATION else "-"
         for ax, values in zip(axes, (best, cover), strict=True):
             ax.plot(steps, values, style, color=colours[run.row], lw=1, alpha=0.85, label=label)
+    for run in ends:
+        label = None if run.row in labelled else _label(*run.row).replace("`", "") + " (end)"
+        labelled.add(run.row)
+        marker = "o" if run.seed in CONFIRMATION else "s"
+        values = (run.summary.get("best_score"), run.summary.get("archive_coverage"))
+        for ax, value in zip(axes, values, strict=True):
+            if value is not None:
+                ax.plot(
+                    run.summary["env_steps"],
+                    value,
+                    marker,
+                    color=colours[run.row],
+                    ms=4,
+                    fillstyle="none",
+                    label=label,
+                )
     for ax, title in zip(axes, ("best final distance so far", "archive coverage"), strict=True):
         ax.set_xscale("log")
         ax.set_xlabel("env steps (all played)")
@@ -240,7 +258,10 @@ def figure(runs: list[Run], out: Path) -> Path:
         ax.grid(alpha=0.3)
     axes[0].axhline(-10, color="grey", lw=0.6, ls=":")
     axes[0].legend(fontsize=7, loc="upper left")
-    fig.suptitle("ANT-MAZE at one machine's budget: one line a seed (dashed: confirmation seeds)")
+    fig.suptitle(
+        "ANT-MAZE at one machine's budget: one line a seed (dashed: confirmation seeds; "
+        "markers: a run's end alone, o confirmation)"
+    )
     fig.tight_layout()
     path = out / "budget.png"
     fig.savefig(path, dpi=110)
@@ -298,8 +319,7 @@ def main() -> None:
     if args.write_docs:
         write_docs(docs_table(text))
         print(f"docs: {DOCS.relative_to(ROOT)}'s 4e6 table rewritten")
-    if any(run.curves is not None for run in runs):
-        print(f"figure: {figure(runs, args.out)}")
+    print(f"figure: {figure(runs, args.out)}")
 
 
 if __name__ == "__main__":
