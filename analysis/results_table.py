@@ -87,7 +87,15 @@ S_WALK = "the-ant-walks-probes-of-td3s-learning-on-ant-maze"
 S_ANT_ES = "the-es-family-at-the-same-4e6-env-steps-qdray-ant-es"
 #: the ES variants whose qdray-ant-es run on seed 0, and on seed 100, is committed (the sweep
 #: goes on)
-ANT_ES_DONE = ("es", "ns-es", "nsr-es", "nsra-es", "me-es-explore", "me-es-exploit")
+ANT_ES_DONE = (
+    "es",
+    "ns-es",
+    "nsr-es",
+    "nsra-es",
+    "me-es-explore",
+    "me-es-exploit",
+    "me-es-explore-exploit",
+)
 ANT_ES_CONFIRMED: tuple[str, ...] = ()
 QDRAY_CMD = 'make point-maze-seeds RUN_ARGS="--preset qdray --max-env-steps 200000"'
 PAPER_CMD = 'make point-maze-seeds RUN_ARGS="--max-env-steps 300000"'
