@@ -96,7 +96,7 @@ ANT_ES_DONE = (
     "me-es-exploit",
     "me-es-explore-exploit",
 )
-ANT_ES_CONFIRMED: tuple[str, ...] = ("es", "ns-es", "nsr-es")
+ANT_ES_CONFIRMED: tuple[str, ...] = ("es", "ns-es", "nsr-es", "nsra-es")
 QDRAY_CMD = 'make point-maze-seeds RUN_ARGS="--preset qdray --max-env-steps 200000"'
 PAPER_CMD = 'make point-maze-seeds RUN_ARGS="--max-env-steps 300000"'
 PAPER_2M_CMD = 'make point-maze-seeds VARIANTS=qd-td3 RUN_ARGS="--max-env-steps 2000000"'
