@@ -183,6 +183,7 @@ class ESEvaluator:
             for s in segments
         ]
         actors = self._policies(np.concatenate(rows), info.obs_dim, info.action_dim, self.hidden)
+        env = self._env(sum(len(r) for r in rows))
         starts = [(self._rng(s.key), len(s.params), *(s.share or ())) for s in segments]
         # A training segment's generator draws its episodes' recording first, then every
         # step's action noise: the same draws whatever else shares the batch.
@@ -202,7 +203,7 @@ class ESEvaluator:
             # Every step's noise drawn at once, the horizon's rows of each training segment's
             # generator: the values a draw a step gives, in the same order (a generator fills
             # an array in C order), for one call of numpy a batch instead of one a step.
-            horizon = self._env(sum(len(r) for r in rows)).max_episode_steps
+            horizon = env.max_episode_steps
             drawn = np.concatenate(
                 [
                     np.zeros((horizon, len(s.params), info.action_dim))
@@ -218,7 +219,7 @@ class ESEvaluator:
             def noise() -> np.ndarray:
                 return next(steps)
 
-        played = play(self._env(sum(len(r) for r in rows)), actors, starts, noise, record)
+        played = play(env, actors, starts, noise, record)
         bounds = np.cumsum([0] + [len(s.params) for s in segments])
         return [played.rows(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
 
